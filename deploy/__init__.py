@@ -1,0 +1,1 @@
+"""Deployment files: example bench and deck configs, Zenoh configs, systemd units."""

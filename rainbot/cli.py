@@ -1,0 +1,63 @@
+"""`rainbot-svc`: one command, a subcommand per process or tool.
+
+Each module in COMMANDS registers its own subcommands (as Klipper's extras register G-codes), and
+keeps heavy imports inside its handlers so `--help` and the device services start fast on a Pi.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+
+from .shared.errors import RainbotError
+
+COMMANDS = [
+    "rainbot.tools",
+    "rainbot.up",
+    "rainbot.services.bench.cli",
+    "rainbot.services.gantry.cli",
+]
+
+
+def add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config", "-c", default=os.environ.get("RAINBOT_CONFIG"),
+        help="bench config TOML (default: $RAINBOT_CONFIG, else the embedded loopback default)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rainbot-svc",
+        description="rainbot: a self-driving liquid-handling lab on a consumer 3D printer.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for mod in COMMANDS:
+        importlib.import_module(mod).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.func(args) or 0)
+    except RainbotError as exc:
+        print(f"rainbot-svc {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

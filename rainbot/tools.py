@@ -1,0 +1,102 @@
+"""Operator tools on the bus: router, status, estop, reset."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+from .shared.config import load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .cli import add_config
+
+    p = sub.add_parser("router", help="run a Zenoh router (Python zenoh in router mode)")
+    add_config(p)
+    p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable); default from config")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("status", help="every live service with its state, one line each")
+    add_config(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("estop", help="e-stop every service; non-zero exit if a live one did not confirm in 1 s")
+    add_config(p)
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
+    p.set_defaults(func=cmd_estop)
+
+    p = sub.add_parser("reset", help="clear a service's e-stop latch (the gantry comes back unhomed)")
+    add_config(p)
+    p.add_argument("service")
+    p.set_defaults(func=cmd_reset)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .shared.bus import open_router
+
+    cfg = load_config(args.config)
+    router = cfg.router.model_copy(update={"listen": args.listen}) if args.listen else cfg.router
+    session = open_router(router, cfg.zenoh)
+    print(f"router listening on {', '.join(router.listen)}", flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    while not done.wait(0.5):
+        pass
+    session.close()
+    return 0
+
+
+def _summary(data: dict) -> str:
+    parts = []
+    for k, v in data.items():
+        if isinstance(v, float):
+            parts.append(f"{k}={v:.2f}")
+        elif isinstance(v, list) and v and all(isinstance(x, float) for x in v):
+            parts.append(f"{k}=[{', '.join(f'{x:.1f}' for x in v)}]")
+        elif isinstance(v, (str, int, bool)) or v is None:
+            parts.append(f"{k}={v}")
+    return " ".join(parts)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from .shared.lab import Lab
+
+    with Lab.connect(args.config) as lab:
+        states = lab.status()
+        if not states:
+            print(f"no live services on cell {lab.config.cell!r}")
+            return 1
+        for name, st in states.items():
+            if st is None:
+                print(f"{name:10s} alive, state not answering")
+                continue
+            flags = "ESTOPPED" if st.estopped else ("busy" if st.busy else "idle")
+            fault = f" FAULT: {st.fault}" if st.fault else ""
+            print(f"{name:10s} {flags:8s}{fault} {_summary(st.data)}")
+    return 0
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    from .shared.lab import Lab
+
+    with Lab.connect(args.config) as lab:
+        res = lab.estop(timeout=args.timeout)
+        for name in sorted(res.acks):
+            ack = res.acks[name]
+            print(f"{name:10s} latched  ack in {res.latency_ms[name]:6.1f} ms (halt {ack.halt_ms:.2f} ms)")
+        for name in sorted(res.missing):
+            print(f"{name:10s} NO ACK within {args.timeout:g} s")
+        if not res.acks and not res.missing:
+            print("no live services answered")
+    return 0 if res.ok else 1
+
+
+def cmd_reset(args: argparse.Namespace) -> int:
+    from .shared.lab import Lab
+
+    with Lab.connect(args.config) as lab:
+        lab.reset(args.service)
+        print(f"{args.service}: reset (latch cleared)")
+    return 0

@@ -1,0 +1,1 @@
+"""rainbot bench service."""

@@ -1,0 +1,99 @@
+"""`rainbot-svc bench`: one simulated world, each device on its own pty speaking its real protocol."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from pydantic import Field
+
+from ...shared import messages as m
+from ...shared.config import BenchConfig
+from ...shared.deck import load_deck
+from ...shared.service import Context, NoArgs, Service, command
+from .clock import Clock
+from .klipper_sim import KlipperPty, KlipperSim
+from .relay_sim import LcusSim
+from .world import World
+
+
+class Inject(m.Args):
+    tip_blockage: float = Field(ge=0, lt=1, description="fraction of every aspiration lost")
+
+
+class BenchService(Service):
+    name = "bench"
+    actuator = False
+
+    def __init__(self, config: BenchConfig) -> None:
+        super().__init__(config)
+        self.clock = Clock(config.time_scale)
+        self.deck = load_deck(config.path(config.deck), config.gantry.limits)
+        pc = config.pipette
+        self.world = World(self.deck, self.clock, seed=config.sim.seed, full_ul=1000.0,
+                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s, eject_stroke_mm=pc.eject_stroke_mm)
+        self.world.tip_blockage = config.sim.tip_blockage
+        self.run_dir = config.path(config.sim.run_dir)
+        self.devices: list[Any] = []
+        self.ports: dict[str, str] = {}
+        self._ticker_stop = threading.Event()
+
+    def open(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.printer = KlipperSim(self.config.gantry.limits, self.clock)
+        self.world.position = self.printer.position
+        self.devices.append(KlipperPty(self.printer, self.run_dir / "klipper"))
+        self.ports["klipper"] = str(self.run_dir / "klipper")
+        if self.config.sim.moonraker_port is not None:
+            from .moonraker_sim import MoonrakerSim
+
+            self.moonraker = MoonrakerSim(self.printer, self.config.sim.moonraker_port, self.config.gantry.api_key)
+            self.devices.append(self.moonraker)
+            self.ports["moonraker"] = self.moonraker.url
+        self.relay = LcusSim(self.run_dir / "relay", self.config.pipette.board_channels, self._on_relays)
+        self.devices.append(self.relay)
+        self.ports["relay"] = str(self.run_dir / "relay")
+        self._open_sensors()
+        threading.Thread(target=self._tick, name="bench-world", daemon=True).start()
+        for name, path in self.ports.items():
+            print(f"bench: {name:9s} {path}", flush=True)
+
+    def _open_sensors(self) -> None:
+        try:
+            from .sensor_sim import open_sensor_sims
+        except ImportError:  # the optics need scipy-free numpy only; absent module = no sensors yet
+            return
+        for name, dev in open_sensor_sims(self.config, self.world).items():
+            self.devices.append(dev)
+            self.ports[name] = str(dev.pty.path)
+
+    def _on_relays(self, state: dict[int, bool]) -> None:
+        ch = self.config.pipette.channels
+        on = lambda role: state.get(ch.get(role, -1), False)  # noqa: E731
+        self.world.set_plunger(on("plunger"), on("plunger_up"))
+        self.world.set_ejector(on("eject"), on("eject_up"))
+        if "stirrer" in ch:
+            self.world.set_stirrer(on("stirrer"))
+
+    def _tick(self) -> None:
+        while not self._ticker_stop.wait(0.01):
+            self.world.tick()
+
+    def close(self) -> None:
+        self._ticker_stop.set()
+        for d in reversed(self.devices):
+            d.close()
+
+    def state_data(self) -> dict[str, Any]:
+        return {"ports": self.ports, "sim_time": self.clock.now(), "time_scale": self.clock.scale}
+
+    @command("truth", motion=False)
+    def truth(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+        """The world's true state: every vessel's contents, the tip, the printer's live position."""
+        return self.world.truth()
+
+    @command("inject", Inject, motion=False)
+    def inject(self, args: Inject, ctx: Context) -> dict[str, Any]:
+        """Fault injection for tests and demos (e.g. a partly blocked tip)."""
+        self.world.tip_blockage = args.tip_blockage
+        return {"tip_blockage": self.world.tip_blockage}

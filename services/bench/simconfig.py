@@ -1,0 +1,42 @@
+"""Bench configs for a simulated bench: every device port points into one run folder."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from ...shared.config import BenchConfig
+
+
+def example_deck() -> Path:
+    return Path(str(resources.files("rainbot.deploy") / "deck.example.toml"))
+
+
+def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: float = 20.0, seed: int = 0,
+               cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
+               services: list[str] | None = None) -> BenchConfig:
+    run = Path(run_dir).resolve()
+    ep = f"tcp/127.0.0.1:{router_port}"
+    gantry = {"port": str(run / "klipper")}
+    if moonraker_port is not None:
+        gantry = {"driver": "moonraker", "url": f"http://127.0.0.1:{moonraker_port}"}
+    return BenchConfig.model_validate({
+        "cell": cell,
+        "time_scale": time_scale,
+        "deck": str(deck or example_deck()),
+        "services": services if services is not None else ["gantry", "pipette", "sensor"],
+        "zenoh": {"mode": "client", "connect": [ep]},
+        "router": {"listen": [ep]},
+        "gantry": gantry,
+        "pipette": {"port": str(run / "relay")},
+        "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
+                   "references": str(run / "sensor-refs.json")},
+        "sim": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port},
+        "base_dir": str(run),
+    })
+
+
+def sim_ports(cfg: BenchConfig) -> list[str]:
+    """The pty paths the bench creates, so a supervisor can wait for them."""
+    run = cfg.path(cfg.sim.run_dir)
+    return [str(run / n) for n in ("klipper", "relay", "gy33", "as7341")]

@@ -1,0 +1,225 @@
+"""The simulated bench's one physical world: where the tip is, actuators, tips, true liquids, stirring.
+
+The device simulators (printer, relay board, sensors) are views onto this world; it keeps the true
+contents of every vessel, which tests compare with what the services believe.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...shared.deck import Deck, Well
+from .clock import Clock
+
+DISPENSE_CV = 0.0025  # per-actuation volume error (published gravimetric CV 0.18-0.30 %)
+
+
+@dataclass
+class Actuator:
+    """A linear actuator on two relays: `extend` on drives out, `retract` on drives in, at `speed`."""
+
+    stroke_mm: float
+    speed_mm_s: float
+    pos_mm: float = 0.0
+    extend: bool = False
+    retract: bool = False
+    t: float = 0.0
+
+    def advance(self, now: float) -> float:
+        """Integrate to `now`; returns the travel (positive = extended)."""
+        dt = max(0.0, now - self.t)
+        self.t = now
+        direction = (1 if self.extend else 0) - (1 if self.retract else 0)
+        if direction == 0 or dt == 0:
+            return 0.0
+        new = min(self.stroke_mm, max(0.0, self.pos_mm + direction * self.speed_mm_s * dt))
+        moved = new - self.pos_mm
+        self.pos_mm = new
+        return moved
+
+
+@dataclass
+class Tip:
+    rack_well: str
+    liquid: dict[str, float] = field(default_factory=dict)  # what it holds, uL per liquid
+    air_ul: float = 0.0
+
+    @property
+    def liquid_ul(self) -> float:
+        return sum(self.liquid.values())
+
+
+@dataclass
+class Mixing:
+    """A vessel's optical homogeneity: fresh additions settle towards the mixed state."""
+
+    seen: dict[str, float] = field(default_factory=dict)  # what the sensor's light path 'sees'
+    t: float = 0.0
+
+
+class World:
+    def __init__(self, deck: Deck, clock: Clock, seed: int = 0, full_ul: float = 1000.0,
+                 stroke_mm: float = 30.0, speed_mm_s: float = 15.0, eject_stroke_mm: float = 50.0) -> None:
+        self.deck = deck
+        self.clock = clock
+        self.rng = np.random.default_rng(seed)
+        self.lock = threading.RLock()
+        self.position: Callable[[], tuple[float, float, float]] = lambda: (0.0, 0.0, 505.0)
+        self.plunger = Actuator(stroke_mm, speed_mm_s)
+        self.ejector = Actuator(eject_stroke_mm, speed_mm_s)
+        self.full_ul = full_ul
+        self.tip: Tip | None = None
+        self.stirring = False
+        self.tip_blockage = 0.0  # fraction of each aspiration lost (a partly blocked tip)
+        self.mixing: dict[str, Mixing] = {}
+        self.log: list[dict] = []  # what physically happened, for tests and the twin
+
+    # ----------------------------------------------------------------- geometry
+    def well_under_tip(self) -> Well | None:
+        x, y, _ = self.position()
+        return self.deck.well_at(x, y)
+
+    def submerged_in(self) -> Well | None:
+        w = self.well_under_tip()
+        if w is None or w.labware in {lw.name for lw in self.deck.of_kind("tiprack")}:
+            return None
+        z = self.position()[2]
+        return w if z < w.level_z() - 0.2 else None
+
+    # ----------------------------------------------------------------- tips
+    def tick(self) -> None:
+        """Pick up a tip when the bare cone is pushed onto one in a rack."""
+        with self.lock:
+            if self.tip is not None:
+                return
+            w = self.well_under_tip()
+            if w is None or self.deck.labware[w.labware].kind != "tiprack":
+                return
+            if w.ref in self.deck.used_tips:
+                return
+            if self.position()[2] <= w.z_bottom + 0.5:
+                self.deck.use_tip(w)
+                self.tip = Tip(rack_well=w.ref)
+                self.log.append({"t": self.clock.now(), "kind": "tip_attached", "tip": w.ref})
+
+    # ----------------------------------------------------------------- relays drive actuators
+    def set_plunger(self, extend: bool, retract: bool) -> None:
+        with self.lock:
+            moved = self.plunger.advance(self.clock.now())
+            self._plunger_moved(moved)
+            self.plunger.extend, self.plunger.retract = extend, retract
+
+    def set_ejector(self, extend: bool, retract: bool) -> None:
+        with self.lock:
+            self.ejector.advance(self.clock.now())
+            if self.ejector.pos_mm >= self.ejector.stroke_mm - 1e-6 and self.tip is not None:
+                self._drop_tip()
+            self.ejector.extend, self.ejector.retract = extend, retract
+
+    def set_stirrer(self, on: bool) -> None:
+        with self.lock:
+            self._settle_all()
+            self.stirring = on
+
+    def _plunger_moved(self, moved_mm: float) -> None:
+        if moved_mm == 0:
+            return
+        nominal = abs(moved_mm) / self.plunger.stroke_mm * self.full_ul
+        vol = max(0.0, nominal * (1 + self.rng.normal(0, DISPENSE_CV)))
+        tip = self.tip
+        if tip is None:
+            return  # the bare cone moves air
+        if moved_mm < 0:  # retracting: draw up
+            well = self.submerged_in()
+            if well is None:
+                tip.air_ul += vol
+                self.log.append({"t": self.clock.now(), "kind": "aspirate_air", "ul": vol})
+                return
+            drawn = min(vol * (1 - self.tip_blockage), well.volume_ul)
+            parts = well.take(drawn)
+            for k, v in parts.items():
+                tip.liquid[k] = tip.liquid.get(k, 0.0) + v
+            tip.air_ul += vol - drawn
+            self._disturb(well)
+            self.log.append({"t": self.clock.now(), "kind": "aspirate", "from": well.ref, "ul": drawn})
+        else:  # extending: expel, air first only if it was drawn last (ignored: liquid leaves)
+            out = min(vol, tip.liquid_ul)
+            total = tip.liquid_ul
+            parts = {k: v * out / total for k, v in tip.liquid.items()} if total > 0 else {}
+            for k in list(tip.liquid):
+                tip.liquid[k] -= parts.get(k, 0.0)
+                if tip.liquid[k] <= 1e-9:
+                    del tip.liquid[k]
+            tip.air_ul = max(0.0, tip.air_ul - (vol - out))
+            if not parts:
+                return
+            well = self.well_under_tip()
+            if well is None:
+                self.log.append({"t": self.clock.now(), "kind": "spill", "ul": out})
+                return
+            self._settle(well)
+            well.add(parts)
+            self._disturb(well, fresh=parts)
+            self.log.append({"t": self.clock.now(), "kind": "dispense", "into": well.ref, "ul": out})
+
+    def _drop_tip(self) -> None:
+        tip = self.tip
+        assert tip is not None
+        well = self.well_under_tip()
+        if well is not None and tip.liquid:
+            well.add(tip.liquid)
+        self.log.append({"t": self.clock.now(), "kind": "tip_ejected", "into": well.ref if well else None})
+        self.tip = None
+
+    # ----------------------------------------------------------------- mixing (for the optics)
+    def mixing_time_s(self) -> float:
+        return 3.0 if self.stirring else 60.0
+
+    def _settle(self, well: Well) -> None:
+        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))
+        now = self.clock.now()
+        k = 1 - np.exp(-(now - mx.t) / self.mixing_time_s())
+        keys = set(mx.seen) | set(well.contents)
+        mx.seen = {q: mx.seen.get(q, 0.0) + (well.contents.get(q, 0.0) - mx.seen.get(q, 0.0)) * k for q in keys}
+        mx.t = now
+
+    def _settle_all(self) -> None:
+        for ws in self.deck.wells.values():
+            for w in ws.values():
+                if w.ref in self.mixing:
+                    self._settle(w)
+
+    def _disturb(self, well: Well, fresh: dict[str, float] | None = None) -> None:
+        """A fresh addition is not yet in the sensor's light path: it enters as the vessel mixes."""
+        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))
+        if fresh is None:  # removal: what stays is as mixed as before, scaled
+            total_seen = sum(mx.seen.values()) or 1.0
+            f = well.volume_ul / total_seen if total_seen else 1.0
+            mx.seen = {k: v * min(1.0, f) for k, v in mx.seen.items()}
+        mx.t = self.clock.now()
+
+    def seen_contents(self, well: Well) -> dict[str, float]:
+        """The contents as the sensor sees them now (settling towards the true mixture)."""
+        with self.lock:
+            if well.ref not in self.mixing:
+                return dict(well.contents)
+            self._settle(well)
+            return dict(self.mixing[well.ref].seen)
+
+    def truth(self) -> dict:
+        with self.lock:
+            return {
+                "volumes": self.deck.volumes(),
+                "tip": None if self.tip is None else {"rack_well": self.tip.rack_well, "liquid": dict(self.tip.liquid),
+                                                     "air_ul": self.tip.air_ul},
+                "used_tips": sorted(self.deck.used_tips),
+                "position": list(self.position()),
+                "plunger_mm": self.plunger.pos_mm,
+                "ejector_mm": self.ejector.pos_mm,
+                "stirring": self.stirring,
+                "time": self.clock.now(),
+            }

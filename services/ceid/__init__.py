@@ -1,0 +1,1 @@
+"""rainbot ceid service."""

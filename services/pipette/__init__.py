@@ -1,0 +1,1 @@
+"""rainbot pipette service."""

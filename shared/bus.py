@@ -1,0 +1,60 @@
+"""Opening a Zenoh session from the bench config (the only place zenoh.Config is built)."""
+
+from __future__ import annotations
+
+import json
+import threading
+from typing import Any
+
+import zenoh
+
+from .config import RouterConfig, ZenohConfig
+
+_log_once = threading.Lock()
+_log_done = False
+
+
+def _quiet_logs() -> None:
+    global _log_done
+    with _log_once:
+        if not _log_done:
+            zenoh.init_log_from_env_or("error")
+            _log_done = True
+
+
+def zenoh_config(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.Config:
+    c = zenoh.Config()
+
+    def put(path: str, value: Any) -> None:
+        c.insert_json5(path, json.dumps(value))
+
+    put("mode", zc.mode)
+    put("scouting/multicast/enabled", zc.multicast_scouting)
+    put("timestamping/enabled", True)
+    if zc.mode == "router":
+        listen = router.listen if router else zc.listen
+        put("listen/endpoints", listen)
+        if router and router.users_file:
+            put("transport/auth/usrpwd/dictionary_file", router.users_file)
+        put("connect/endpoints", [])
+    else:
+        put("listen/endpoints", zc.listen)
+        put("connect/endpoints", zc.connect)
+    if zc.user is not None:
+        put("transport/auth/usrpwd/user", zc.user)
+        put("transport/auth/usrpwd/password", zc.password or "")
+    for k, v in zc.tls.items():
+        put(f"transport/link/tls/{k}", v)
+    for k, v in zc.extra.items():
+        put(k, v)
+    return c
+
+
+def open_session(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.Session:
+    _quiet_logs()
+    return zenoh.open(zenoh_config(zc, router))
+
+
+def open_router(router: RouterConfig, base: ZenohConfig | None = None) -> zenoh.Session:
+    zc = (base or ZenohConfig()).model_copy(update={"mode": "router"})
+    return open_session(zc, router)

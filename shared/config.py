@@ -1,0 +1,167 @@
+"""The bench config: one TOML file (cell, Zenoh, per-service device settings), validated at load."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import Field, field_validator, model_validator
+
+from .keys import check_name
+from .model import Model, read_toml, validate
+
+
+class ZenohConfig(Model):
+    # Client of a router by default: a peer with no reachable listener cannot be routed to (seen on 1.10).
+    mode: Literal["peer", "client", "router"] = "client"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    multicast_scouting: bool = False
+    user: str | None = None
+    password: str | None = None
+    # Passed through to transport/link/tls/<key> (e.g. root_ca_certificate, connect_certificate).
+    tls: dict[str, str | bool] = Field(default_factory=dict)
+    # Any other Zenoh setting, as config path -> value (e.g. {"transport/unicast/max_links" = 2}).
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class RouterConfig(Model):
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    users_file: str | None = None  # lines user:password; enables transport/auth/usrpwd
+
+
+class Axis(Model):
+    min: float
+    max: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Axis:
+        if self.min >= self.max:
+            raise ValueError("min must be below max")
+        return self
+
+
+class Limits(Model):
+    """The printer's soft limits; defaults are the Neptune 4 Max."""
+
+    x: Axis = Axis(min=0, max=430)
+    y: Axis = Axis(min=0, max=430)
+    z: Axis = Axis(min=-5, max=505)
+    max_velocity: float = Field(250.0, gt=0)
+    max_z_velocity: float = Field(20.0, gt=0)
+    max_accel: float = Field(3000.0, gt=0)
+    max_z_accel: float = Field(200.0, gt=0)
+
+
+class GantryConfig(Model):
+    driver: Literal["klipper", "moonraker"] = "klipper"
+    port: str = "/tmp/printer"
+    baudrate: int = 250000
+    url: str = "http://127.0.0.1:7125"
+    api_key: str | None = None
+    limits: Limits = Limits()
+    travel_speed: float = Field(150.0, gt=0)  # mm/s for X/Y travel
+    z_speed: float = Field(15.0, gt=0)  # mm/s for Z
+    timeout_s: float = Field(120.0, gt=0)  # longest wait for one command (M400, G28)
+
+
+class CalibrationPoint(Model):
+    nominal_ul: float = Field(gt=0)
+    factor: float = Field(gt=0.5, lt=1.5)  # actuation time multiplier at this volume
+
+
+class PipetteConfig(Model):
+    driver: Literal["lcus", "ft245r"] = "lcus"
+    port: str = "/dev/ttyUSB0"
+    ftdi_url: str = "ftdi:///1"
+    # Each actuator is on two relays (extend, retract), wired for polarity reversal.
+    channels: dict[str, int] = Field(
+        default_factory=lambda: {"plunger": 1, "plunger_up": 2, "eject": 3, "eject_up": 4, "stirrer": 5}
+    )
+    bit_map: dict[int, int] = Field(default_factory=dict)  # FT245R: channel -> bit (default n-1)
+    board_channels: int = Field(8, ge=1, le=8)
+    min_ul: float = Field(100.0, gt=0)
+    max_ul: float = Field(1000.0, gt=0)
+    stroke_mm: float = Field(30.0, gt=0)
+    speed_mm_s: float = Field(15.0, gt=0)
+    eject_stroke_mm: float = Field(50.0, gt=0)
+    calibration: list[CalibrationPoint] = Field(default_factory=list)
+
+    @field_validator("channels")
+    @classmethod
+    def _channels(cls, v: dict[str, int]) -> dict[str, int]:
+        for role in ("plunger", "plunger_up", "eject", "eject_up"):
+            if role not in v:
+                raise ValueError(f"must map '{role}' to a relay channel")
+        for role, ch in v.items():
+            if not 1 <= ch <= 16:
+                raise ValueError(f"channel of {role!r} must be 1..16, got {ch}")
+        if len(set(v.values())) != len(v):
+            raise ValueError("two roles share one relay channel")
+        return v
+
+    @model_validator(mode="after")
+    def _range(self) -> PipetteConfig:
+        if self.min_ul >= self.max_ul:
+            raise ValueError("min_ul must be below max_ul")
+        return self
+
+    @property
+    def full_stroke_s(self) -> float:
+        return self.stroke_mm / self.speed_mm_s
+
+
+class SensorConfig(Model):
+    gy33_port: str | None = None
+    as7341_port: str | None = None
+    normalisation: Literal["blank", "max", "sum", "l2", "clear"] = "blank"
+    references: str = "sensor-refs.json"  # blank and dark references, beside the bench config
+    readings: int = Field(5, ge=1, le=100)
+    timeout_s: float = Field(5.0, gt=0)
+
+
+class SimConfig(Model):
+    run_dir: str = "/tmp/rainbot-sim"
+    seed: int = 0
+    moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
+    dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
+    tip_blockage: float = Field(0.0, ge=0, lt=1)  # fraction of every aspiration lost (mis-dispense)
+
+
+class BenchConfig(Model):
+    cell: str = "bench"
+    time_scale: float = Field(1.0, gt=0, le=1000)  # simulated seconds per wall second (1 on real hardware)
+    deck: str = "deck.toml"
+    services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor"])
+    zenoh: ZenohConfig = ZenohConfig()
+    router: RouterConfig = RouterConfig()
+    gantry: GantryConfig = GantryConfig()
+    pipette: PipetteConfig = PipetteConfig()
+    sensor: SensorConfig = SensorConfig()
+    sim: SimConfig = SimConfig()
+    # Where the file was read from: relative paths in it resolve against this folder.
+    base_dir: str = "."
+
+    @field_validator("cell")
+    @classmethod
+    def _cell(cls, v: str) -> str:
+        return check_name("cell", v)
+
+    def path(self, p: str) -> Path:
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def save(self, path: str | Path) -> None:
+        data = self.model_dump(mode="json", exclude={"base_dir"}, exclude_none=True)
+        Path(path).write_text(tomli_w.dumps(data))
+
+
+def load_config(path: str | Path | None) -> BenchConfig:
+    """Read and validate a bench config; None gives the embedded loopback default."""
+    if path is None:
+        return BenchConfig()
+    p = Path(path).resolve()
+    data = read_toml(p)
+    data.setdefault("base_dir", str(p.parent))
+    return validate(BenchConfig, data, str(p))

@@ -1,0 +1,322 @@
+"""The deck: labware with positions in printer mm, liquids, tips, and the geometry queries motion needs.
+
+Z values are printer Z at which the pipette's tip end (tip fitted) is at that height, so every
+query answers in the coordinates the gantry is commanded in. Rows run along +Y, columns along +X.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+import string
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from .config import Limits
+from .errors import BadInput, Refused
+from .model import Model, read_toml, validate
+
+_WELL = re.compile(r"^([A-Z])(\d{1,2})$")
+
+
+class LiquidSpec(Model):
+    dye: str = "water"  # which optical model the simulator uses ("water" for none)
+    stock: float = Field(1.0, ge=0)  # relative stock strength of the dye
+    color: str = "#3080ff"  # display colour for the twin
+
+
+class LabwareSpec(Model):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z][A-Za-z0-9_-]*$")
+    kind: Literal["vessel", "plate", "tiprack", "waste"]
+    x: float  # centre of the vessel, or of well A1
+    y: float
+    z_bottom: float  # tip end touching the inner bottom (tiprack: tip pick height)
+    depth: float = Field(gt=0)
+    diameter: float | None = Field(None, gt=0)  # round opening; else `size`
+    size: tuple[float, float] | None = None  # rectangular opening, X by Y mm
+    rows: int = Field(1, ge=1, le=26)
+    columns: int = Field(1, ge=1, le=48)
+    pitch: float = Field(9.0, gt=0)
+    capacity_ul: float = Field(1e9, gt=0)  # per well
+    liquid: str | None = None  # initial liquid in every well
+    volume_ul: float = Field(0.0, ge=0)  # initial volume in every well
+    stirred: bool = False
+    sensor: bool = False  # the colour sensor looks into this vessel
+
+    @model_validator(mode="after")
+    def _shape(self) -> LabwareSpec:
+        if (self.diameter is None) == (self.size is None):
+            raise ValueError("give exactly one of diameter or size")
+        if self.size is not None and min(self.size) <= 0:
+            raise ValueError("size must be positive")
+        if self.kind in ("vessel", "waste") and (self.rows, self.columns) != (1, 1):
+            raise ValueError(f"a {self.kind} has one well: rows and columns must be 1")
+        if self.volume_ul > self.capacity_ul:
+            raise ValueError(f"volume_ul {self.volume_ul} exceeds capacity_ul {self.capacity_ul}")
+        if self.volume_ul > 0 and self.liquid is None:
+            raise ValueError("volume_ul given without a liquid")
+        if self.kind == "vessel" and self.diameter is not None:
+            well_vol = math.pi * (self.diameter / 2) ** 2 * self.depth
+            if self.capacity_ul > well_vol * 1.001:
+                raise ValueError(f"capacity_ul {self.capacity_ul} is more than the vessel holds ({well_vol:.0f})")
+        return self
+
+    @property
+    def area_mm2(self) -> float:
+        if self.diameter is not None:
+            return math.pi * (self.diameter / 2) ** 2
+        assert self.size is not None
+        return self.size[0] * self.size[1]
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        if self.diameter is not None:
+            return self.diameter / 2, self.diameter / 2
+        assert self.size is not None
+        return self.size[0] / 2, self.size[1] / 2
+
+    def footprint(self) -> tuple[float, float, float, float]:
+        """The labware's outline (x0, y0, x1, y1), wells plus a half-pitch border for grids."""
+        hx, hy = self.half_extent
+        if self.rows * self.columns > 1:
+            hx = max(hx, self.pitch / 2)
+            hy = max(hy, self.pitch / 2)
+        return (
+            self.x - hx,
+            self.y - hy,
+            self.x + (self.columns - 1) * self.pitch + hx,
+            self.y + (self.rows - 1) * self.pitch + hy,
+        )
+
+
+class DeckSpec(Model):
+    clearance_mm: float = Field(10.0, ge=0)
+    safe_z: float | None = None  # travel height; default: highest labware top + clearance
+    liquids: dict[str, LiquidSpec] = Field(default_factory=dict)
+    labware: list[LabwareSpec] = Field(default_factory=list)
+
+
+@dataclass
+class Well:
+    labware: str
+    name: str
+    x: float
+    y: float
+    z_bottom: float
+    z_top: float
+    area_mm2: float
+    capacity_ul: float
+    single: bool = False  # the labware's only well: referred to by the labware's name alone
+    contents: dict[str, float] = field(default_factory=dict)  # liquid -> uL
+
+    @property
+    def ref(self) -> str:
+        return self.labware if self.single else f"{self.labware}:{self.name}"
+
+    @property
+    def volume_ul(self) -> float:
+        return sum(self.contents.values())
+
+    def level_z(self) -> float:
+        """Z of the liquid surface (1 uL = 1 mm^3)."""
+        return self.z_bottom + self.volume_ul / self.area_mm2
+
+    def add(self, parts: dict[str, float]) -> None:
+        for liq, v in parts.items():
+            if v > 0:
+                self.contents[liq] = self.contents.get(liq, 0.0) + v
+
+    def take(self, volume_ul: float) -> dict[str, float]:
+        """Remove a volume of the (well-mixed) contents; returns the parts removed."""
+        total = self.volume_ul
+        if total <= 0:
+            return {}
+        f = min(1.0, volume_ul / total)
+        out = {k: v * f for k, v in self.contents.items()}
+        for k in list(self.contents):
+            self.contents[k] -= out[k]
+            if self.contents[k] <= 1e-9:
+                del self.contents[k]
+        return out
+
+
+def well_names(rows: int, columns: int) -> list[str]:
+    return [f"{string.ascii_uppercase[r]}{c + 1}" for r in range(rows) for c in range(columns)]
+
+
+class Deck:
+    """A validated deck with tracked liquids and tips. Copy it with `clone()` to simulate."""
+
+    def __init__(self, spec: DeckSpec, limits: Limits | None = None, source: str = "deck") -> None:
+        self.spec = spec
+        self.limits = limits or Limits()
+        self.source = source
+        self.labware: dict[str, LabwareSpec] = {}
+        self.wells: dict[str, dict[str, Well]] = {}
+        self.used_tips: set[str] = set()
+        self._build()
+
+    # ----------------------------------------------------------------- construction and validation
+    def _err(self, i: int | None, msg: str) -> BadInput:
+        where = f"labware[{i}]" if i is not None else "deck"
+        return BadInput(f"{self.source}: {where}: {msg}", field=where)
+
+    def _build(self) -> None:
+        lim = self.limits
+        for i, lw in enumerate(self.spec.labware):
+            if lw.name in self.labware:
+                raise self._err(i, f"duplicate labware name {lw.name!r}")
+            if lw.liquid is not None and lw.liquid not in self.spec.liquids:
+                known = ", ".join(sorted(self.spec.liquids)) or "none"
+                raise self._err(i, f"{lw.name}: unknown liquid {lw.liquid!r} (liquids defined: {known})")
+            x0, y0, x1, y1 = lw.footprint()
+            if x0 < lim.x.min or x1 > lim.x.max or y0 < lim.y.min or y1 > lim.y.max:
+                raise self._err(
+                    i,
+                    f"{lw.name}: footprint x {x0:.1f}..{x1:.1f}, y {y0:.1f}..{y1:.1f} is outside the gantry's "
+                    f"travel (x {lim.x.min:g}..{lim.x.max:g}, y {lim.y.min:g}..{lim.y.max:g})",
+                )
+            if lw.z_bottom < lim.z.min or lw.z_bottom + lw.depth > lim.z.max:
+                raise self._err(i, f"{lw.name}: z {lw.z_bottom:g}..{lw.z_bottom + lw.depth:g} outside Z travel")
+            for j, other in enumerate(self.spec.labware[:i]):
+                if _overlap(lw.footprint(), other.footprint()):
+                    raise self._err(i, f"{lw.name} overlaps {other.name} (labware[{j}])")
+            self.labware[lw.name] = lw
+            wells: dict[str, Well] = {}
+            for idx, wn in enumerate(well_names(lw.rows, lw.columns)):
+                r, c = divmod(idx, lw.columns)
+                w = Well(
+                    labware=lw.name,
+                    name=wn,
+                    x=lw.x + c * lw.pitch,
+                    y=lw.y + r * lw.pitch,
+                    z_bottom=lw.z_bottom,
+                    z_top=lw.z_bottom + lw.depth,
+                    area_mm2=lw.area_mm2,
+                    capacity_ul=lw.capacity_ul,
+                    single=lw.rows * lw.columns == 1,
+                )
+                if lw.liquid and lw.volume_ul > 0:
+                    w.contents[lw.liquid] = lw.volume_ul
+                wells[wn] = w
+            self.wells[lw.name] = wells
+        if self.spec.safe_z is not None and self.spec.safe_z < self.highest_top() + self.spec.clearance_mm:
+            raise self._err(None, f"safe_z {self.spec.safe_z:g} is below the highest labware top plus clearance "
+                            f"({self.highest_top() + self.spec.clearance_mm:g})")
+        if self.safe_z > lim.z.max:
+            raise self._err(None, f"safe travel height {self.safe_z:g} is above Z travel ({lim.z.max:g})")
+
+    def clone(self) -> Deck:
+        return copy.deepcopy(self)
+
+    # ----------------------------------------------------------------- queries
+    def highest_top(self) -> float:
+        return max((lw.z_bottom + lw.depth for lw in self.spec.labware), default=self.limits.z.min)
+
+    @property
+    def safe_z(self) -> float:
+        return self.spec.safe_z if self.spec.safe_z is not None else self.highest_top() + self.spec.clearance_mm
+
+    def well(self, ref: str, well: str | None = None) -> Well:
+        """A well by reference: 'mix', 'plate:B3' or ('plate', 'B3')."""
+        name, _, wn = ref.partition(":")
+        wn = well or wn or "A1"
+        if name not in self.wells:
+            known = ", ".join(sorted(self.wells)) or "none"
+            raise BadInput(f"unknown labware {name!r} (deck has: {known})", field="labware")
+        wells = self.wells[name]
+        if wn not in wells:
+            lw = self.labware[name]
+            raise BadInput(f"{name} has no well {wn!r} (wells A1..{well_names(lw.rows, lw.columns)[-1]})",
+                           field="well")
+        return wells[wn]
+
+    def sensor_vessel(self) -> Well | None:
+        for lw in self.spec.labware:
+            if lw.sensor:
+                return self.wells[lw.name]["A1"]
+        return None
+
+    def of_kind(self, kind: str) -> list[LabwareSpec]:
+        return [lw for lw in self.spec.labware if lw.kind == kind]
+
+    def well_at(self, x: float, y: float) -> Well | None:
+        """The well whose opening contains (x, y), if any."""
+        for name, lw in self.labware.items():
+            hx, hy = lw.half_extent
+            for w in self.wells[name].values():
+                if lw.diameter is not None:
+                    if (x - w.x) ** 2 + (y - w.y) ** 2 <= hx**2:
+                        return w
+                elif abs(x - w.x) <= hx and abs(y - w.y) <= hy:
+                    return w
+        return None
+
+    def floor_at(self, x: float, y: float) -> float:
+        """The lowest Z the tip end may reach at (x, y): a well's bottom, a labware's top, or Z min."""
+        w = self.well_at(x, y)
+        if w is not None:
+            return w.z_bottom
+        floor = self.limits.z.min
+        for lw in self.labware.values():
+            x0, y0, x1, y1 = lw.footprint()
+            if x0 <= x <= x1 and y0 <= y <= y1:
+                floor = max(floor, lw.z_bottom + lw.depth)
+        return floor
+
+    def check_path(self, start: tuple[float, float, float], end: tuple[float, float, float]) -> None:
+        """Refuse a straight move whose tip would pass below a floor (through labware or a well's bottom)."""
+        dist = math.dist(start[:2], end[:2])
+        n = max(1, math.ceil(dist / 1.0))
+        for i in range(n + 1):
+            t = i / n
+            x = start[0] + (end[0] - start[0]) * t
+            y = start[1] + (end[1] - start[1]) * t
+            z = start[2] + (end[2] - start[2]) * t
+            floor = self.floor_at(x, y)
+            if z < floor - 1e-6:
+                w = self.well_at(x, y)
+                what = f"the bottom of {w.ref}" if w else "labware"
+                raise Refused(
+                    f"move to ({end[0]:g}, {end[1]:g}, {end[2]:g}) would take the tip through {what} at "
+                    f"({x:.1f}, {y:.1f}, z {z:.1f} < {floor:.1f})",
+                    code="collision",
+                )
+
+    # ----------------------------------------------------------------- tips
+    def tips_left(self) -> int:
+        return sum(1 for rack in self.of_kind("tiprack") for w in self.wells[rack.name].values()
+                   if w.ref not in self.used_tips)
+
+    def next_tip(self) -> Well:
+        for rack in self.of_kind("tiprack"):
+            for w in self.wells[rack.name].values():
+                if w.ref not in self.used_tips:
+                    return w
+        raise Refused("out of tips: every tip rack is used up", code="out_of_tips")
+
+    def use_tip(self, w: Well) -> None:
+        self.used_tips.add(w.ref)
+
+    def waste(self) -> Well:
+        wastes = self.of_kind("waste")
+        if not wastes:
+            raise Refused("the deck has no waste", code="no_waste")
+        return self.wells[wastes[0].name]["A1"]
+
+    def volumes(self) -> dict[str, dict[str, float]]:
+        """Contents of every non-empty well, by reference."""
+        return {w.ref: dict(w.contents) for ws in self.wells.values() for w in ws.values() if w.contents}
+
+
+def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def load_deck(path: str | Path, limits: Limits | None = None) -> Deck:
+    spec = validate(DeckSpec, read_toml(path), str(path))
+    return Deck(spec, limits, source=str(path))

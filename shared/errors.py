@@ -1,0 +1,76 @@
+"""Typed errors shared by services and clients; each carries a machine-readable code."""
+
+from __future__ import annotations
+
+from pydantic import ValidationError
+
+
+class RainbotError(Exception):
+    """Base error. `code` is machine-readable; `field` names the input at fault, if any."""
+
+    code = "error"
+
+    def __init__(self, message: str, *, code: str | None = None, field: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        if code:
+            self.code = code
+        self.field = field
+
+    def __str__(self) -> str:
+        return f"[{self.code}] {self.message}"
+
+
+class BadInput(RainbotError):
+    """Malformed or out-of-range input from outside (bus, file, serial, HTTP)."""
+
+    code = "bad_input"
+
+
+class Refused(RainbotError):
+    """A well-formed command that the device's state forbids (not homed, no tip, latched...)."""
+
+    code = "refused"
+
+
+class EStopped(Refused):
+    """The service is latched by an e-stop: motion is refused until reset."""
+
+    code = "estopped"
+
+
+class DeviceError(RainbotError):
+    """The device answered with an error or stopped answering."""
+
+    code = "device"
+
+
+class CommandTimeout(RainbotError):
+    code = "timeout"
+
+
+class NotAlive(RainbotError):
+    code = "not_alive"
+
+
+def from_validation(exc: ValidationError, prefix: str = "") -> BadInput:
+    """A pydantic error as one BadInput naming every failing field and its rule."""
+    parts = []
+    first_field = None
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(p) for p in err["loc"]) or "(root)"
+        loc = f"{prefix}{loc}" if prefix else loc
+        first_field = first_field or loc
+        parts.append(f"{loc}: {err['msg']}")
+    return BadInput("; ".join(parts), field=first_field)
+
+
+CODES: dict[str, type[RainbotError]] = {
+    c.code: c for c in (RainbotError, BadInput, Refused, EStopped, DeviceError, CommandTimeout, NotAlive)
+}
+
+
+def error_for(code: str, message: str, field: str | None = None) -> RainbotError:
+    """Rebuild a typed error on the client side from a reply's code."""
+    cls = CODES.get(code, RainbotError)
+    return cls(message, code=code, field=field)

@@ -1,0 +1,83 @@
+"""Every key expression of the bus contract, built in one place (documented in docs/keys.md)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+PREFIX = "rainbot"
+_NAME = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
+
+
+def check_name(kind: str, value: str) -> str:
+    """Cells, services and verbs are single key chunks: lower-case, no wildcards or slashes."""
+    if not isinstance(value, str) or not _NAME.match(value):
+        raise ValueError(f"{kind} {value!r} must match {_NAME.pattern} (one lower-case key chunk)")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key builder for one cell (one bench): `Keys("bench").cmd("gantry", "home")`."""
+
+    cell: str = "bench"
+
+    def __post_init__(self) -> None:
+        check_name("cell", self.cell)
+
+    @property
+    def root(self) -> str:
+        return f"{PREFIX}/{self.cell}"
+
+    def state(self, service: str) -> str:
+        return f"{self.root}/{check_name('service', service)}/state"
+
+    def event(self, service: str) -> str:
+        return f"{self.root}/{check_name('service', service)}/event"
+
+    def cmd(self, service: str, verb: str) -> str:
+        return f"{self.root}/{check_name('service', service)}/cmd/{check_name('verb', verb)}"
+
+    def estop(self, service: str) -> str:
+        return f"{self.root}/estop/{check_name('service', service)}"
+
+    def alive(self, service: str) -> str:
+        return f"{self.root}/alive/{check_name('service', service)}"
+
+    def gcode(self) -> str:
+        """The gantry's G-code traffic log (every line sent and every response)."""
+        return f"{self.root}/gantry/gcode"
+
+    def sensor_reading(self) -> str:
+        """Continuous sensor readings, at the sensor's own rate."""
+        return f"{self.root}/sensor/reading"
+
+    def proposal(self) -> str:
+        """Each batch the CEID campaign proposes."""
+        return f"{self.root}/ceid/proposal"
+
+    # Wildcards used by clients.
+    @property
+    def all_estops(self) -> str:
+        return f"{self.root}/estop/**"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.root}/alive/**"
+
+    @property
+    def all_states(self) -> str:
+        return f"{self.root}/*/state"
+
+    @property
+    def all_events(self) -> str:
+        return f"{self.root}/*/event"
+
+    def service_of(self, key: str) -> str:
+        """The service chunk of an alive, estop, state or event key of this cell."""
+        parts = str(key).split("/")
+        if len(parts) < 3 or parts[0] != PREFIX or parts[1] != self.cell:
+            raise ValueError(f"key {key!r} is not under {self.root}/")
+        if parts[2] in ("alive", "estop"):
+            return parts[3]
+        return parts[2]

@@ -1,0 +1,177 @@
+"""The lab client: a typed, synchronous Python API over the bus.
+
+    with Lab.connect("bench.toml") as lab:
+        lab.gantry.home()
+        lab.transfer("red", "mix", 300)
+        reading = lab.sensor.measure(n=5)
+
+Every non-device component (CLI, runner, campaigns, notebooks) commands the bench through it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from . import messages as m
+from .bus import open_session
+from .config import BenchConfig, load_config
+from .errors import CommandTimeout, NotAlive, RainbotError, error_for
+from .keys import Keys
+
+
+@dataclass
+class EStopResult:
+    acks: dict[str, m.EStopAck] = field(default_factory=dict)
+    latency_ms: dict[str, float] = field(default_factory=dict)
+    missing: set[str] = field(default_factory=set)  # live services that did not confirm
+
+    @property
+    def ok(self) -> bool:
+        return not self.missing
+
+
+class Lab:
+    def __init__(self, config: BenchConfig, session: zenoh.Session, *, own_session: bool = True) -> None:
+        self.config = config
+        self.keys = Keys(config.cell)
+        self.session = session
+        self._own = own_session
+        self._subs: list[Any] = []
+        self._deck = None
+        # Device frontends (PyLabRobot-style), imported here to keep one entry point.
+        from ..services.gantry.client import GantryClient
+        from ..services.pipette.client import PipetteClient
+        from ..services.sensor.client import SensorClient
+
+        self.gantry = GantryClient(self)
+        self.pipette = PipetteClient(self)
+        self.sensor = SensorClient(self)
+
+    @classmethod
+    def connect(cls, config: BenchConfig | str | Path | None = None) -> Lab:
+        cfg = config if isinstance(config, BenchConfig) else load_config(config)
+        zc = cfg.zenoh.model_copy(update={"mode": "client" if cfg.zenoh.mode == "router" else cfg.zenoh.mode})
+        return cls(cfg, open_session(zc))
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        if self._own:
+            self.session.close()
+
+    def __enter__(self) -> Lab:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- the deck (tracked liquids, tips)
+    @property
+    def deck(self):  # -> Deck
+        if self._deck is None:
+            from .deck import load_deck
+
+            self._deck = load_deck(self.config.path(self.config.deck), self.config.gantry.limits)
+        return self._deck
+
+    # ----------------------------------------------------------------- commands
+    def call(self, service: str, verb: str, timeout: float = 30.0, **args: Any) -> dict[str, Any]:
+        """Run `cmd/<verb>` on a service and wait for its outcome; raises the typed error it replies."""
+        cmd = m.Command(args=args)
+        replies = self.session.get(
+            self.keys.cmd(service, verb), payload=m.encode(cmd), encoding=m.MSGPACK, timeout=timeout
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                rep = m.decode(reply.ok.payload.to_bytes(), m.Reply, str(reply.ok.encoding))
+                return rep.result
+            raw = reply.err.payload.to_bytes()
+            try:
+                err = m.decode(raw, m.ErrorReply, str(reply.err.encoding))
+            except RainbotError:
+                raise RainbotError(f"{service}/{verb}: {raw[:200]!r}") from None
+            raise error_for(err.code, f"{service}/{verb}: {err.message}", err.field)
+        if service not in self.alive():
+            raise NotAlive(f"{service} is not running on cell {self.config.cell!r}")
+        raise CommandTimeout(f"{service}/{verb}: no reply within {timeout:g} s")
+
+    def alive(self) -> set[str]:
+        out = set()
+        for reply in self.session.liveliness().get(self.keys.all_alive, timeout=1.0):
+            if reply.ok is not None:
+                out.add(self.keys.service_of(reply.ok.key_expr))
+        return out
+
+    def state(self, service: str, timeout: float = 1.0) -> m.State | None:
+        for reply in self.session.get(self.keys.state(service), timeout=timeout):
+            if reply.ok is not None:
+                return m.decode(reply.ok.payload.to_bytes(), m.State)
+        return None
+
+    def status(self) -> dict[str, m.State | None]:
+        """Every live service with its current state (None if it did not answer)."""
+        states: dict[str, m.State | None] = dict.fromkeys(sorted(self.alive()))
+        for reply in self.session.get(f"{self.keys.root}/*/state", timeout=1.0, target=zenoh.QueryTarget.ALL):
+            if reply.ok is not None:
+                st = m.decode(reply.ok.payload.to_bytes(), m.State)
+                if st.service in states:
+                    states[st.service] = st
+        return states
+
+    def estop(self, timeout: float = 1.0) -> EStopResult:
+        """Fan-out e-stop to every service's e-stop queryable; reports who did not confirm."""
+        res = EStopResult()
+        cmd = m.Command()
+        t0 = time.perf_counter()
+        replies = self.session.get(
+            self.keys.all_estops,
+            payload=m.encode(cmd),
+            encoding=m.MSGPACK,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck)
+            res.acks[ack.service] = ack
+            res.latency_ms[ack.service] = (time.perf_counter() - t0) * 1000
+        res.missing = self.alive() - set(res.acks)
+        return res
+
+    def reset(self, service: str, timeout: float = 60.0) -> dict[str, Any]:
+        return self.call(service, "reset", timeout=timeout)
+
+    # ----------------------------------------------------------------- streams
+    def subscribe(self, key: str, callback: Callable[[str, Any], None]) -> None:
+        """Call `callback(key, decoded_map)` for every sample on `key` (a key expression)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                data = m.raw_decode(sample.payload.to_bytes(), str(sample.encoding))
+            except RainbotError:
+                return
+            callback(str(sample.key_expr), data)
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def put(self, key: str, msg: m.Message) -> None:
+        self.session.put(key, m.encode(msg), encoding=m.MSGPACK)
+
+    # ----------------------------------------------------------------- composite operations
+    def transfer(self, source: str, destination: str, volume_ul: float, **kw: Any) -> dict[str, Any]:
+        """Move `volume_ul` from one vessel/well to another with a fresh tip (see pipette.transfer)."""
+        from ..services.pipette.transfer import transfer
+
+        return transfer(self, source, destination, volume_ul, **kw)

@@ -1,0 +1,144 @@
+"""Typed message schemas and their codec (msgpack maps; JSON accepted when the sample says so).
+
+Every message carries the schema version `v` and a UTC time stamp `ts`; commands and everything
+that answers them carry the operation id `op`. Field lists: docs/keys.md.
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from datetime import UTC, datetime
+from typing import Any, Literal, TypeVar
+
+import msgpack
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import BadInput, from_validation
+
+SCHEMA_VERSION = 1
+MSGPACK = "application/msgpack"
+JSON = "application/json"
+
+
+def utcnow() -> str:
+    return datetime.now(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def new_op() -> str:
+    return uuid.uuid4().hex[:16]
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    v: int = SCHEMA_VERSION
+    ts: str = Field(default_factory=utcnow)
+
+    @field_validator("v")
+    @classmethod
+    def _version(cls, v: int) -> int:
+        if v != SCHEMA_VERSION:
+            raise ValueError(f"schema version must be {SCHEMA_VERSION}")
+        return v
+
+    @field_validator("ts")
+    @classmethod
+    def _utc(cls, ts: str) -> str:
+        try:
+            t = datetime.fromisoformat(ts.replace("Z", "+00:00"))
+        except ValueError as exc:
+            raise ValueError("must be an ISO 8601 time stamp") from exc
+        if t.utcoffset() is None or t.utcoffset().total_seconds() != 0:
+            raise ValueError("must be in UTC (suffix Z or +00:00)")
+        return ts
+
+
+class Command(Message):
+    """A query's payload on `.../cmd/<verb>`. An empty payload means `{}` arguments."""
+
+    op: str = Field(default_factory=new_op, min_length=1, max_length=64)
+    args: dict[str, Any] = Field(default_factory=dict)
+
+
+class Reply(Message):
+    op: str
+    ok: Literal[True] = True
+    result: dict[str, Any] = Field(default_factory=dict)
+
+
+class ErrorReply(Message):
+    op: str
+    ok: Literal[False] = False
+    code: str
+    message: str
+    field: str | None = None
+
+
+class State(Message):
+    service: str
+    seq: int
+    actuator: bool
+    estopped: bool
+    busy: bool
+    fault: str | None = None
+    data: dict[str, Any] = Field(default_factory=dict)
+
+
+class Event(Message):
+    service: str
+    op: str | None = None
+    kind: str
+    data: dict[str, Any] = Field(default_factory=dict)
+
+
+class EStopAck(Message):
+    service: str
+    op: str
+    latched: bool
+    halt_ms: float
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def encode(msg: BaseModel, encoding: str = MSGPACK) -> bytes:
+    data = msg.model_dump(mode="json")
+    if encoding == JSON:
+        return json.dumps(data).encode()
+    return msgpack.packb(data, use_bin_type=True)
+
+
+def raw_decode(payload: bytes, encoding: str | None = None) -> Any:
+    """Bytes to a plain value: JSON when the encoding says so, msgpack otherwise."""
+    enc = (encoding or "").split(";")[0].strip()
+    try:
+        if enc in (JSON, "text/json"):
+            return json.loads(payload.decode("utf-8"))
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # every codec failure is a bad input, never a crash
+        kind = "JSON" if enc in (JSON, "text/json") else "msgpack"
+        raise BadInput(f"payload: not valid {kind} ({exc.__class__.__name__}: {exc})", field="payload") from exc
+
+
+def decode(payload: bytes, model: type[M], encoding: str | None = None) -> M:
+    data = raw_decode(payload, encoding)
+    if not isinstance(data, dict):
+        raise BadInput(f"payload: must be a map, got {type(data).__name__}", field="payload")
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise from_validation(exc) from exc
+
+
+class Args(BaseModel):
+    """Base of every command's argument schema: no unknown fields, no NaN, no silent coercion."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True, frozen=True)
+
+
+def parse_args(model: type[M], args: dict[str, Any]) -> M:
+    try:
+        return model.model_validate(args)
+    except ValidationError as exc:
+        raise from_validation(exc, prefix="args.") from exc

@@ -1,0 +1,392 @@
+"""The service base: lifecycle, commands as queryables, the latched e-stop, state publication.
+
+A device service subclasses `Service`, declares its commands with `@command`, and implements the
+hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data`. The base guarantees:
+
+* start: devices opened and driven safe, then the liveliness token, the queryables, the first state;
+* every command runs off the Zenoh callback thread and is answered when it has finished or failed;
+* the e-stop queryable is answered at once, even while a long command runs: halt, latch, ack;
+* a latched service refuses every motion command until `cmd/reset`;
+* state is published on change and at least at `min_state_hz`;
+* SIGTERM/SIGINT: abort, safe again, undeclare, exit 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import zenoh
+
+from . import messages as m
+from .bus import open_session
+from .config import BenchConfig
+from .errors import BadInput, EStopped, RainbotError
+from .keys import Keys
+
+log = logging.getLogger("rainbot.service")
+
+A = TypeVar("A", bound=m.Args)
+
+
+class NoArgs(m.Args):
+    pass
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    verb: str
+    args: type[m.Args]
+    motion: bool  # refused while latched; runs on the (single) motion worker
+    fn: Callable[..., dict[str, Any] | None]
+    doc: str = ""
+
+
+def command(verb: str, args: type[m.Args] = NoArgs, *, motion: bool = True) -> Callable[[Callable], Callable]:
+    """Register a method as the handler of `cmd/<verb>`: `fn(self, args, ctx) -> result dict`."""
+
+    def deco(fn: Callable) -> Callable:
+        fn.__rainbot_command__ = CommandSpec(verb, args, motion, fn, (fn.__doc__ or "").strip())
+        return fn
+
+    return deco
+
+
+@dataclass
+class Context:
+    """What a running command knows about its call."""
+
+    op: str
+    verb: str
+    service: Service
+
+    def emit(self, kind: str, **data: Any) -> None:
+        self.service.emit(kind, data, op=self.op)
+
+
+@dataclass
+class _Job:
+    spec: CommandSpec
+    args: m.Args
+    cmd: m.Command
+    query: zenoh.Query
+    encoding: str
+    queued_at: float = field(default_factory=time.monotonic)
+
+
+class Service:
+    name: ClassVar[str] = "service"
+    actuator: ClassVar[bool] = True
+    min_state_hz: ClassVar[float] = 1.0
+
+    def __init__(self, config: BenchConfig) -> None:
+        self.config = config
+        self.keys = Keys(config.cell)
+        self.session: zenoh.Session | None = None
+        self.fault: str | None = None
+        self._latched = threading.Event()
+        self._abort = threading.Event()
+        self._stop = threading.Event()
+        self._state_dirty = threading.Event()
+        self._busy_verb: str | None = None
+        self._seq = 0
+        self._pub_lock = threading.Lock()
+        self._jobs: queue.Queue[_Job | None] = queue.Queue()
+        self._immediate = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{self.name}-cmd")
+        self._declared: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self.commands: dict[str, CommandSpec] = {}
+        for klass in reversed(type(self).__mro__):
+            for attr in vars(klass).values():
+                spec = getattr(attr, "__rainbot_command__", None)
+                if spec is not None:
+                    self.commands[spec.verb] = spec
+
+    # ----------------------------------------------------------------- hooks for subclasses
+    def open(self) -> None:
+        """Open the device links."""
+
+    def make_safe(self) -> None:
+        """Drive every actuator to its safe state (relays off, motion stopped)."""
+
+    def halt(self) -> None:
+        """E-stop: stop at once. Called from a Zenoh thread; must not block. Default: make_safe."""
+        self.make_safe()
+
+    def reset_device(self) -> None:
+        """Bring the device back after an e-stop (the latch is cleared after this returns)."""
+
+    def close(self) -> None:
+        """Close the device links."""
+
+    def state_data(self) -> dict[str, Any]:
+        return {}
+
+    def state_hz(self) -> float:
+        return self.min_state_hz
+
+    # ----------------------------------------------------------------- helpers for commands
+    @property
+    def estopped(self) -> bool:
+        return self._latched.is_set()
+
+    @property
+    def busy(self) -> bool:
+        return self._busy_verb is not None
+
+    def check_abort(self) -> None:
+        if self._abort.is_set():
+            raise EStopped(f"{self.name}: stopped by e-stop")
+
+    def sleep(self, seconds: float) -> None:
+        """Sleep that an e-stop (or shutdown) interrupts with EStopped."""
+        if self._abort.wait(max(0.0, seconds)):
+            raise EStopped(f"{self.name}: stopped by e-stop")
+
+    def publish_state(self) -> None:
+        self._state_dirty.set()
+        self._put_state()
+
+    def state(self) -> m.State:
+        with self._pub_lock:
+            self._seq += 1
+            seq = self._seq
+        return m.State(
+            service=self.name,
+            seq=seq,
+            actuator=self.actuator,
+            estopped=self.estopped,
+            busy=self.busy,
+            fault=self.fault,
+            data=self.state_data(),
+        )
+
+    def emit(self, kind: str, data: dict[str, Any] | None = None, op: str | None = None) -> None:
+        if self.session is None:
+            return
+        ev = m.Event(service=self.name, op=op, kind=kind, data=data or {})
+        self.session.put(self.keys.event(self.name), m.encode(ev), encoding=m.MSGPACK)
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        self.open()
+        self.make_safe()
+        self.session = open_session(self.config.zenoh)
+        s = self.session
+        self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
+        self._declared.append(s.declare_queryable(f"{self.keys.root}/{self.name}/cmd/*", self._on_command))
+        self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
+        self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
+        for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state")):
+            t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        self.publish_state()
+        log.info("%s: up on %s", self.name, self.keys.root)
+
+    def stop(self) -> None:
+        """Abort what runs, drive safe, undeclare, close. Idempotent."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._abort.set()
+        try:
+            self.make_safe()
+        except Exception:
+            log.exception("%s: make_safe failed during shutdown", self.name)
+        self._jobs.put(None)
+        for t in self._threads:
+            t.join(timeout=5)
+        while True:  # answer what is still queued, so no caller waits for nothing
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                self._reply_error(job.query, job.cmd.op, RainbotError("service is shutting down"), job.encoding)
+        self._immediate.shutdown(wait=True, cancel_futures=True)
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        try:
+            self.make_safe()
+        finally:
+            self.close()
+
+    def run(self) -> int:
+        """Run until SIGTERM/SIGINT; returns the process exit code (0 on a clean stop)."""
+        done = threading.Event()
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            done.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        self.start()
+        try:
+            while not done.wait(0.5):
+                pass
+        finally:
+            self.stop()
+        return 0
+
+    # ----------------------------------------------------------------- bus callbacks (Zenoh threads)
+    def _on_estop(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter()
+        if self.actuator:  # non-actuators (sensor, bench) confirm but have nothing to latch
+            self._latched.set()
+            self._abort.set()
+        try:
+            self.halt()
+        except Exception as exc:  # the ack still goes out; the fault is reported in state
+            self.fault = f"halt failed: {exc}"
+            log.exception("%s: halt failed", self.name)
+        halt_ms = (time.perf_counter() - t0) * 1000
+        op = "estop"
+        try:
+            if query.payload is not None and len(query.payload.to_bytes()):
+                op = m.decode(query.payload.to_bytes(), m.Command, _enc(query)).op
+        except RainbotError:
+            pass
+        ack = m.EStopAck(service=self.name, op=op, latched=self.estopped, halt_ms=halt_ms)
+        query.reply(self.keys.estop(self.name), m.encode(ack), encoding=m.MSGPACK)
+        self._state_dirty.set()
+        self.emit("estop", {"halt_ms": halt_ms}, op=op)
+
+    def _on_state_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.state(self.name), m.encode(self.state()), encoding=m.MSGPACK)
+
+    def _on_command(self, query: zenoh.Query) -> None:
+        enc = _enc(query)
+        verb = str(query.key_expr).rsplit("/", 1)[-1]
+        op = "?"
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            cmd = m.decode(raw, m.Command, enc) if raw else m.Command()
+            op = cmd.op
+            spec = self.commands.get(verb)
+            if spec is None:
+                known = ", ".join(sorted(self.commands))
+                raise BadInput(f"unknown verb {verb!r} for {self.name}; known: {known}", field="verb")
+            args = m.parse_args(spec.args, cmd.args)
+        except RainbotError as exc:
+            self._reply_error(query, op, exc, enc)
+            return
+        job = _Job(spec, args, cmd, query, enc)
+        if spec.motion:
+            if self.estopped:
+                self._reply_error(query, op, self._latched_error(verb), enc)
+                return
+            self._jobs.put(job)
+        else:
+            self._immediate.submit(self._run_job, job)
+
+    # ----------------------------------------------------------------- workers
+    def _latched_error(self, verb: str) -> EStopped:
+        return EStopped(f"{self.name} is latched by an e-stop: {verb!r} refused until 'reset'")
+
+    def _motion_worker(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            if self.estopped or self._stop.is_set():
+                self._reply_error(job.query, job.cmd.op, self._latched_error(job.spec.verb), job.encoding)
+                continue
+            self._run_job(job)
+
+    def _run_job(self, job: _Job) -> None:
+        ctx = Context(op=job.cmd.op, verb=job.spec.verb, service=self)
+        if job.spec.motion:
+            self._busy_verb = job.spec.verb
+            self.publish_state()
+        try:
+            result = job.spec.fn(self, job.args, ctx) or {}
+        except RainbotError as exc:
+            self._reply_error(job.query, job.cmd.op, exc, job.encoding)
+        except Exception as exc:  # a bug or a device fault must reach the caller, not kill the worker
+            log.exception("%s: %s failed", self.name, job.spec.verb)
+            self._reply_error(job.query, job.cmd.op, RainbotError(f"{type(exc).__name__}: {exc}"), job.encoding)
+        else:
+            reply = m.Reply(op=job.cmd.op, result=result)
+            try:
+                job.query.reply(job.query.key_expr, m.encode(reply, job.encoding), encoding=job.encoding)
+            except Exception:
+                log.exception("%s: could not reply to %s", self.name, job.spec.verb)
+        finally:
+            job.query.drop()
+            if job.spec.motion:
+                self._busy_verb = None
+            self.publish_state()
+
+    def _reply_error(self, query: zenoh.Query, op: str, exc: RainbotError, encoding: str) -> None:
+        err = m.ErrorReply(op=op, code=exc.code, message=exc.message, field=exc.field)
+        try:
+            query.reply_err(m.encode(err, encoding), encoding=encoding)
+        except Exception:
+            log.exception("%s: could not send error reply", self.name)
+
+    def _put_state(self) -> None:
+        if self.session is None:
+            return
+        try:
+            self.session.put(self.keys.state(self.name), m.encode(self.state()), encoding=m.MSGPACK)
+        except Exception:
+            if not self._stop.is_set():
+                log.exception("%s: state publish failed", self.name)
+
+    def _state_loop(self) -> None:
+        last = 0.0
+        while not self._stop.is_set():
+            period = 1.0 / max(self.min_state_hz, self.state_hz())
+            dirty = self._state_dirty.wait(timeout=max(0.0, period - (time.monotonic() - last)))
+            if self._stop.is_set():
+                return
+            self._state_dirty.clear()
+            if dirty or time.monotonic() - last >= period:
+                self._put_state()
+                last = time.monotonic()
+
+    # ----------------------------------------------------------------- built-in commands
+    @command("reset", motion=False)
+    def _reset(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+        """Clear the e-stop latch after bringing the device back (for the gantry: unhomed)."""
+        deadline = time.monotonic() + 10
+        while self.busy and time.monotonic() < deadline:  # let the aborted command unwind
+            time.sleep(0.01)
+        self.reset_device()
+        self.fault = None
+        self._abort.clear()
+        self._latched.clear()
+        self.publish_state()
+        ctx.emit("reset")
+        return {"estopped": False}
+
+    @command("describe", motion=False)
+    def _describe(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+        """The service's verbs and their argument schemas."""
+        return {
+            "service": self.name,
+            "verbs": {
+                v: {"motion": s.motion, "doc": s.doc, "args": s.args.model_json_schema()}
+                for v, s in sorted(self.commands.items())
+            },
+        }
+
+
+def _enc(query: zenoh.Query) -> str:
+    enc = str(query.encoding) if query.encoding is not None else ""
+    return m.JSON if enc.split(";")[0] in (m.JSON, "text/json") else m.MSGPACK

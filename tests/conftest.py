@@ -1,0 +1,103 @@
+"""Shared fixtures: a loopback router, bench configs, and processes killed by PID."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+os.environ["RERUN_ANALYTICS"] = "0"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+class Procs:
+    """Processes a test starts; every one is killed by PID at the end."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, argv: list[str], name: str) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "ab")  # noqa: SIM115
+        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                             cwd=REPO)
+        self.procs.append(p)
+        return p
+
+    def rainbot(self, *args: str, name: str) -> subprocess.Popen:
+        return self.start([sys.executable, "-m", "rainbot", *args], name)
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(timeout=8)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    pr = Procs(tmp_path)
+    yield pr
+    pr.stop_all()
+
+
+@pytest.fixture
+def router(procs: Procs, tmp_path: Path):
+    """A loopback router process; returns a bench config (path, object) pointing at it."""
+    from rainbot.services.bench.simconfig import sim_config
+
+    port = free_port()
+    cfg = sim_config(tmp_path / "run", router_port=port, time_scale=20.0)
+    path = tmp_path / "bench.toml"
+    cfg.save(path)
+    procs.rainbot("router", "--config", str(path), name="router")
+
+    def up() -> bool:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
+    wait_for(up, 10, "router")
+    return path, cfg
+
+
+@pytest.fixture
+def lab(router):
+    from rainbot.shared.lab import Lab
+
+    path, _cfg = router
+    with Lab.connect(path) as lab:
+        yield lab

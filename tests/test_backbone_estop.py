@@ -1,0 +1,125 @@
+"""E-stop across three real actuator processes on a loopback router; liveliness; reset."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+
+import pytest
+from rainbot.shared.errors import BadInput, EStopped
+
+from .conftest import wait_for
+
+
+def start_actuators(procs, path, names):
+    out = {}
+    for n in names:
+        out[n] = procs.start([sys.executable, "-m", "tests.support.actuator", "--config", str(path), "--name", n], n)
+    return out
+
+
+def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, router, lab):
+    path, _ = router
+    names = ["act1", "act2", "act3"]
+    start_actuators(procs, path, names)
+    wait_for(lambda: set(names) <= lab.alive(), 15, "three actuators alive")
+
+    results: dict[str, object] = {}
+
+    def spin(n: str) -> None:
+        try:
+            results[n] = lab.call(n, "spin", seconds=60.0, timeout=30)
+        except Exception as exc:
+            results[n] = exc
+
+    threads = [threading.Thread(target=spin, args=(n,)) for n in names]
+    for t in threads:
+        t.start()
+    wait_for(lambda: all((s := lab.state(n)) is not None and s.busy for n in names), 10, "all busy")
+
+    out = subprocess.run([sys.executable, "-m", "rainbot", "estop", "--config", str(path)],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stdout + out.stderr
+    for n in names:
+        assert f"{n}" in out.stdout and "latched" in out.stdout
+    for t in threads:
+        t.join(timeout=10)
+    for n in names:  # the long commands were cut short with an e-stop error, not completed
+        assert isinstance(results[n], EStopped), results[n]
+        st = lab.state(n)
+        assert st.estopped and not st.busy and st.data["energised"] is False
+        with pytest.raises(EStopped):
+            lab.call(n, "set", level=3)
+        assert lab.state(n).data["level"] == 0
+        assert lab.call(n, "ping")["pong"] is True  # non-motion commands still answer
+
+    reset = subprocess.run([sys.executable, "-m", "rainbot", "reset", "act2", "--config", str(path)],
+                           capture_output=True, text=True, timeout=30)
+    assert reset.returncode == 0, reset.stderr
+    assert lab.call("act2", "set", level=4)["level"] == 4
+    assert not lab.state("act2").estopped
+    with pytest.raises(EStopped):
+        lab.call("act1", "set", level=4)
+
+
+def test_estop_exit_code_reflects_a_missing_ack(procs, router, lab):
+    path, _ = router
+    p = start_actuators(procs, path, ["act1", "act2"])
+    wait_for(lambda: {"act1", "act2"} <= lab.alive(), 15, "actuators alive")
+    p["act2"].send_signal(signal.SIGSTOP)  # alive by liveliness, but cannot answer
+    try:
+        out = subprocess.run([sys.executable, "-m", "rainbot", "estop", "--config", str(path)],
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 1
+        assert "act2" in out.stdout and "NO ACK" in out.stdout
+        assert "act1" in out.stdout and "latched" in out.stdout
+    finally:
+        p["act2"].send_signal(signal.SIGCONT)
+
+
+def test_sigkill_removes_service_from_status_within_2s(procs, router, lab):
+    path, _ = router
+    p = start_actuators(procs, path, ["act1"])
+    wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
+    out = subprocess.run([sys.executable, "-m", "rainbot", "status", "--config", str(path)],
+                         capture_output=True, text=True, timeout=30)
+    assert "act1" in out.stdout and "idle" in out.stdout
+    p["act1"].kill()
+    wait_for(lambda: "act1" not in lab.alive(), 2.0, "act1 gone from liveliness")
+    out = subprocess.run([sys.executable, "-m", "rainbot", "status", "--config", str(path)],
+                         capture_output=True, text=True, timeout=30)
+    assert "act1" not in out.stdout
+
+
+def test_sigterm_drives_safe_and_exits_zero(procs, router, lab):
+    path, _ = router
+    p = start_actuators(procs, path, ["act1"])
+    wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
+    assert lab.state("act1").data["safe_calls"] == 1  # driven safe on start
+    p["act1"].send_signal(signal.SIGTERM)
+    assert p["act1"].wait(timeout=10) == 0
+    wait_for(lambda: "act1" not in lab.alive(), 3, "act1 undeclared")
+
+
+def test_bad_inputs_get_named_errors_and_change_nothing(procs, router, lab):
+    path, _ = router
+    start_actuators(procs, path, ["act1"])
+    wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
+    cases = [
+        ({"level": "3"}, "args.level"),  # wrong type (no silent coercion)
+        ({"level": 11}, "args.level"),  # out of range
+        ({}, "args.level"),  # missing field
+        ({"level": 1, "speed": 2}, "args.speed"),  # unknown field
+    ]
+    for args, field in cases:
+        with pytest.raises(BadInput) as ei:
+            lab.call("act1", "set", **args)
+        assert ei.value.field == field, ei.value
+        assert lab.state("act1").data["level"] == 0
+    with pytest.raises(BadInput, match=r"unknown verb 'fly'.*known: .*set"):
+        lab.call("act1", "fly")
+    with pytest.raises(BadInput, match=r"args.seconds: Input should be a (valid|finite) number"):
+        lab.call("act1", "spin", seconds=float("nan"))
+    assert lab.call("act1", "set", level=2)["level"] == 2  # still serving
