@@ -19,6 +19,7 @@ COMMANDS = [
     "rainbot.up",
     "rainbot.services.bench.cli",
     "rainbot.services.gantry.cli",
+    "rainbot.services.pipette.cli",
 ]
 
 

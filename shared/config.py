@@ -77,7 +77,9 @@ class PipetteConfig(Model):
     ftdi_url: str = "ftdi:///1"
     # Each actuator is on two relays (extend, retract), wired for polarity reversal.
     channels: dict[str, int] = Field(
-        default_factory=lambda: {"plunger": 1, "plunger_up": 2, "eject": 3, "eject_up": 4, "stirrer": 5}
+        default_factory=lambda: {
+            "plunger": 1, "plunger_up": 2, "eject": 3, "eject_up": 4, "stirrer": 5, "drain": 6, "rinse": 7
+        }
     )
     bit_map: dict[int, int] = Field(default_factory=dict)  # FT245R: channel -> bit (default n-1)
     board_channels: int = Field(8, ge=1, le=8)

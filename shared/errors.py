@@ -6,9 +6,10 @@ from pydantic import ValidationError
 
 
 class RainbotError(Exception):
-    """Base error. `code` is machine-readable; `field` names the input at fault, if any."""
+    """Base error. `code` is machine-readable; `kind` its family; `field` names the input at fault, if any."""
 
     code = "error"
+    kind = "error"
 
     def __init__(self, message: str, *, code: str | None = None, field: str | None = None) -> None:
         super().__init__(message)
@@ -25,32 +26,38 @@ class BadInput(RainbotError):
     """Malformed or out-of-range input from outside (bus, file, serial, HTTP)."""
 
     code = "bad_input"
+    kind = "bad_input"
 
 
 class Refused(RainbotError):
     """A well-formed command that the device's state forbids (not homed, no tip, latched...)."""
 
     code = "refused"
+    kind = "refused"
 
 
 class EStopped(Refused):
     """The service is latched by an e-stop: motion is refused until reset."""
 
     code = "estopped"
+    kind = "estopped"
 
 
 class DeviceError(RainbotError):
     """The device answered with an error or stopped answering."""
 
     code = "device"
+    kind = "device"
 
 
 class CommandTimeout(RainbotError):
     code = "timeout"
+    kind = "timeout"
 
 
 class NotAlive(RainbotError):
     code = "not_alive"
+    kind = "not_alive"
 
 
 def from_validation(exc: ValidationError, prefix: str = "") -> BadInput:
@@ -65,12 +72,12 @@ def from_validation(exc: ValidationError, prefix: str = "") -> BadInput:
     return BadInput("; ".join(parts), field=first_field)
 
 
-CODES: dict[str, type[RainbotError]] = {
-    c.code: c for c in (RainbotError, BadInput, Refused, EStopped, DeviceError, CommandTimeout, NotAlive)
+KINDS: dict[str, type[RainbotError]] = {
+    c.kind: c for c in (RainbotError, BadInput, Refused, EStopped, DeviceError, CommandTimeout, NotAlive)
 }
 
 
-def error_for(code: str, message: str, field: str | None = None) -> RainbotError:
-    """Rebuild a typed error on the client side from a reply's code."""
-    cls = CODES.get(code, RainbotError)
+def error_for(kind: str, code: str, message: str, field: str | None = None) -> RainbotError:
+    """Rebuild a typed error on the client side from a reply's kind and code."""
+    cls = KINDS.get(kind, RainbotError)
     return cls(message, code=code, field=field)

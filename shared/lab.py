@@ -100,7 +100,7 @@ class Lab:
                 err = m.decode(raw, m.ErrorReply, str(reply.err.encoding))
             except RainbotError:
                 raise RainbotError(f"{service}/{verb}: {raw[:200]!r}") from None
-            raise error_for(err.code, f"{service}/{verb}: {err.message}", err.field)
+            raise error_for(err.kind, err.code, f"{service}/{verb}: {err.message}", err.field)
         if service not in self.alive():
             raise NotAlive(f"{service} is not running on cell {self.config.cell!r}")
         raise CommandTimeout(f"{service}/{verb}: no reply within {timeout:g} s")
@@ -168,6 +168,10 @@ class Lab:
 
     def put(self, key: str, msg: m.Message) -> None:
         self.session.put(key, m.encode(msg), encoding=m.MSGPACK)
+
+    def sleep(self, seconds: float) -> None:
+        """Wait `seconds` of bench time (scaled on a simulated bench)."""
+        time.sleep(seconds / self.config.time_scale)
 
     # ----------------------------------------------------------------- composite operations
     def transfer(self, source: str, destination: str, volume_ul: float, **kw: Any) -> dict[str, Any]:

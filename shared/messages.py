@@ -70,6 +70,7 @@ class Reply(Message):
 class ErrorReply(Message):
     op: str
     ok: Literal[False] = False
+    kind: str = "error"  # family: bad_input, refused, estopped, device, timeout, error
     code: str
     message: str
     field: str | None = None

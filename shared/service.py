@@ -333,7 +333,7 @@ class Service:
             self.publish_state()
 
     def _reply_error(self, query: zenoh.Query, op: str, exc: RainbotError, encoding: str) -> None:
-        err = m.ErrorReply(op=op, code=exc.code, message=exc.message, field=exc.field)
+        err = m.ErrorReply(op=op, kind=exc.kind, code=exc.code, message=exc.message, field=exc.field)
         try:
             query.reply_err(m.encode(err, encoding), encoding=encoding)
         except Exception:

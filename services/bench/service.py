@@ -74,6 +74,7 @@ class BenchService(Service):
         self.world.set_ejector(on("eject"), on("eject_up"))
         if "stirrer" in ch:
             self.world.set_stirrer(on("stirrer"))
+        self.world.set_pumps(on("drain"), on("rinse"))
 
     def _tick(self) -> None:
         while not self._ticker_stop.wait(0.01):

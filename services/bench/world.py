@@ -16,6 +16,8 @@ from ...shared.deck import Deck, Well
 from .clock import Clock
 
 DISPENSE_CV = 0.0025  # per-actuation volume error (published gravimetric CV 0.18-0.30 %)
+PUMP_UL_S = 4000.0  # drain and rinse pumps on the mixing vessel
+DRAIN_RESIDUAL_UL = 10.0  # what the drain cannot reach
 
 
 @dataclass
@@ -76,6 +78,8 @@ class World:
         self.stirring = False
         self.tip_blockage = 0.0  # fraction of each aspiration lost (a partly blocked tip)
         self.mixing: dict[str, Mixing] = {}
+        self._drain = self._rinse = False
+        self._pump_t = 0.0
         self.log: list[dict] = []  # what physically happened, for tests and the twin
 
     # ----------------------------------------------------------------- geometry
@@ -119,6 +123,25 @@ class World:
             if self.ejector.pos_mm >= self.ejector.stroke_mm - 1e-6 and self.tip is not None:
                 self._drop_tip()
             self.ejector.extend, self.ejector.retract = extend, retract
+
+    def set_pumps(self, drain: bool, rinse: bool) -> None:
+        """Drain (to waste) and rinse (water in) pumps on the sensor's vessel."""
+        with self.lock:
+            now = self.clock.now()
+            vessel = self.deck.sensor_vessel()
+            if vessel is not None:
+                dt = now - self._pump_t
+                if self._drain and dt > 0:
+                    self._settle(vessel)
+                    vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_RESIDUAL_UL, PUMP_UL_S * dt)))
+                    self._disturb(vessel)
+                if self._rinse and dt > 0:
+                    self._settle(vessel)
+                    room = vessel.capacity_ul - vessel.volume_ul
+                    add = {"water": max(0.0, min(room, PUMP_UL_S * dt))}
+                    vessel.add(add)
+                    self._disturb(vessel, fresh=add)
+            self._drain, self._rinse, self._pump_t = drain, rinse, now
 
     def set_stirrer(self, on: bool) -> None:
         with self.lock:

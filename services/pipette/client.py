@@ -29,5 +29,8 @@ class PipetteClient:
     def eject(self, force: bool = False) -> dict[str, Any]:
         return self._call("eject", force=force)
 
+    def switch(self, role: str, mode: str = "on", seconds: float = 0.0) -> dict[str, Any]:
+        return self._call("switch", role=role, mode=mode, seconds=float(seconds), timeout=max(60.0, seconds * 2 + 30))
+
     def stir(self, mode: str = "on", seconds: float = 0.0) -> dict[str, Any]:
-        return self._call("stir", mode=mode, seconds=float(seconds), timeout=max(60.0, seconds * 2 + 30))
+        return self.switch("stirrer", mode, seconds)

@@ -1,0 +1,32 @@
+"""Volume by timed actuation: full stroke 30 mm at 15 mm/s = 2.0 s = 1000 uL, with a calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...shared.config import PipetteConfig
+from ...shared.errors import BadInput
+
+
+class PlungerModel:
+    def __init__(self, cfg: PipetteConfig, full_ul: float | None = None) -> None:
+        self.cfg = cfg
+        self.full_ul = full_ul or cfg.max_ul  # volume of a full stroke
+
+    def factor(self, volume_ul: float) -> float:
+        """The calibration's time multiplier at this volume (piecewise linear; 1 without calibration)."""
+        pts = sorted(self.cfg.calibration, key=lambda p: p.nominal_ul)
+        if not pts:
+            return 1.0
+        return float(np.interp(volume_ul, [p.nominal_ul for p in pts], [p.factor for p in pts]))
+
+    def check(self, volume_ul: float, field: str = "args.volume_ul") -> None:
+        if not self.cfg.min_ul <= volume_ul <= self.cfg.max_ul:
+            raise BadInput(f"{field}: {volume_ul:g} uL is outside the pipette's range "
+                           f"{self.cfg.min_ul:g}-{self.cfg.max_ul:g} uL", field=field, code="out_of_range")
+
+    def seconds_for(self, volume_ul: float) -> float:
+        return volume_ul / self.full_ul * self.cfg.full_stroke_s * self.factor(volume_ul)
+
+    def mm_for(self, volume_ul: float) -> float:
+        return volume_ul / self.full_ul * self.cfg.stroke_mm

@@ -1,0 +1,86 @@
+"""`Lab.transfer`: one liquid transfer with a fresh tip, refused before any motion if it cannot succeed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ...shared.deck import Deck, Well
+from ...shared.errors import BadInput, Refused
+
+SUBMERGE_MM = 2.0  # the tip end stays this far below the surface after drawing
+BOTTOM_GAP_MM = 0.5  # never press the tip onto a vessel's bottom
+SETTLE_S = 1.0  # let the liquid finish rising in the tip
+
+
+def plan_volumes(volume_ul: float, min_ul: float, max_ul: float) -> list[float]:
+    """Split a volume into equal aspirations within the pipette's range."""
+    if not volume_ul > 0:
+        raise BadInput(f"volume_ul: must be > 0, got {volume_ul:g}", field="volume_ul")
+    n = 1
+    while volume_ul / n > max_ul:
+        n += 1
+    if volume_ul / n < min_ul:
+        raise BadInput(f"volume_ul: {volume_ul:g} uL is outside the pipette's range {min_ul:g}-{max_ul:g} uL",
+                       field="volume_ul", code="out_of_range")
+    return [volume_ul / n] * n
+
+
+def check_transfer(deck: Deck, source: str, destination: str, volume_ul: float, min_ul: float,
+                   max_ul: float) -> tuple[Well, Well, list[float]]:
+    """Everything that can be known before moving: wells exist, volumes, capacity, tips."""
+    src = deck.well(source)
+    dst = deck.well(destination)
+    if src is dst:
+        raise BadInput("destination: must differ from the source", field="destination")
+    for w, role in ((src, "source"), (dst, "destination")):
+        if deck.labware[w.labware].kind == "tiprack":
+            raise BadInput(f"{role}: {w.ref} is a tip rack", field=role)
+    parts = plan_volumes(volume_ul, min_ul, max_ul)
+    dead = src.area_mm2 * (SUBMERGE_MM + BOTTOM_GAP_MM)  # below this the tip cannot stay submerged
+    if src.volume_ul - volume_ul < dead - 1e-6:
+        raise Refused(f"{src.ref} holds {src.volume_ul:.0f} uL: too little for {volume_ul:g} uL "
+                      f"(keeps {dead:.0f} uL so the tip stays submerged)", code="source_low")
+    if dst.volume_ul + volume_ul > dst.capacity_ul + 1e-6:
+        raise Refused(f"{dst.ref} would overflow: {dst.volume_ul:.0f} + {volume_ul:g} > {dst.capacity_ul:g} uL",
+                      code="overflow")
+    if deck.tips_left() < 1:
+        raise Refused("out of tips", code="out_of_tips")
+    return src, dst, parts
+
+
+def aspirate_z(src: Well, volume_ul: float) -> float:
+    """Keep the tip submerged at the level the source will have once the volume is drawn."""
+    level_after = src.z_bottom + (src.volume_ul - volume_ul) / src.area_mm2
+    return max(src.z_bottom + BOTTOM_GAP_MM, level_after - SUBMERGE_MM)
+
+
+def transfer(lab: Any, source: str, destination: str, volume_ul: float) -> dict[str, Any]:
+    deck: Deck = lab.deck
+    pc = lab.config.pipette
+    src, dst, parts = check_transfer(deck, source, destination, volume_ul, pc.min_ul, pc.max_ul)
+    g, p = lab.gantry, lab.pipette
+    tip = deck.next_tip()
+    g.to_well(tip.labware, tip.name, "above")
+    g.to_well(tip.labware, tip.name, "bottom")
+    p.pick_tip(tip.ref)
+    deck.use_tip(tip)
+    g.to_well(tip.labware, tip.name, "above")
+    moved: dict[str, float] = {}
+    for v in parts:
+        p.press(v)
+        g.to_well(src.labware, src.name, "bottom", offset=aspirate_z(src, v) - src.z_bottom)
+        p.release(source=src.ref)
+        lab.sleep(SETTLE_S)
+        g.to_well(src.labware, src.name, "above")
+        g.to_well(dst.labware, dst.name, "top", offset=-2.0)
+        p.dispense()
+        g.to_well(dst.labware, dst.name, "above")
+        p.release()  # in air, at safe height
+        for k, q in src.take(v).items():  # the tracked deck follows what was commanded
+            moved[k] = moved.get(k, 0.0) + q
+    dst.add(moved)
+    waste = deck.waste()
+    g.to_well(waste.labware, waste.name, "top", offset=-5.0)
+    p.eject()
+    g.to_well(waste.labware, waste.name, "above")
+    return {"source": src.ref, "destination": dst.ref, "volume_ul": volume_ul, "tip": tip.ref, "moved": moved}
