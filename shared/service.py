@@ -223,6 +223,8 @@ class Service:
             self.session = None
         try:
             self.make_safe()
+        except Exception:  # the link may already be gone; the first make_safe above was the one that mattered
+            log.warning("%s: final make_safe failed", self.name)
         finally:
             self.close()
 

@@ -59,10 +59,8 @@ class BenchService(Service):
             print(f"bench: {name:9s} {path}", flush=True)
 
     def _open_sensors(self) -> None:
-        try:
-            from .sensor_sim import open_sensor_sims
-        except ImportError:  # the optics need scipy-free numpy only; absent module = no sensors yet
-            return
+        from .sensor_sim import open_sensor_sims
+
         for name, dev in open_sensor_sims(self.config, self.world).items():
             self.devices.append(dev)
             self.ports[name] = str(dev.pty.path)

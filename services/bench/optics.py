@@ -1,0 +1,126 @@
+"""Beer-Lambert optics of the mixing vessel and the sensors' channel responses.
+
+c_i = stock_i V_i / V_total; A(l) = path * sum_i c_i A_i(l); T = 10^-A; channel k reads
+t_int * gain * K * integral(S(l) T(l) R_k(l) dl) + dark + noise, clipped at full scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from ...shared.model import Model, read_toml, validate
+
+WL = np.arange(380.0, 1001.0, 2.0)  # nm
+AS7341_CENTERS = [415, 445, 480, 515, 555, 590, 630, 680]
+AS7341_FWHM = [26, 30, 36, 39, 39, 40, 50, 52]
+TCS_CENTERS = {"r": (615, 80), "g": (525, 80), "b": (465, 70)}
+
+
+class Band(Model):
+    center: float = Field(gt=200, lt=1100)
+    fwhm: float = Field(gt=0)
+    peak_absorbance: float = Field(1.0, ge=0)
+    weight: float = Field(1.0, ge=0)
+
+
+class DyeSpec(Model):
+    bands: list[Band]
+
+
+class LedSpec(Model):
+    bands: list[Band]
+
+
+class NoiseSpec(Model):
+    dark_counts: float = Field(40.0, ge=0)
+    read_noise: float = Field(4.0, ge=0)
+    shot_factor: float = Field(0.35, ge=0)
+
+
+class OpticsSpec(Model):
+    path_cm: float = Field(1.0, gt=0)
+    led: LedSpec
+    dyes: dict[str, DyeSpec]
+    noise: NoiseSpec = NoiseSpec()
+
+
+def gauss(center: float, fwhm: float) -> np.ndarray:
+    s = fwhm / 2.3548
+    return np.exp(-0.5 * ((WL - center) / s) ** 2)
+
+
+def load_optics(path: str | Path | None = None) -> OpticsSpec:
+    p = Path(path) if path else Path(str(resources.files("rainbot.services.bench") / "dyes.toml"))
+    return validate(OpticsSpec, read_toml(p), str(p))
+
+
+@dataclass
+class Optics:
+    spec: OpticsSpec
+    absorb: dict[str, np.ndarray] = field(default_factory=dict)
+    led: np.ndarray = field(default_factory=lambda: np.zeros_like(WL))
+
+    def __post_init__(self) -> None:
+        for name, d in self.spec.dyes.items():
+            self.absorb[name] = sum(b.peak_absorbance * gauss(b.center, b.fwhm) for b in d.bands)
+        self.led = sum(b.weight * gauss(b.center, b.fwhm) for b in self.spec.led.bands) + 0.02
+
+    def transmission(self, contents: dict[str, float], dyes: dict[str, tuple[str, float]]) -> np.ndarray:
+        """contents: liquid -> uL; dyes: liquid -> (dye name, stock strength)."""
+        total = sum(contents.values())
+        a = np.zeros_like(WL)
+        if total > 0:
+            for liq, vol in contents.items():
+                dye, stock = dyes.get(liq, ("water", 0.0))
+                if dye in self.absorb:
+                    a = a + self.absorb[dye] * stock * vol / total
+        return 10.0 ** (-self.spec.path_cm * a)
+
+    def channel_signal(self, transmission: np.ndarray, responses: np.ndarray) -> np.ndarray:
+        """integral(S T R_k) per channel, relative to an empty light path (1.0 = blank)."""
+        return (responses * (self.led * transmission)).sum(axis=1)
+
+
+def as7341_responses() -> np.ndarray:
+    rows = [gauss(c, w) for c, w in zip(AS7341_CENTERS, AS7341_FWHM, strict=True)]
+    rows.append(np.clip((WL - 400) / 300, 0, 1) * (WL < 720))  # clear
+    rows.append(gauss(910, 40))  # NIR
+    return np.array(rows)
+
+
+def tcs_responses() -> np.ndarray:
+    rows = [gauss(*TCS_CENTERS[k]) for k in "rgb"]
+    rows.append(np.clip((WL - 380) / 300, 0, 1) * (WL < 720))  # clear
+    return np.array(rows)
+
+
+class SimSensor:
+    """Counts from a light path: gain, integration time, dark, shot and read noise, full-scale clip."""
+
+    def __init__(self, optics: Optics, responses: np.ndarray, rng: np.random.Generator,
+                 ref_counts: float = 30000.0) -> None:
+        self.optics = optics
+        self.responses = responses
+        self.rng = rng
+        blank = optics.channel_signal(np.ones_like(WL), responses)
+        # K: a blank at the reference settings reads `ref_counts` in every channel.
+        self.k = ref_counts / blank
+
+    def counts(self, transmission: np.ndarray | None, t_int_ms: float, gain: float, full_scale: float,
+               ref_t_ms: float, ref_gain: float) -> np.ndarray:
+        """transmission None: the LED is off (dark)."""
+        if transmission is None:
+            sig = np.zeros(len(self.responses))
+        else:
+            sig = self.optics.channel_signal(transmission, self.responses) * self.k
+        mean = sig * (t_int_ms / ref_t_ms) * (gain / ref_gain)
+        n = self.optics.spec.noise
+        dark = n.dark_counts * (t_int_ms / ref_t_ms)
+        noisy = mean + dark + self.rng.normal(0, 1, mean.shape) * np.sqrt(
+            n.read_noise**2 + n.shot_factor**2 * np.maximum(mean, 0))
+        return np.clip(np.round(noisy), 0, full_scale)

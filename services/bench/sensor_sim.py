@@ -1,0 +1,104 @@
+"""Simulated sensors on ptys, reading the world's sensor vessel through the optics model."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+from ...shared.config import BenchConfig
+from ..sensor.bridge_protocol import GAINS, BridgeReading, format_reading
+from .optics import Optics, SimSensor, as7341_responses, load_optics
+from .pty import PtyDevice
+from .world import World
+
+REF_T_MS = (100 + 1) * (999 + 1) * 2.78e-3  # the bridge's defaults: ATIME 100, ASTEP 999
+REF_GAIN = 128.0
+
+
+class As7341BridgeSim:
+    def __init__(self, path: str | Path, world: World, optics: Optics) -> None:
+        self.world = world
+        self.sensor = SimSensor(optics, as7341_responses(), world.rng)
+        self.atime, self.astep, self.gain_index = 100, 999, 8
+        self.led = True
+        self.streaming = False
+        self.seq = 0
+        self._buf = b""
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.pty = PtyDevice(path, self._on_bytes, name="as7341")
+        threading.Thread(target=self._stream, name="as7341-sim", daemon=True).start()
+
+    def integration_ms(self) -> float:
+        return (self.atime + 1) * (self.astep + 1) * 2.78e-3
+
+    def _reply(self, text: str) -> None:
+        self.pty.write((text + "\r\n").encode())
+
+    def _on_bytes(self, data: bytes) -> None:
+        self._buf += data
+        while b"\n" in self._buf:
+            raw, self._buf = self._buf.split(b"\n", 1)
+            self._command(raw.decode("ascii", "replace").strip().upper())
+
+    def _command(self, cmd: str) -> None:
+        parts = cmd.split()
+        try:
+            if not parts:
+                return
+            if parts[0] == "MEASURE":
+                threading.Thread(target=self._measure_once, daemon=True).start()
+                return
+            if parts[0] == "STREAM":
+                self.streaming = parts[1] == "1"
+            elif parts[0] == "LED":
+                self.led = parts[1] == "1"
+            elif parts[0] == "SET" and parts[1] in ("ATIME", "ASTEP", "GAIN"):
+                v = int(parts[2])
+                lim = {"ATIME": 255, "ASTEP": 65534, "GAIN": len(GAINS) - 1}[parts[1]]
+                if not 0 <= v <= lim:
+                    raise ValueError(f"{parts[1]} must be 0..{lim}")
+                setattr(self, {"ATIME": "atime", "ASTEP": "astep", "GAIN": "gain_index"}[parts[1]], v)
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+            self._reply("OK")
+        except (IndexError, ValueError) as exc:
+            self._reply(f"ERR {exc}")
+
+    def reading(self) -> BridgeReading:
+        w = self.world
+        vessel = w.deck.sensor_vessel()
+        trans = None
+        if self.led:
+            contents = w.seen_contents(vessel) if vessel is not None else {}
+            dyes = {k: (v.dye, v.stock) for k, v in w.deck.spec.liquids.items()}
+            trans = self.sensor.optics.transmission(contents, dyes)
+        with w.lock:
+            counts = self.sensor.counts(trans, self.integration_ms(), GAINS[self.gain_index],
+                                        min(65535, (self.atime + 1) * (self.astep + 1)), REF_T_MS, REF_GAIN)
+        self.seq += 1
+        return BridgeReading(self.seq, self.atime, self.astep, self.gain_index, tuple(int(c) for c in counts))
+
+    def _measure_once(self) -> None:
+        with self._lock:
+            self.world.clock.sleep(self.integration_ms() / 1000)
+            self._reply(format_reading(self.reading()))
+
+    def _stream(self) -> None:
+        while not self._stop.is_set():
+            if not self.streaming:
+                self._stop.wait(0.02)
+                continue
+            self._measure_once()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.pty.close()
+
+
+def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
+    optics = Optics(load_optics(config.path(config.sim.dyes) if config.sim.dyes else None))
+    run = config.path(config.sim.run_dir)
+    return {"as7341": As7341BridgeSim(run / "as7341", world, optics)}
+

@@ -1,0 +1,36 @@
+"""The reading model: raw counts, dark subtraction, saturation, normalisation."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from ...shared.errors import Refused
+
+Normalisation = Literal["blank", "max", "sum", "l2", "clear"]
+
+
+def normalise(counts: np.ndarray, method: Normalisation, dark: np.ndarray | None = None,
+              blank: np.ndarray | None = None, clear: float | None = None) -> np.ndarray:
+    """Spectral channels (dark-subtracted) to a normalised spectrum.
+
+    blank: divide by the blank (clear water) reference per channel: a transmittance in [0, 1];
+    max / sum / l2: divide by that norm of the spectrum; clear: divide by the clear channel.
+    """
+    c = np.asarray(counts, dtype=float) - (0.0 if dark is None else np.asarray(dark, dtype=float))
+    c = np.maximum(c, 0.0)
+    if method == "blank":
+        if blank is None:
+            raise Refused("no blank reference: run 'blank' with clear water first", code="no_blank")
+        b = np.asarray(blank, dtype=float) - (0.0 if dark is None else np.asarray(dark, dtype=float))
+        return np.clip(c / np.maximum(b, 1e-9), 0.0, 1.0)
+    if method == "max":
+        return c / max(c.max(), 1e-9)
+    if method == "sum":
+        return c / max(c.sum(), 1e-9)
+    if method == "l2":
+        return c / max(float(np.linalg.norm(c)), 1e-9)
+    if clear is None:
+        raise Refused("clear-channel normalisation needs a clear channel", code="no_clear")
+    return c / max(clear, 1e-9)
