@@ -21,6 +21,8 @@ COMMANDS = [
     "rainbot.services.gantry.cli",
     "rainbot.services.pipette.cli",
     "rainbot.services.sensor.cli",
+    "rainbot.services.ceid.cli",
+    "rainbot.demo",
 ]
 
 

@@ -1,0 +1,59 @@
+"""`rainbot-svc demo`: the whole bench simulated, the published campaign over the bus, its files."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="simulated bench + the published closed-loop CEID campaign (target 4/3/4/2)")
+    p.add_argument("--budget", type=int, default=24, help="experiments (default 24)")
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="fixes the simulated world and the optimiser")
+    p.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
+    p.add_argument("--time-scale", type=float, default=40.0, help="simulated seconds per wall second")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .services.bench.simconfig import sim_config
+    from .services.ceid.campaign import HEADER, Campaign, CampaignSpec
+    from .shared.lab import Lab
+    from .up import Supervisor, bring_up
+
+    t0 = time.monotonic()
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    for old in ("campaign.jsonl",):
+        (out / old).unlink(missing_ok=True)
+    import socket
+
+    with socket.socket() as s:  # a free loopback port for this demo's router
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = sim_config(out / "run", router_port=port, time_scale=args.time_scale, seed=args.seed)
+    cfg_path = out / "bench.toml"
+    cfg.save(cfg_path)
+    sup = Supervisor(cfg_path, log_dir=out / "logs")
+    print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
+    try:
+        bring_up(cfg, cfg_path, sup, sim=True)
+        print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
+        spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
+                            seed=args.seed, strategy=args.strategy)
+        with Lab.connect(cfg) as lab:
+            camp = Campaign(lab, spec, out, echo=lambda s: print(s, flush=True))
+            print(HEADER, flush=True)
+            camp.run()
+            csv_path, png = camp.write_results()
+    finally:
+        sup.stop_all()
+    best = min(camp.trials, key=lambda t: t.value)
+    print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
+          f"found at trial {best.trial} of {len(camp.trials)}")
+    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}\n       services {out / 'logs'}")
+    print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
+    return 0

@@ -1,0 +1,207 @@
+"""A CEID campaign over the bus: prepare each formulation in the mixing vessel, measure, learn, repeat.
+
+Every observation is appended (and flushed to disk) to the campaign log before the next experiment
+starts, so `--resume LOG` continues without repeating one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from ...shared import messages as m
+from ...shared.model import Model, read_toml, validate
+from .objectives import spectral_distance
+from .optimiser import WAVELENGTHS, Observation, Optimiser
+from .space import Space
+
+UNIT_UL = 100.0
+
+
+class CampaignSpec(Model):
+    target_formulation: list[int] | None = Field(None, description="prepare and measure this first")
+    target_spectrum: list[float] | None = None
+    space: str | None = None  # default: the published space
+    liquids: list[str] = Field(default_factory=lambda: ["red", "yellow", "blue", "water"])
+    unit_ul: float = Field(UNIT_UL, gt=0)
+    objective: Literal["frechet", "l2", "linf"] = "frechet"
+    strategy: Literal["ceid", "random", "grid"] = "ceid"
+    budget: int = Field(24, ge=1, le=1000)
+    batch: int = Field(4, ge=1, le=48)
+    n_init: int = Field(8, ge=1)
+    seed: int = 0
+    mode: Literal["auto", "approve"] = "auto"
+    vessel: str = "mix"
+    rinse_ul: float = Field(1500.0, ge=0)
+    stir_s: float = Field(10.0, ge=0)
+    readings: int = Field(5, ge=1, le=100)
+
+
+def load_campaign(path: str | Path) -> CampaignSpec:
+    return validate(CampaignSpec, read_toml(path), str(path))
+
+
+@dataclass
+class Trial:
+    trial: int
+    candidate: tuple[int, ...]
+    value: float
+    best: float
+    spectrum: list[float]
+
+
+class CampaignLog:
+    """Append-only JSON lines, flushed and fsynced per record."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def append(self, record: dict[str, Any]) -> None:
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        out = []
+        for line in self.path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                break  # a torn last line from a crash: everything before it stands
+        return out
+
+
+class Campaign:
+    def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, log_path: str | Path | None = None,
+                 echo: Any = print) -> None:
+        self.lab = lab
+        self.spec = spec
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.log = CampaignLog(log_path or self.out / "campaign.jsonl")
+        self.space = Space.load(spec.space)
+        self.echo = echo
+        self.trials: list[Trial] = []
+
+    # ----------------------------------------------------------------- bench steps
+    def _empty_vessel(self) -> None:
+        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
+        lab.pipette.switch("drain", "seconds", 2.0)
+        w.contents.clear()
+
+    def _rinse(self) -> None:
+        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
+        self._empty_vessel()
+        if self.spec.rinse_ul > 0:
+            lab.pipette.switch("rinse", "seconds", self.spec.rinse_ul / 4000.0)
+            w.add({"water": self.spec.rinse_ul})
+            lab.pipette.stir("seconds", 2.0)
+            self._empty_vessel()
+
+    def prepare_and_measure(self, candidate: tuple[int, ...]) -> list[float]:
+        self._rinse()
+        for liquid, units in zip(self.spec.liquids, candidate, strict=True):
+            if units > 0:
+                self.lab.transfer(liquid, self.spec.vessel, units * self.spec.unit_ul)
+        self.lab.pipette.stir("seconds", self.spec.stir_s)
+        return self.lab.sensor.measure(n=self.spec.readings)["normalised"]
+
+    def references(self) -> None:
+        """Dark and blank (water in the vessel) before the first experiment."""
+        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
+        self._empty_vessel()
+        lab.pipette.switch("rinse", "seconds", 1300 / 4000.0)
+        w.add({"water": 1300.0})
+        lab.pipette.stir("seconds", 2.0)
+        lab.sensor.dark(n=self.spec.readings)
+        lab.sensor.blank(n=self.spec.readings)
+
+    # ----------------------------------------------------------------- the loop
+    def run(self) -> list[Trial]:
+        spec = self.spec
+        records = self.log.read()
+        target = spec.target_spectrum
+        prior: list[Observation] = []
+        for r in records:
+            if r["kind"] == "target":
+                target = r["spectrum"]
+            elif r["kind"] == "observation":
+                prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
+        self.lab.gantry.home()
+        if not records:
+            self.references()
+        if target is None:
+            if spec.target_formulation is None:
+                raise ValueError("campaign needs target_spectrum or target_formulation")
+            self.echo(f"preparing the target {tuple(spec.target_formulation)}")
+            target = self.prepare_and_measure(tuple(spec.target_formulation))
+            self.log.append({"kind": "target", "candidate": spec.target_formulation, "spectrum": target,
+                             "ts": m.utcnow()})
+        opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init, target=target)
+        opt.resume(prior)
+        best = float("inf")
+        for i, o in enumerate(prior, start=1):
+            best = min(best, o.value)
+            self.trials.append(Trial(i, o.candidate, o.value, best, list(o.spectrum or ())))
+        if prior:
+            self.echo(f"resumed with {len(prior)} observations from {self.log.path}")
+        while len(opt.history) < spec.budget:
+            batch = opt.ask(min(spec.batch, spec.budget - len(opt.history)))
+            if not batch:
+                break
+            self.lab.put(self.lab.keys.proposal(), _Proposal(batch=[list(b) for b in batch],
+                                                            trial=len(opt.history) + 1))
+            for cand in batch:
+                s = self.prepare_and_measure(cand)
+                value = spectral_distance(spec.objective, WAVELENGTHS, s, target)
+                opt.tell(cand, value, s)
+                best = min(best, value)
+                t = Trial(len(opt.history), cand, value, best, s)
+                self.trials.append(t)
+                self.log.append({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
+                                 "spectrum": s, "ts": m.utcnow()})
+                self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
+        return self.trials
+
+    def write_results(self) -> tuple[Path, Path | None]:
+        csv_path = self.out / "trajectory.csv"
+        with csv_path.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["trial", *self.space.names, "value", "best_so_far"])
+            for t in self.trials:
+                w.writerow([t.trial, *t.candidate, f"{t.value:.6f}", f"{t.best:.6f}"])
+        png = self.out / "best_so_far.png"
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            return csv_path, None
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot([t.trial for t in self.trials], [t.value for t in self.trials], "o", alpha=0.5, label="trial")
+        ax.step([t.trial for t in self.trials], [t.best for t in self.trials], where="post", label="best so far")
+        ax.set_xlabel("experiment")
+        ax.set_ylabel(f"{self.spec.objective} distance to target")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(png, dpi=120)
+        plt.close(fig)
+        return csv_path, png
+
+
+class _Proposal(m.Message):
+    trial: int
+    batch: list[list[int]]
+
+
+HEADER = "trial  vR  vY  vB  vW   value    best"

@@ -1,0 +1,64 @@
+"""`rainbot-svc ceid suggest` (stateless, any lab can drive it) and `rainbot-svc ceid campaign` (over the bus)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ...cli import add_config
+
+    p = sub.add_parser("ceid", help="the CEID optimiser: suggest the next batch, or run a campaign")
+    csub = p.add_subparsers(dest="ceid_command", required=True)
+    s = csub.add_parser("suggest", help="print the next batch as CSV (header: the variables' names)")
+    s.add_argument("--space", help="space TOML (default: the published 435-point space)")
+    s.add_argument("--pool", help="candidate pool CSV instead of a space")
+    s.add_argument("--observations", help="OBS.csv: variables, value, optional s415..s680 (missing = none yet)")
+    s.add_argument("--target", help="TARGET.csv: one row of s415..s680 (enables the physics surrogate)")
+    s.add_argument("--n", type=int, default=4)
+    s.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--n-init", type=int, default=8)
+    s.set_defaults(func=cmd_suggest)
+
+    c = csub.add_parser("campaign", help="run a campaign on the bench (CAMPAIGN.toml)")
+    add_config(c)
+    c.add_argument("campaign")
+    c.add_argument("--out", default="campaign-out", help="output folder (log, CSV, PNG)")
+    c.add_argument("--resume", help="campaign log to continue (observations kept, none repeated)")
+    c.set_defaults(func=cmd_campaign)
+
+
+def cmd_suggest(args: argparse.Namespace) -> int:
+    import csv
+
+    from .observations import read_observations, read_target
+    from .optimiser import Optimiser
+    from .space import Space
+
+    space = Space.pool(args.pool) if args.pool else Space.load(args.space)
+    target = read_target(args.target) if args.target else None
+    opt = Optimiser(space, args.strategy, args.seed, args.n_init, target=target)
+    obs = read_observations(args.observations, space)
+    opt.resume(obs)
+    w = csv.writer(sys.stdout, lineterminator="\n")
+    w.writerow(space.names)
+    for cand in opt.ask(args.n):
+        w.writerow(cand)
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from ...shared.lab import Lab
+    from .campaign import HEADER, Campaign, load_campaign
+
+    spec = load_campaign(args.campaign)
+    with Lab.connect(args.config) as lab:
+        camp = Campaign(lab, spec, args.out, log_path=args.resume)
+        print(HEADER)
+        camp.run()
+        csv_path, png = camp.write_results()
+    best = min(camp.trials, key=lambda t: t.value)
+    print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
+    return 0
