@@ -54,6 +54,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     best = min(camp.trials, key=lambda t: t.value)
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
-    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}\n       services {out / 'logs'}")
+    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}")
+    print(f"       services' logs {out / 'logs'}")
     print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
     return 0

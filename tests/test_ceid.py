@@ -1,0 +1,104 @@
+"""The CEID engine: space, Frechet, strategies, the suggest command, and bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rainbot.services.ceid.objectives import frechet, spectrum_curve
+from rainbot.services.ceid.optimiser import WAVELENGTHS, Optimiser
+from rainbot.services.ceid.space import Space
+from rainbot.shared.errors import BadInput
+
+
+def test_published_space_has_435_points():
+    sp = Space.load()
+    assert len(sp) == 435
+    assert sp.points.min() == 1 and sp.points.max() == 5 and sp.points.sum(axis=1).max() == 13
+
+
+def test_frechet_recurrence_known_values():
+    p = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    q = np.array([[0.0, 1.0], [2.0, 1.0]])
+    # every coupling must pair (1,0) with one of q's points: distance sqrt(2)
+    assert frechet(p, q) == pytest.approx(np.sqrt(2))
+    assert frechet(p, p) == 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=8, max_size=8), st.lists(st.floats(0, 1), min_size=8, max_size=8))
+def test_frechet_equals_largest_channel_difference_on_nm_grid(a, b):
+    d = frechet(spectrum_curve(WAVELENGTHS, a), spectrum_curve(WAVELENGTHS, b))
+    assert d == pytest.approx(max(abs(x - y) for x, y in zip(a, b, strict=True)), abs=1e-12)
+
+
+def test_strategies_reproducible_feasible_and_unrepeated():
+    sp = Space.load()
+    for strat in ("ceid", "random", "grid"):
+        a, b = Optimiser(sp, strat, seed=3), Optimiser(sp, strat, seed=3)
+        seen = set()
+        for _ in range(4):
+            ba, bb = a.ask(4), b.ask(4)
+            assert ba == bb
+            for c in ba:
+                sp.check(c)
+                assert c not in seen
+                seen.add(c)
+                v = float(np.abs(np.array(c) - [4, 3, 4, 2]).sum())
+                a.tell(c, v)
+                b.tell(c, v)
+
+
+def test_bad_tells_are_refused_and_change_nothing():
+    opt = Optimiser(Space.load(), "ceid")
+    opt.tell((1, 1, 1, 1), 0.5)
+    for cand, value, match in [((6, 1, 1, 1), 0.1, "vR=6 is outside 1..5"),
+                               ((5, 5, 5, 1), 0.1, "violates constraints"),
+                               ((1, 1, 1, 2), float("nan"), "finite"),
+                               ((1, 1, 1, 1), 0.2, "duplicate"),
+                               ((1, 1, 1), 0.2, "expected 4 values")]:
+        with pytest.raises(BadInput, match=match):
+            opt.tell(cand, value)
+    assert len(opt.history) == 1
+
+
+def test_ceid_finds_optimum_with_physics_surrogate():
+    """On an exactly Beer-Lambert world, the physics surrogate pins the optimum quickly."""
+    sp = Space.load()
+    rng = np.random.default_rng(0)
+    basis = rng.uniform(0.05, 1.5, size=(4, 8))
+    basis[3] = 0.0  # water absorbs nothing
+
+    def spectrum(x):
+        f = np.array(x, float) / sum(x)
+        return 10 ** -(f @ basis)
+
+    target = spectrum((4, 3, 4, 2))
+    opt = Optimiser(sp, "ceid", seed=1, target=target.tolist())
+    while len(opt.history) < 16:
+        for c in opt.ask(4):
+            s = spectrum(c) + rng.normal(0, 0.002, 8)
+            opt.tell(c, float(np.abs(s - target).max()), s.tolist())
+    assert opt.best.candidate == (4, 3, 4, 2)
+
+
+def test_suggest_cli_initial_design_then_resume(tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "rainbot", "ceid", "suggest", *a],  # noqa: E731
+                                    capture_output=True, text=True, timeout=60)
+    first = run("--n", "4", "--seed", "5", "--observations", str(tmp_path / "missing.csv"))
+    assert first.returncode == 0, first.stderr
+    lines = first.stdout.strip().splitlines()
+    assert lines[0] == "vR,vY,vB,vW" and len(lines) == 5
+    assert run("--n", "4", "--seed", "5").stdout == first.stdout  # same seed, same batch
+    obs = tmp_path / "obs.csv"
+    obs.write_text("vR,vY,vB,vW,value\n" + "".join(f"{r},0.{i + 1}\n" for i, r in enumerate(lines[1:])))
+    nxt = run("--n", "4", "--seed", "5", "--observations", str(obs))
+    assert nxt.returncode == 0
+    assert not set(nxt.stdout.splitlines()[1:]) & set(lines[1:])
+    obs.write_text("vR,vY,vB,vW,value\n1,1,1,9,0.3\n")
+    bad = run("--observations", str(obs))
+    assert bad.returncode == 2 and "vW=9 is outside 1..5" in bad.stderr
