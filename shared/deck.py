@@ -41,7 +41,7 @@ class LabwareSpec(Model):
     rows: int = Field(1, ge=1, le=26)
     columns: int = Field(1, ge=1, le=48)
     pitch: float = Field(9.0, gt=0)
-    capacity_ul: float = Field(1e9, gt=0)  # per well
+    capacity_ul: float | None = Field(None, gt=0)  # per well; default: what the well's geometry holds
     liquid: str | None = None  # initial liquid in every well
     volume_ul: float = Field(0.0, ge=0)  # initial volume in every well
     stirred: bool = False
@@ -55,14 +55,15 @@ class LabwareSpec(Model):
             raise ValueError("size must be positive")
         if self.kind in ("vessel", "waste") and (self.rows, self.columns) != (1, 1):
             raise ValueError(f"a {self.kind} has one well: rows and columns must be 1")
+        geometric = self.area_mm2 * self.depth
+        if self.capacity_ul is None:
+            self.capacity_ul = geometric
         if self.volume_ul > self.capacity_ul:
             raise ValueError(f"volume_ul {self.volume_ul} exceeds capacity_ul {self.capacity_ul}")
         if self.volume_ul > 0 and self.liquid is None:
             raise ValueError("volume_ul given without a liquid")
-        if self.kind == "vessel" and self.diameter is not None:
-            well_vol = math.pi * (self.diameter / 2) ** 2 * self.depth
-            if self.capacity_ul > well_vol * 1.001:
-                raise ValueError(f"capacity_ul {self.capacity_ul} is more than the vessel holds ({well_vol:.0f})")
+        if self.capacity_ul > geometric * 1.001:
+            raise ValueError(f"capacity_ul {self.capacity_ul:g} is more than the well holds ({geometric:.0f})")
         return self
 
     @property

@@ -41,7 +41,8 @@ def test_klipper_driver_over_pty_m400_and_mid_sequence_error(tmp_path):
         d.run(["G1 X200 Y0 Z505 F6000", "M400"], 30)
         assert time.monotonic() - t0 > 0.9 * (200 / 100 + 0.03) / 20  # M400 waited for the motion
         assert sim.position() == pytest.approx((200, 0, 505))
-        with pytest.raises(DeviceError, match=r"Move out of range: 210.000 500.000 505.000 \[0.000\] \(after .G1 Y500.\)"):
+        msg = r"Move out of range: 210.000 500.000 505.000 \[0.000\] \(after .G1 Y500.\)"
+        with pytest.raises(DeviceError, match=msg):
             d.run(["G1 X210", "G1 Y500", "G1 X5"], 5)
         assert "G1 X5" not in pty.received  # the sequence stopped at the error
     finally:
