@@ -16,10 +16,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.conftest import Procs, free_port, wait_for  # noqa: E402
+from rainbot.services.bench.simconfig import sim_config
+from rainbot.shared.lab import Lab
 
-from rainbot.services.bench.simconfig import sim_config  # noqa: E402
-from rainbot.shared.lab import Lab  # noqa: E402
+from tests.conftest import Procs, free_port, wait_for
 
 
 def main() -> int:

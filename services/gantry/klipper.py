@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import serial
 
 from ...shared.errors import DeviceError, EStopped
+from ...shared.serialport import open_serial
 from .driver import PrinterDriver
 
 _STATE = "// Klipper state: "
@@ -26,15 +26,8 @@ class KlipperDriver(PrinterDriver):
         self._stopped = threading.Event()
 
     def open(self) -> None:
-        deadline = time.monotonic() + self.open_timeout
-        while not Path(self.port).exists():  # the printer's pty may appear a moment later
-            if time.monotonic() > deadline:
-                raise DeviceError(f"printer port {self.port} does not exist")
-            time.sleep(0.05)
-        try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=0.05, write_timeout=2)
-        except serial.SerialException as exc:
-            raise DeviceError(f"cannot open printer port {self.port}: {exc}") from exc
+        self._ser = open_serial(self.port, self.baudrate, "printer", timeout=0.05, open_timeout=self.open_timeout,
+                                write_timeout=2)
         self._ser.reset_input_buffer()
 
     def close(self) -> None:

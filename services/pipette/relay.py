@@ -5,11 +5,11 @@ from __future__ import annotations
 import threading
 import time
 from abc import ABC, abstractmethod
-from pathlib import Path
 
 import serial
 
 from ...shared.errors import BadInput, DeviceError
+from ...shared.serialport import open_serial
 
 
 def lcus_frame(channel: int, on: bool) -> bytes:
@@ -65,15 +65,8 @@ class LcusBoard(RelayBoard):
         self._ser: serial.Serial | None = None
 
     def open(self) -> None:
-        deadline = time.monotonic() + self.open_timeout
-        while not Path(self.port).exists():
-            if time.monotonic() > deadline:
-                raise DeviceError(f"relay board port {self.port} does not exist")
-            time.sleep(0.05)
-        try:
-            self._ser = serial.Serial(self.port, 9600, timeout=0.2, write_timeout=1)
-        except serial.SerialException as exc:
-            raise DeviceError(f"cannot open relay board {self.port}: {exc}") from exc
+        self._ser = open_serial(self.port, 9600, "relay board", timeout=0.2, open_timeout=self.open_timeout,
+                                write_timeout=1)
 
     def close(self) -> None:
         if self._ser is not None:

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
-from pathlib import Path
 
 import serial
 
 from ...shared.errors import DeviceError
+from ...shared.serialport import open_serial
 from .bridge_protocol import BridgeReading, FrameError, parse_reading
 
 
@@ -28,15 +27,7 @@ class As7341Bridge:
         self._thread: threading.Thread | None = None
 
     def open(self) -> None:
-        deadline = time.monotonic() + self.open_timeout
-        while not Path(self.port).exists():
-            if time.monotonic() > deadline:
-                raise DeviceError(f"AS7341 bridge port {self.port} does not exist")
-            time.sleep(0.05)
-        try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=0.1)
-        except serial.SerialException as exc:
-            raise DeviceError(f"cannot open AS7341 bridge {self.port}: {exc}") from exc
+        self._ser = open_serial(self.port, self.baudrate, "AS7341 bridge", open_timeout=self.open_timeout)
         self._thread = threading.Thread(target=self._reader, name="as7341-reader", daemon=True)
         self._thread.start()
 
