@@ -33,6 +33,20 @@ def add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_service(sub: argparse._SubParsersAction, name: str, help: str, target: str) -> None:
+    """`rainbot-svc <name> [--config]`: run the Service class at `target` ("module:Class", imported lazily)."""
+
+    def run(args: argparse.Namespace) -> int:
+        from .shared.config import load_config
+
+        module, _, cls = target.partition(":")
+        return getattr(importlib.import_module(module), cls)(load_config(args.config)).run()
+
+    p = sub.add_parser(name, help=help)
+    add_config(p)
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rainbot-svc",

@@ -6,15 +6,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ...cli import add_config
+    from ...cli import add_service
 
-    p = sub.add_parser("gantry", help="run the gantry service (Klipper or Moonraker printer)")
-    add_config(p)
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    from ...shared.config import load_config
-    from .service import GantryService
-
-    return GantryService(load_config(args.config)).run()
+    add_service(sub, "gantry", "run the gantry service (Klipper or Moonraker printer)",
+                "rainbot.services.gantry.service:GantryService")

@@ -6,15 +6,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ...cli import add_config
+    from ...cli import add_service
 
-    p = sub.add_parser("sensor", help="run the sensor service (AS7341 bridge over the mixing vessel)")
-    add_config(p)
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    from ...shared.config import load_config
-    from .service import SensorService
-
-    return SensorService(load_config(args.config)).run()
+    add_service(sub, "sensor", "run the sensor service (AS7341 bridge over the mixing vessel)",
+                "rainbot.services.sensor.service:SensorService")
