@@ -89,6 +89,7 @@ class PipetteConfig(Model):
     speed_mm_s: float = Field(15.0, gt=0)
     eject_stroke_mm: float = Field(50.0, gt=0)
     calibration: list[CalibrationPoint] = Field(default_factory=list)
+    pump_ul_s: float = Field(4000.0, gt=0)  # drain and rinse pumps on the mixing vessel (spare channels)
 
     @field_validator("channels")
     @classmethod

@@ -31,7 +31,8 @@ class BenchService(Service):
         self.deck = load_deck(config.path(config.deck), config.gantry.limits)
         pc = config.pipette
         self.world = World(self.deck, self.clock, seed=config.sim.seed, full_ul=1000.0,
-                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s, eject_stroke_mm=pc.eject_stroke_mm)
+                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s, eject_stroke_mm=pc.eject_stroke_mm,
+                           pump_ul_s=pc.pump_ul_s)
         self.world.tip_blockage = config.sim.tip_blockage
         self.run_dir = config.path(config.sim.run_dir)
         self.devices: list[Any] = []

@@ -16,7 +16,6 @@ from ...shared.deck import Deck, Well
 from .clock import Clock
 
 DISPENSE_CV = 0.0025  # per-actuation volume error (published gravimetric CV 0.18-0.30 %)
-PUMP_UL_S = 4000.0  # drain and rinse pumps on the mixing vessel
 DRAIN_RESIDUAL_UL = 10.0  # what the drain cannot reach
 
 
@@ -65,7 +64,8 @@ class Mixing:
 
 class World:
     def __init__(self, deck: Deck, clock: Clock, seed: int = 0, full_ul: float = 1000.0,
-                 stroke_mm: float = 30.0, speed_mm_s: float = 15.0, eject_stroke_mm: float = 50.0) -> None:
+                 stroke_mm: float = 30.0, speed_mm_s: float = 15.0, eject_stroke_mm: float = 50.0,
+                 pump_ul_s: float = 4000.0) -> None:
         self.deck = deck
         self.clock = clock
         self.rng = np.random.default_rng(seed)
@@ -80,6 +80,7 @@ class World:
         self.mixing: dict[str, Mixing] = {}
         self._drain = self._rinse = False
         self._pump_t = 0.0
+        self.pump_ul_s = pump_ul_s
         self.log: list[dict] = []  # what physically happened, for tests and the twin
 
     # ----------------------------------------------------------------- geometry
@@ -133,12 +134,12 @@ class World:
                 dt = now - self._pump_t
                 if self._drain and dt > 0:
                     self._settle(vessel)
-                    vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_RESIDUAL_UL, PUMP_UL_S * dt)))
+                    vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_RESIDUAL_UL, self.pump_ul_s * dt)))
                     self._disturb(vessel)
                 if self._rinse and dt > 0:
                     self._settle(vessel)
                     room = vessel.capacity_ul - vessel.volume_ul
-                    add = {"water": max(0.0, min(room, PUMP_UL_S * dt))}
+                    add = {"water": max(0.0, min(room, self.pump_ul_s * dt))}
                     vessel.add(add)
                     self._disturb(vessel, fresh=add)
             self._drain, self._rinse, self._pump_t = drain, rinse, now

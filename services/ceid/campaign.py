@@ -22,6 +22,9 @@ from .optimiser import WAVELENGTHS, Observation, Optimiser
 from .space import Space
 
 UNIT_UL = 100.0
+DRAIN_S = 2.0  # drain pump on-time that empties the mixing vessel to its residual
+RINSE_STIR_S = 2.0
+BLANK_UL = 1300.0  # water for the blank: the largest formulation's volume
 
 
 class CampaignSpec(Model):
@@ -94,17 +97,20 @@ class Campaign:
 
     # ----------------------------------------------------------------- bench steps
     def _empty_vessel(self) -> None:
-        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
-        lab.pipette.switch("drain", "seconds", 2.0)
-        w.contents.clear()
+        self.lab.pipette.switch("drain", "seconds", DRAIN_S)
+        self.lab.deck.well(self.spec.vessel).contents.clear()
+
+    def _fill_water(self, volume_ul: float) -> None:
+        """Pump water into the (empty) vessel and stir; the tracked deck follows."""
+        lab = self.lab
+        lab.pipette.switch("rinse", "seconds", volume_ul / lab.config.pipette.pump_ul_s)
+        lab.deck.well(self.spec.vessel).add({"water": volume_ul})
+        lab.pipette.stir("seconds", RINSE_STIR_S)
 
     def _rinse(self) -> None:
-        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
         self._empty_vessel()
         if self.spec.rinse_ul > 0:
-            lab.pipette.switch("rinse", "seconds", self.spec.rinse_ul / 4000.0)
-            w.add({"water": self.spec.rinse_ul})
-            lab.pipette.stir("seconds", 2.0)
+            self._fill_water(self.spec.rinse_ul)
             self._empty_vessel()
 
     def prepare_and_measure(self, candidate: tuple[int, ...]) -> list[float]:
@@ -117,13 +123,10 @@ class Campaign:
 
     def references(self) -> None:
         """Dark and blank (water in the vessel) before the first experiment."""
-        lab, w = self.lab, self.lab.deck.well(self.spec.vessel)
         self._empty_vessel()
-        lab.pipette.switch("rinse", "seconds", 1300 / 4000.0)
-        w.add({"water": 1300.0})
-        lab.pipette.stir("seconds", 2.0)
-        lab.sensor.dark(n=self.spec.readings)
-        lab.sensor.blank(n=self.spec.readings)
+        self._fill_water(BLANK_UL)
+        self.lab.sensor.dark(n=self.spec.readings)
+        self.lab.sensor.blank(n=self.spec.readings)
 
     # ----------------------------------------------------------------- the loop
     def run(self) -> list[Trial]:
