@@ -19,7 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.lab import Lab
 
-from tests.conftest import Procs, free_port, wait_for
+from rainbot.up import free_port
+from tests.conftest import Procs, wait_for
 
 
 def main() -> int:

@@ -22,19 +22,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, Campaign, CampaignSpec
     from .shared.lab import Lab
-    from .up import Supervisor, bring_up
+    from .up import Supervisor, bring_up, free_port
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    for old in ("campaign.jsonl",):
-        (out / old).unlink(missing_ok=True)
-    import socket
-
-    with socket.socket() as s:  # a free loopback port for this demo's router
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cfg = sim_config(out / "run", router_port=port, time_scale=args.time_scale, seed=args.seed)
+    (out / "campaign.jsonl").unlink(missing_ok=True)  # a fresh campaign, not a resume
+    cfg = sim_config(out / "run", router_port=free_port(), time_scale=args.time_scale, seed=args.seed)
     cfg_path = out / "bench.toml"
     cfg.save(cfg_path)
     sup = Supervisor(cfg_path, log_dir=out / "logs")
@@ -51,7 +45,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             csv_path, png = camp.write_results()
     finally:
         sup.stop_all()
-    best = min(camp.trials, key=lambda t: t.value)
+    best = camp.best
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
     print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}")

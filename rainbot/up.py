@@ -75,6 +75,13 @@ class Supervisor:
         return [c for c in self.children if c.proc.poll() is not None]
 
 
+def free_port() -> int:
+    """A free TCP port on loopback (for a router of our own)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def port_open(endpoint: str) -> Callable[[], bool]:
     """Ready check for a tcp/host:port endpoint."""
     host, _, port = endpoint.split("/", 1)[1].rpartition(":")

@@ -6,16 +6,15 @@ from pydantic import ValidationError
 
 
 class RainbotError(Exception):
-    """Base error. `code` is machine-readable; `kind` its family; `field` names the input at fault, if any."""
+    """Base error. `kind` is its family, `code` the specific reason (default: the kind); `field` names
+    the input at fault, if any."""
 
-    code = "error"
     kind = "error"
 
     def __init__(self, message: str, *, code: str | None = None, field: str | None = None) -> None:
         super().__init__(message)
         self.message = message
-        if code:
-            self.code = code
+        self.code = code or self.kind
         self.field = field
 
     def __str__(self) -> str:
@@ -25,38 +24,32 @@ class RainbotError(Exception):
 class BadInput(RainbotError):
     """Malformed or out-of-range input from outside (bus, file, serial, HTTP)."""
 
-    code = "bad_input"
     kind = "bad_input"
 
 
 class Refused(RainbotError):
     """A well-formed command that the device's state forbids (not homed, no tip, latched...)."""
 
-    code = "refused"
     kind = "refused"
 
 
 class EStopped(Refused):
     """The service is latched by an e-stop: motion is refused until reset."""
 
-    code = "estopped"
     kind = "estopped"
 
 
 class DeviceError(RainbotError):
     """The device answered with an error or stopped answering."""
 
-    code = "device"
     kind = "device"
 
 
 class CommandTimeout(RainbotError):
-    code = "timeout"
     kind = "timeout"
 
 
 class NotAlive(RainbotError):
-    code = "not_alive"
     kind = "not_alive"
 
 

@@ -174,8 +174,8 @@ class Lab:
         time.sleep(seconds / self.config.time_scale)
 
     # ----------------------------------------------------------------- composite operations
-    def transfer(self, source: str, destination: str, volume_ul: float, **kw: Any) -> dict[str, Any]:
+    def transfer(self, source: str, destination: str, volume_ul: float) -> dict[str, Any]:
         """Move `volume_ul` from one vessel/well to another with a fresh tip (see pipette.transfer)."""
         from ..services.pipette.transfer import transfer
 
-        return transfer(self, source, destination, volume_ul, **kw)
+        return transfer(self, source, destination, volume_ul)

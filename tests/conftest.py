@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,14 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from rainbot.up import free_port, port_open
+
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
@@ -83,14 +78,7 @@ def router(procs: Procs, tmp_path: Path):
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")
 
-    def up() -> bool:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return True
-        except OSError:
-            return False
-
-    wait_for(up, 10, "router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
     return path, cfg
 
 

@@ -18,7 +18,6 @@ from ...shared.model import Model, read_toml, validate
 WL = np.arange(380.0, 1001.0, 2.0)  # nm
 AS7341_CENTERS = [415, 445, 480, 515, 555, 590, 630, 680]
 AS7341_FWHM = [26, 30, 36, 39, 39, 40, 50, 52]
-TCS_CENTERS = {"r": (615, 80), "g": (525, 80), "b": (465, 70)}
 
 
 class Band(Model):
@@ -90,12 +89,6 @@ def as7341_responses() -> np.ndarray:
     rows = [gauss(c, w) for c, w in zip(AS7341_CENTERS, AS7341_FWHM, strict=True)]
     rows.append(np.clip((WL - 400) / 300, 0, 1) * (WL < 720))  # clear
     rows.append(gauss(910, 40))  # NIR
-    return np.array(rows)
-
-
-def tcs_responses() -> np.ndarray:
-    rows = [gauss(*TCS_CENTERS[k]) for k in "rgb"]
-    rows.append(np.clip((WL - 380) / 300, 0, 1) * (WL < 720))  # clear
     return np.array(rows)
 
 

@@ -39,7 +39,7 @@ class CampaignSpec(Model):
     batch: int = Field(4, ge=1, le=48)
     n_init: int = Field(8, ge=1)
     seed: int = 0
-    mode: Literal["auto", "approve"] = "auto"
+    mode: Literal["auto"] = "auto"  # "approve" (operator in the loop) is not built yet: refused, not ignored
     vessel: str = "mix"
     rinse_ul: float = Field(1500.0, ge=0)
     stir_s: float = Field(10.0, ge=0)
@@ -174,6 +174,10 @@ class Campaign:
                                  "spectrum": s, "ts": m.utcnow()})
                 self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
         return self.trials
+
+    @property
+    def best(self) -> Trial:
+        return min(self.trials, key=lambda t: t.value)
 
     def write_results(self) -> tuple[Path, Path | None]:
         csv_path = self.out / "trajectory.csv"

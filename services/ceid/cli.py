@@ -59,6 +59,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(HEADER)
         camp.run()
         csv_path, png = camp.write_results()
-    best = min(camp.trials, key=lambda t: t.value)
+    best = camp.best
     print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
     return 0

@@ -54,7 +54,6 @@ class PipetteService(Service):
         self.tip = False
         self.tip_id = ""
         self.plunger_mm = 0.0
-        self.eject_mm = 0.0
         self.pressed_ul = 0.0  # plunger travel that will draw liquid on release
         self.tip_ul = 0.0
         self.tip_liquid = ""
