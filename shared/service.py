@@ -180,7 +180,6 @@ class Service:
         self.make_safe()
         self.session = open_session(self.config.zenoh)
         s = self.session
-        self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
         self._declared.append(s.declare_queryable(f"{self.keys.root}/{self.name}/cmd/*", self._on_command))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
@@ -189,6 +188,8 @@ class Service:
             t.start()
             self._threads.append(t)
         self.publish_state()
+        # Alive last: a peer that sees the token can immediately query state, commands and e-stop.
+        self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
         log.info("%s: up on %s", self.name, self.keys.root)
 
     def stop(self) -> None:

@@ -113,7 +113,7 @@ def test_long_move_interrupted_by_estop_then_reset_requires_homing(procs, router
     th = threading.Thread(target=lambda: box.setdefault("r", _catch(lambda: lab.gantry.move_to(
         420, 420, 500, speed=5.0))))
     th.start()
-    wait_for(lambda: lab.state("gantry").data["moving"], 5, "moving")
+    wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
     time.sleep(0.2)
     res = lab.estop()
     assert res.acks["gantry"].latched

@@ -89,7 +89,7 @@ def test_estop_during_actuation_drops_every_channel_and_latches(procs, router, l
     th = threading.Thread(target=lambda: box.setdefault("r", _catch(lambda: lab.pipette.switch("stirrer", "seconds",
                                                                                            600))))
     th.start()
-    wait_for(lambda: lab.state("pipette").data["relays"]["5"], 5, "stirrer on")
+    wait_for(lambda: (st := lab.state("pipette")) is not None and st.data["relays"]["5"], 5, "stirrer on")
     res = lab.estop()
     assert "pipette" in res.acks and res.acks["pipette"].latched
     th.join(10)
