@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 
@@ -115,8 +117,9 @@ def test_long_move_interrupted_by_estop_then_reset_requires_homing(procs, router
     th.start()
     wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
     time.sleep(0.2)
-    res = lab.estop()
-    assert res.acks["gantry"].latched
+    out = subprocess.run([sys.executable, "-m", "rainbot", "estop", "--config", str(path)], capture_output=True,
+                         text=True, timeout=30, stdin=subprocess.DEVNULL)
+    assert out.returncode == 0 and "gantry" in out.stdout, out.stdout + out.stderr
     th.join(10)
     assert isinstance(box["r"], EStopped)
     p1 = lab.call("bench", "truth")["position"]
