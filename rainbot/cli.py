@@ -20,6 +20,7 @@ COMMANDS = [
     "rainbot.services.bench.cli",
     "rainbot.services.gantry.cli",
     "rainbot.services.pipette.cli",
+    "rainbot.services.pipette.calibrate",
     "rainbot.services.sensor.cli",
     "rainbot.services.ceid.cli",
     "rainbot.demo",

@@ -108,7 +108,17 @@ class PipetteConfig(Model):
     def _range(self) -> PipetteConfig:
         if self.min_ul >= self.max_ul:
             raise ValueError("min_ul must be below max_ul")
+        for ch, bit in self.bit_map.items():
+            if not 1 <= ch <= self.board_channels or not 0 <= bit <= 7:
+                raise ValueError(f"bit_map: channel {ch} -> bit {bit}: channels are 1..{self.board_channels}, "
+                                 "bits 0..7")
+        if len(set(self.ft245r_bits().values())) != self.board_channels:
+            raise ValueError("bit_map: two channels drive one bit")
         return self
+
+    def ft245r_bits(self) -> dict[int, int]:
+        """Channel -> FT245R data bit: channel n on bit n-1 unless the bit map says otherwise."""
+        return {ch: self.bit_map.get(ch, ch - 1) for ch in range(1, self.board_channels + 1)}
 
     @property
     def full_stroke_s(self) -> float:
@@ -130,6 +140,7 @@ class SimConfig(Model):
     moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
     dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
     tip_blockage: float = Field(0.0, ge=0, lt=1)  # fraction of every aspiration lost (mis-dispense)
+    plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
 
 
 class BenchConfig(Model):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,8 @@ from .bus import open_session
 from .config import BenchConfig
 from .errors import BadInput, EStopped, RainbotError
 from .keys import Keys
+
+SWITCH_INTERVAL_S = 0.0002
 
 log = logging.getLogger("rainbot.service")
 
@@ -176,6 +179,9 @@ class Service:
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
+        # A thread waiting for the GIL waits up to the switch interval (5 ms by default): too coarse for
+        # timed relays and the e-stop path, and x40 simulated time multiplies it.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.open()
         self.make_safe()
         self.session = open_session(self.config.zenoh)

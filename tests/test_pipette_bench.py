@@ -34,6 +34,20 @@ def test_lcus_frames_byte_exact_and_status_query(tmp_path):
         sim.close()
 
 
+def test_ft245r_bit_map_from_config_and_its_validation():
+    from rainbot.services.pipette.relay import make_board
+    from rainbot.shared.config import PipetteConfig
+
+    board = make_board(PipetteConfig(driver="ft245r", board_channels=4, bit_map={1: 3, 4: 0}))
+    assert board.bit_map == {1: 3, 2: 1, 3: 2, 4: 0}
+    assert board.byte_for({1: True, 2: False, 3: True, 4: False}) == 0b1100
+    assert board.byte_for(dict.fromkeys(range(1, 5), False)) == 0
+    with pytest.raises(ValueError, match="two channels drive one bit"):
+        PipetteConfig(driver="ft245r", board_channels=4, bit_map={1: 1})
+    with pytest.raises(ValueError, match=r"bits 0\.\.7"):
+        PipetteConfig(driver="ft245r", bit_map={1: 8})
+
+
 def start_bench(procs, path, lab, services=("gantry", "pipette")):
     procs.rainbot("bench", "--config", str(path), name="bench")
     wait_for(lambda: "bench" in lab.alive(), 20, "bench")
@@ -69,6 +83,7 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
 
     with pytest.raises(Refused, match="no tip to eject"):
         lab.pipette.eject()
+    g = lab.gantry
     tip = lab.deck.next_tip()
     lab.gantry.to_well(tip.labware, tip.name, "bottom")
     lab.pipette.pick_tip(tip.ref)
@@ -78,6 +93,30 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
         lab.pipette.press(1200)
     with pytest.raises(Refused, match="nothing to dispense"):
         lab.pipette.dispense()
+
+    # Bad input and refusals switch no relay: the actuation count and every channel stay as they were.
+    before = lab.state("pipette").data
+    g.to_well("red", "A1", "bottom", offset=10)
+    lab.pipette.press(200)
+    lab.pipette.release(source="red")
+    g.to_well("red", "A1", "above")
+    with pytest.raises(Refused, match="dispense first or force"):
+        lab.pipette.eject()
+    with pytest.raises(Refused, match="cannot dispense 900 uL"):
+        lab.call("pipette", "dispense", volume_ul=900.0)
+    with pytest.raises(BadInput, match="unknown channel role 'heater'"):
+        lab.pipette.switch("heater", "seconds", 1)
+    with pytest.raises(BadInput, match="driven by its own verbs"):
+        lab.pipette.switch("plunger", "on")
+    with pytest.raises(BadInput, match=r"args\.volume_ul"):
+        lab.call("pipette", "press", volume_ul="lots")
+    with pytest.raises(BadInput, match=r"args\.volume_ul"):
+        lab.call("pipette", "press", volume_ul=float("nan"))
+    after = lab.state("pipette").data
+    assert after["actuations"] == before["actuations"] + 2  # only the press and the release
+    assert not any(after["relays"].values())
+    assert after["tip_volume_ul"] == pytest.approx(200) and after["tip_liquid"] == "red"
+    assert lab.call("bench", "truth")["tip"]["liquid"]["red"] == pytest.approx(200, rel=0.03)
 
 
 def test_estop_during_actuation_drops_every_channel_and_latches(procs, router, lab):

@@ -54,6 +54,8 @@ class KlipperSim:
         self._lock = threading.RLock()
         self._cut = threading.Event()  # set by an emergency stop: abandons waits
         self.on_state: Callable[[str], None] | None = None  # async "// Klipper state" lines
+        # Called before each line: the world sees every resting position (a tip pressed on, then lifted).
+        self.on_line: Callable[[], None] | None = None
         self.halted_at: tuple[float, float, float] | None = None
 
     # ----------------------------------------------------------------- toolhead
@@ -101,6 +103,8 @@ class KlipperSim:
     # ----------------------------------------------------------------- G-code
     def execute(self, line: str) -> list[str]:
         """Answer one line exactly as klippy's tty does: info lines, maybe `!! msg`, then `ok`."""
+        if self.on_line:
+            self.on_line()
         raw = line.split(";", 1)[0].strip()
         raw = _N_PREFIX.sub("", raw)
         if not raw:

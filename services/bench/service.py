@@ -10,11 +10,19 @@ from pydantic import Field
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.deck import load_deck
+from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
 from .clock import Clock
 from .klipper_sim import KlipperPty, KlipperSim
 from .relay_sim import LcusSim
 from .world import World
+
+SIM_WATER_MG_UL = 0.99820  # the simulated liquids weigh as water at 20 C
+BALANCE_READABILITY_MG = 0.01
+
+
+class Weigh(m.Args):
+    vessel: str = Field(description="the labware on the balance")
 
 
 class Inject(m.Args):
@@ -31,7 +39,8 @@ class BenchService(Service):
         self.deck = load_deck(config.path(config.deck), config.gantry.limits)
         pc = config.pipette
         self.world = World(self.deck, self.clock, seed=config.sim.seed, full_ul=1000.0,
-                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s, eject_stroke_mm=pc.eject_stroke_mm,
+                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s * (1 + config.sim.plunger_speed_error),
+                           eject_stroke_mm=pc.eject_stroke_mm,
                            pump_ul_s=pc.pump_ul_s)
         self.world.tip_blockage = config.sim.tip_blockage
         self.run_dir = config.path(config.sim.run_dir)
@@ -43,6 +52,7 @@ class BenchService(Service):
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.printer = KlipperSim(self.config.gantry.limits, self.clock)
         self.world.position = self.printer.position
+        self.printer.on_line = self.world.tick
         self.devices.append(KlipperPty(self.printer, self.run_dir / "klipper"))
         self.ports["klipper"] = str(self.run_dir / "klipper")
         if self.config.sim.moonraker_port is not None:
@@ -91,6 +101,16 @@ class BenchService(Service):
     def truth(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """The world's true state: every vessel's contents, the tip, the printer's live position."""
         return self.world.truth()
+
+    @command("weigh", Weigh, motion=False)
+    def weigh(self, args: Weigh, ctx: Context) -> dict[str, Any]:
+        """A simulated analytical balance under one vessel: the true liquid mass, to 0.01 mg."""
+        if args.vessel not in self.deck.wells:
+            raise BadInput(f"args.vessel: unknown labware {args.vessel!r}", field="args.vessel")
+        with self.world.lock:
+            ul = sum(w.volume_ul for w in self.deck.wells[args.vessel].values())
+        mg = round(ul * SIM_WATER_MG_UL / BALANCE_READABILITY_MG) * BALANCE_READABILITY_MG
+        return {"mass_mg": round(mg, 2)}
 
     @command("inject", Inject, motion=False)
     def inject(self, args: Inject, ctx: Context) -> dict[str, Any]:

@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...shared.config import PipetteConfig
+from ...shared.config import CalibrationPoint, PipetteConfig
 from ...shared.errors import BadInput
+
+
+def calibration_factor(points: list[CalibrationPoint], volume_ul: float) -> float:
+    """The time multiplier at a volume: piecewise linear, flat beyond the ends, 1 without points."""
+    pts = sorted(points, key=lambda p: p.nominal_ul)
+    if not pts:
+        return 1.0
+    return float(np.interp(volume_ul, [p.nominal_ul for p in pts], [p.factor for p in pts]))
 
 
 class PlungerModel:
@@ -14,11 +22,7 @@ class PlungerModel:
         self.full_ul = full_ul or cfg.max_ul  # volume of a full stroke
 
     def factor(self, volume_ul: float) -> float:
-        """The calibration's time multiplier at this volume (piecewise linear; 1 without calibration)."""
-        pts = sorted(self.cfg.calibration, key=lambda p: p.nominal_ul)
-        if not pts:
-            return 1.0
-        return float(np.interp(volume_ul, [p.nominal_ul for p in pts], [p.factor for p in pts]))
+        return calibration_factor(self.cfg.calibration, volume_ul)
 
     def check(self, volume_ul: float, field: str = "args.volume_ul") -> None:
         if not self.cfg.min_ul <= volume_ul <= self.cfg.max_ul:

@@ -141,5 +141,5 @@ class Ft245rBoard(RelayBoard):
 
 def make_board(cfg) -> RelayBoard:  # cfg: PipetteConfig
     if cfg.driver == "ft245r":
-        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.bit_map or None)
+        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.ft245r_bits())
     return LcusBoard(cfg.port, cfg.board_channels)

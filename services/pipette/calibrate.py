@@ -1,0 +1,131 @@
+"""`rainbot-svc calibrate gravimetric`: statistics from a readings file, or the whole procedure on a simulated bench."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from ...shared.errors import BadInput
+from . import gravimetric as g
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ...cli import add_config
+
+    cal = sub.add_parser("calibrate", help="pipette calibration")
+    kinds = cal.add_subparsers(dest="kind", metavar="KIND", required=True)
+    p = kinds.add_parser("gravimetric", help="accuracy and precision from weighed dispenses; fits the time correction",
+                         description="Give READINGS.csv (header volume_ul,mass_mg, one row per weighed dispense), "
+                         "or --simulate to run the procedure on a simulated bench and weigh on its balance.")
+    p.add_argument("readings", nargs="?", help="CSV with the header volume_ul,mass_mg")
+    p.add_argument("--simulate", action="store_true", help="dispense onto the simulated bench's balance vessel")
+    dens = p.add_mutually_exclusive_group()
+    dens.add_argument("--density", type=float, help=f"mg/uL (default {g.DEFAULT_DENSITY}, or from --temperature)")
+    dens.add_argument("--temperature", type=float, help="water temperature in C; the density is computed from it")
+    p.add_argument("--out", help="write the statistics as CSV here")
+    add_config(p)
+    p.add_argument("--write-config", action="store_true",
+                   help="write the fitted correction into the bench config given by --config")
+    p.add_argument("--volumes", default="200,500,1000", help="with --simulate: nominal volumes in uL")
+    p.add_argument("--replicates", type=int, default=10, help="with --simulate: dispenses per volume")
+    p.add_argument("--time-scale", type=float, default=10.0, help="with --simulate: simulated seconds per second")
+    p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
+    p.add_argument("--speed-error", type=float, default=0.0,
+                   help="with --simulate: the simulated plunger's speed error (fraction, e.g. -0.02)")
+    p.set_defaults(func=cmd_gravimetric)
+
+
+def cmd_gravimetric(args: argparse.Namespace) -> int:
+    from ...shared.config import load_config
+
+    if args.simulate == bool(args.readings):
+        raise BadInput("give READINGS.csv or --simulate (one of them)", field="readings")
+    if args.write_config and not args.config:
+        raise BadInput("--write-config needs --config BENCH.toml (the file to update)", field="config")
+    cfg = load_config(args.config) if args.config else None
+    if args.density is not None:
+        density = args.density
+    elif args.temperature is not None or args.simulate:  # the simulated bench's water is at 20 C
+        density = g.water_density(args.temperature if args.temperature is not None else 20.0)
+    else:
+        density = g.DEFAULT_DENSITY
+    if args.simulate:
+        volumes = _volumes(args.volumes)
+        if args.replicates < 2:
+            raise BadInput(f"--replicates: at least 2 are needed for a sample SD, got {args.replicates}",
+                           field="replicates")
+        out_dir = Path(tempfile.mkdtemp(prefix="rainbot-gravimetric-"))
+        readings = simulate(out_dir, volumes, args.replicates, args.time_scale, args.seed, args.speed_error,
+                            calibration=cfg.pipette.calibration if cfg else None)
+        path = out_dir / "readings.csv"
+        g.write_readings(readings, path)
+        print(f"simulated bench: {len(readings)} dispenses weighed; readings in {path}")
+    else:
+        readings = g.read_readings(args.readings)
+    prior = cfg.pipette.calibration if cfg else []
+    stats = g.summarise(readings, density, prior)
+    print(f"density {density:.5f} mg/uL")
+    print(g.table(stats))
+    if args.out:
+        g.write_stats(stats, args.out)
+        print(f"statistics written to {args.out}")
+    points = g.fit_calibration(stats)
+    print("fitted time correction: " + ", ".join(f"{p.nominal_ul:g} uL x{p.factor:.5f}" for p in points))
+    if args.write_config:
+        cfg.pipette.calibration = points
+        cfg.save(args.config)
+        print(f"written to {args.config} [pipette].calibration")
+    return 0
+
+
+def _volumes(text: str) -> list[float]:
+    try:
+        vols = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise BadInput(f"--volumes: {text!r} is not a comma-separated list of numbers", field="volumes") from None
+    if not vols or any(not v > 0 for v in vols):
+        raise BadInput(f"--volumes: need one or more volumes > 0, got {text!r}", field="volumes")
+    return vols
+
+
+def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "water",
+                    vessel: str = "balance") -> list[tuple[float, float]]:
+    """The procedure: tare, dispense `source` into the weighing vessel, read the increase, per replicate."""
+    readings = []
+    lab.gantry.home()
+    for v in volumes:
+        for _ in range(replicates):
+            before = lab.call("bench", "weigh", vessel=vessel)["mass_mg"]
+            lab.transfer(source, vessel, v)
+            after = lab.call("bench", "weigh", vessel=vessel)["mass_mg"]
+            readings.append((v, round(after - before, 2)))
+    return readings
+
+
+def simulate(out_dir: Path, volumes: list[float], replicates: int, time_scale: float, seed: int,
+             speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
+    """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
+    from ...shared.lab import Lab
+    from ...up import Supervisor, bring_up, free_port
+    from ..bench.simconfig import sim_config
+
+    cfg = sim_config(out_dir / "run", router_port=free_port(), time_scale=time_scale, seed=seed,
+                     services=["gantry", "pipette"])
+    cfg.sim.plunger_speed_error = speed_error
+    if calibration:
+        cfg.pipette.calibration = list(calibration)
+    need = sum(volumes) * replicates
+    cfg_path = out_dir / "bench.toml"
+    cfg.save(cfg_path)
+    sup = Supervisor(cfg_path, log_dir=out_dir / "logs")
+    try:
+        bring_up(cfg, cfg_path, sup, sim=True)
+        with Lab.connect(cfg) as lab:
+            water = lab.deck.well("water")
+            if water.volume_ul < need + 2000:
+                raise BadInput(f"--volumes/--replicates: {need:.0f} uL is more water than the deck holds "
+                               f"({water.volume_ul:.0f} uL)", field="replicates")
+            return weigh_dispenses(lab, volumes, replicates)
+    finally:
+        sup.stop_all()

@@ -1,0 +1,102 @@
+"""Gravimetric calibration: statistics against an independent computation, bad files, the simulated procedure."""
+
+from __future__ import annotations
+
+import csv
+import statistics
+import subprocess
+import sys
+
+import pytest
+from rainbot.services.bench.simconfig import sim_config
+from rainbot.services.pipette.gravimetric import water_density
+from rainbot.shared.config import load_config
+
+READINGS = {200.0: [199.1, 199.6, 200.3, 198.9], 500.0: [497.2, 498.8, 498.1], 1000.0: [995.0, 997.5]}
+
+
+def _calibrate(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", "calibrate", "gravimetric", *args], capture_output=True,
+                          text=True, timeout=300, stdin=subprocess.DEVNULL, cwd=cwd)
+
+
+def _write(path, rows, header="volume_ul,mass_mg"):
+    path.write_text(header + "\n" + "".join(f"{a},{b}\n" for a, b in rows))
+    return path
+
+
+def test_statistics_match_an_independent_computation_and_config_is_written(tmp_path):
+    rows = [(v, m) for v, ms in READINGS.items() for m in ms]
+    readings = _write(tmp_path / "r.csv", rows)
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run").save(bench)
+    out = _calibrate(str(readings), "--temperature", "22.5", "--out", str(tmp_path / "stats.csv"),
+                     "--config", str(bench), "--write-config")
+    assert out.returncode == 0, out.stderr
+    rho = 0.997655  # water at 22.5 C, from the CRC table
+    assert water_density(22.5) == pytest.approx(rho, abs=2e-5)
+    got = {float(r["nominal_ul"]): r for r in csv.DictReader((tmp_path / "stats.csv").read_text().splitlines())}
+    assert sorted(got) == sorted(READINGS)
+    for v, ms in READINGS.items():
+        r = got[v]
+        mean, sd = statistics.fmean(ms), statistics.stdev(ms)
+        assert int(r["n"]) == len(ms)
+        assert float(r["mean_mg"]) == pytest.approx(mean, rel=1e-5)
+        assert float(r["sd_mg"]) == pytest.approx(sd, rel=1e-5)
+        assert float(r["cv_pct"]) == pytest.approx(100 * sd / mean, rel=1e-5)
+        assert float(r["mean_ul"]) == pytest.approx(mean / rho, rel=3e-5)
+        assert float(r["error_ul"]) == pytest.approx(mean / rho - v, abs=0.02)
+        assert float(r["error_pct"]) == pytest.approx(100 * (mean / rho - v) / v, abs=0.005)
+    cal = {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration}
+    assert cal == {v: pytest.approx(v / (statistics.fmean(ms) / rho), abs=1e-4) for v, ms in READINGS.items()}
+    assert "CV %" in out.stdout and "written to" in out.stdout
+
+    # Readings taken with that calibration in effect compose with it: a perfect run keeps the factors.
+    perfect = _write(tmp_path / "p.csv", [(v, v * 0.998) for v in READINGS for _ in range(2)])
+    again = _calibrate(str(perfect), "--config", str(bench), "--write-config")
+    assert again.returncode == 0, again.stderr
+    assert {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration} == pytest.approx(cal, abs=1e-4)
+
+
+@pytest.mark.parametrize("content, match", [
+    ("volume,mass\n200,199\n200,200\n", "line 1: the header must be exactly 'volume_ul,mass_mg'"),
+    ("volume_ul,mass_mg\n200,199\n200,abc\n", "line 3: mass_mg: 'abc' is not a number"),
+    ("volume_ul,mass_mg\n200,199\n200,nan\n", "line 3: mass_mg: must be a finite number > 0"),
+    ("volume_ul,mass_mg\n-200,199\n200,200\n", "line 2: volume_ul: must be a finite number > 0"),
+    ("volume_ul,mass_mg\n200,199,1\n", "line 2: expected 2 fields"),
+    ("volume_ul,mass_mg\n200,199\n200,200\n500,498\n", "fewer than 2 replicates for 500 uL"),
+    ("volume_ul,mass_mg\n", "no readings below the header"),
+    ("volume_ul,mass_mg\n200,100\n200,101\n", "fitted time factor 1.986 is outside 0.5-1.5"),
+])
+def test_bad_readings_files_name_the_line_and_field_and_change_nothing(tmp_path, content, match):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(content)
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run").save(bench)
+    before = bench.read_bytes()
+    out = _calibrate(str(bad), "--config", str(bench), "--write-config", "--out", str(tmp_path / "s.csv"))
+    assert out.returncode == 2
+    assert match in out.stderr, out.stderr
+    assert bench.read_bytes() == before
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    assert "give READINGS.csv or --simulate" in _calibrate().stderr
+    assert "outside 0-40 C" in _calibrate(str(tmp_path / "x.csv"), "--temperature", "80").stderr
+    assert "cannot read the readings file" in _calibrate(str(tmp_path / "missing.csv")).stderr
+
+
+def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_path):
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run").save(bench)
+    out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3", "--time-scale", "40",
+                     "--speed-error", "-0.05", "--out", str(tmp_path / "stats.csv"), "--config", str(bench),
+                     "--write-config")
+    assert out.returncode == 0, out.stdout + out.stderr
+    stats = {float(r["nominal_ul"]): r for r in csv.DictReader((tmp_path / "stats.csv").read_text().splitlines())}
+    for v in (500.0, 1000.0):
+        assert int(stats[v]["n"]) == 3
+        assert float(stats[v]["error_pct"]) == pytest.approx(-5.0, abs=1.0)  # the slow plunger delivers 5 % less
+        assert float(stats[v]["cv_pct"]) < 1.0
+    cal = {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration}
+    assert cal[1000.0] == pytest.approx(1 / 0.95, abs=0.01)
