@@ -104,16 +104,29 @@ class SimSensor:
         # K: a blank at the reference settings reads `ref_counts` in every channel.
         self.k = ref_counts / blank
 
+    def expected(self, transmission: np.ndarray | None) -> np.ndarray:
+        """Mean signal per channel at the reference settings, without dark (None: the light is off)."""
+        if transmission is None:
+            return np.zeros(len(self.responses))
+        return self.optics.channel_signal(transmission, self.responses) * self.k
+
+    def observe(self, mean_ref: np.ndarray, t_ratio: float, gain_ratio: float, full_scale: float) -> np.ndarray:
+        """Counts for signals given at the reference settings: scaled, dark added, shot and read noise, clipped."""
+        n = self.optics.spec.noise
+        mean = np.asarray(mean_ref, dtype=float) * t_ratio * gain_ratio
+        noisy = mean + n.dark_counts * t_ratio + self.rng.normal(0, 1, mean.shape) * np.sqrt(
+            n.read_noise**2 + n.shot_factor**2 * np.maximum(mean, 0))
+        return np.clip(np.round(noisy), 0, full_scale)
+
     def counts(self, transmission: np.ndarray | None, t_int_ms: float, gain: float, full_scale: float,
                ref_t_ms: float, ref_gain: float) -> np.ndarray:
         """transmission None: the LED is off (dark)."""
-        if transmission is None:
-            sig = np.zeros(len(self.responses))
-        else:
-            sig = self.optics.channel_signal(transmission, self.responses) * self.k
-        mean = sig * (t_int_ms / ref_t_ms) * (gain / ref_gain)
-        n = self.optics.spec.noise
-        dark = n.dark_counts * (t_int_ms / ref_t_ms)
-        noisy = mean + dark + self.rng.normal(0, 1, mean.shape) * np.sqrt(
-            n.read_noise**2 + n.shot_factor**2 * np.maximum(mean, 0))
-        return np.clip(np.round(noisy), 0, full_scale)
+        return self.observe(self.expected(transmission), t_int_ms / ref_t_ms, gain / ref_gain, full_scale)
+
+
+def tcs34725_responses() -> np.ndarray:
+    """R, G, B and clear of the TCS34725 (Gaussian approximations of the datasheet's curves; IR-blocked)."""
+    ir_cut = 1.0 / (1.0 + np.exp((WL - 680.0) / 12.0))
+    rows = [gauss(615, 70) * ir_cut, gauss(525, 80) * ir_cut, gauss(465, 60) * ir_cut,
+            np.clip((WL - 380) / 200, 0, 1) * ir_cut]
+    return np.array(rows)

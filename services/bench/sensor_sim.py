@@ -6,9 +6,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ...shared.config import BenchConfig
 from ..sensor.bridge_protocol import GAINS, BridgeReading, format_reading
-from .optics import Optics, SimSensor, as7341_responses, load_optics
+from .gy33_sim import Gy33Sim
+from .optics import Optics, SimSensor, as7341_responses, load_optics, tcs34725_responses
 from .pty import PtyDevice
 from .world import World
 
@@ -19,6 +22,7 @@ REF_GAIN = 128.0
 class As7341BridgeSim:
     def __init__(self, path: str | Path, world: World, optics: Optics) -> None:
         self.world = world
+        self.optics = optics
         self.sensor = SimSensor(optics, as7341_responses(), world.rng)
         self.atime, self.astep, self.gain_index = 100, 999, 8
         self.led = True
@@ -68,12 +72,7 @@ class As7341BridgeSim:
 
     def reading(self) -> BridgeReading:
         w = self.world
-        vessel = w.deck.sensor_vessel()
-        trans = None
-        if self.led:
-            contents = w.seen_contents(vessel) if vessel is not None else {}
-            dyes = {k: (v.dye, v.stock) for k, v in w.deck.spec.liquids.items()}
-            trans = self.sensor.optics.transmission(contents, dyes)
+        trans = vessel_transmission(w, self.optics) if self.led else None
         with w.lock:
             counts = self.sensor.counts(trans, self.integration_ms(), GAINS[self.gain_index],
                                         min(65535, (self.atime + 1) * (self.astep + 1)), REF_T_MS, REF_GAIN)
@@ -97,8 +96,23 @@ class As7341BridgeSim:
         self.pty.close()
 
 
+def vessel_transmission(world: World, optics: Optics) -> np.ndarray:
+    """The transmission spectrum of the sensor's vessel as its light path sees it now (mid-mixing too)."""
+    vessel = world.deck.sensor_vessel()
+    contents = world.seen_contents(vessel) if vessel is not None else {}
+    dyes = {k: (v.dye, v.stock) for k, v in world.deck.spec.liquids.items()}
+    return optics.transmission(contents, dyes)
+
+
 def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
+    """The sensors the bench config names: an AS7341 bridge and a GY-33, each on its own pty."""
     optics = Optics(load_optics(config.path(config.sim.dyes) if config.sim.dyes else None))
     run = config.path(config.sim.run_dir)
-    return {"as7341": As7341BridgeSim(run / "as7341", world, optics)}
+    out: dict[str, Any] = {}
+    if config.sensor.as7341_port:
+        out["as7341"] = As7341BridgeSim(run / "as7341", world, optics)
+    if config.sensor.gy33_port:
+        out["gy33"] = Gy33Sim(run / "gy33", lambda: vessel_transmission(world, optics),
+                              SimSensor(optics, tcs34725_responses(), world.rng), world.clock)
+    return out
 

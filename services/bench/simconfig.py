@@ -39,4 +39,6 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: floa
 def sim_ports(cfg: BenchConfig) -> list[str]:
     """The pty paths the bench creates, so a supervisor can wait for them."""
     run = cfg.path(cfg.sim.run_dir)
-    return [str(run / n) for n in ("klipper", "relay", "as7341")]
+    names = ["klipper", "relay"] + [n for n, port in (("as7341", cfg.sensor.as7341_port),
+                                                       ("gy33", cfg.sensor.gy33_port)) if port]
+    return [str(run / n) for n in names]

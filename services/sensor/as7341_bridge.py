@@ -3,24 +3,24 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 
 import serial
 
 from ...shared.errors import DeviceError
 from ...shared.serialport import open_serial
-from .bridge_protocol import BridgeReading, FrameError, parse_reading
+from .bridge_protocol import FrameError, parse_reading
+from .driver import SensorDriver
 
 
-class As7341Bridge:
+class As7341Bridge(SensorDriver):
+    name = "as7341"
+
     def __init__(self, port: str, baudrate: int = 115200, open_timeout: float = 10.0) -> None:
+        super().__init__()
         self.port = port
         self.baudrate = baudrate
         self.open_timeout = open_timeout
         self._ser: serial.Serial | None = None
-        self.bad_frames = 0
-        self.last_error: str | None = None
-        self.on_reading: Callable[[BridgeReading], None] | None = None
         self._acks: list[str] = []
         self._ack = threading.Condition()
         self._stop = threading.Event()
@@ -30,6 +30,12 @@ class As7341Bridge:
         self._ser = open_serial(self.port, self.baudrate, "AS7341 bridge", open_timeout=self.open_timeout)
         self._thread = threading.Thread(target=self._reader, name="as7341-reader", daemon=True)
         self._thread.start()
+
+    def light(self, on: bool) -> None:
+        self.command(f"LED {int(on)}")
+
+    def stream(self, on: bool) -> None:
+        self.command(f"STREAM {int(on)}", timeout=2.0 if on else 0.5)
 
     def close(self) -> None:
         self._stop.set()
@@ -80,5 +86,4 @@ class As7341Bridge:
                 self.bad_frames += 1
                 self.last_error = str(exc)
                 continue
-            if self.on_reading:
-                self.on_reading(reading)
+            self._emit(reading.reading())

@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import reduce
 
+from .reading import Reading
+
 CHANNELS = ["f1", "f2", "f3", "f4", "f5", "f6", "f7", "f8", "clear", "nir"]
 WAVELENGTHS = [415, 445, 480, 515, 555, 590, 630, 680]
 GAINS = [0.5, 1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
@@ -42,6 +44,10 @@ class BridgeReading:
     @property
     def full_scale(self) -> int:
         return min(65535, (self.atime + 1) * (self.astep + 1))
+
+    def reading(self) -> Reading:
+        return Reading("as7341", self.seq, tuple(CHANNELS), tuple(WAVELENGTHS), self.counts, self.integration_ms,
+                       self.gain, self.full_scale)
 
 
 def checksum(body: str) -> str:

@@ -2,11 +2,40 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from ...shared.errors import Refused
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One reading of any sensor: raw counts per channel with the settings that produced them."""
+
+    sensor: str  # as7341 | gy33 | tcs34725
+    seq: int
+    channels: tuple[str, ...]  # the spectral channels first, then clear (and NIR)
+    wavelengths: tuple[int, ...]  # nominal centre of each spectral channel, nm
+    counts: tuple[int, ...]
+    integration_ms: float
+    gain: float
+    full_scale: int
+
+    @property
+    def spectral(self) -> tuple[int, ...]:
+        return self.counts[: len(self.wavelengths)]
+
+    @property
+    def clear(self) -> int | None:
+        return self.counts[self.channels.index("clear")] if "clear" in self.channels else None
+
+    @property
+    def saturated(self) -> list[str]:
+        """Spectral or clear channels at the sensor's full scale (their light is unknown)."""
+        n = len(self.wavelengths) + (1 if "clear" in self.channels else 0)
+        return [ch for ch, c in zip(self.channels[:n], self.counts[:n], strict=True) if c >= self.full_scale]
 
 Normalisation = Literal["blank", "max", "sum", "l2", "clear"]
 

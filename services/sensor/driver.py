@@ -1,0 +1,74 @@
+"""What every colour-sensor driver offers the sensor service: readings pushed, the light switched."""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+
+from ...shared.errors import DeviceError
+from .reading import Reading
+
+
+class SensorDriver(ABC):
+    name: str = "sensor"
+
+    def __init__(self) -> None:
+        self.on_reading: Callable[[Reading], None] | None = None
+        self.bad_frames = 0
+        self.last_error: str | None = None
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    @abstractmethod
+    def light(self, on: bool) -> None:
+        """The sensor's illumination (off for a dark reference)."""
+
+    @abstractmethod
+    def stream(self, on: bool) -> None:
+        """Push readings to `on_reading` at the sensor's own rate."""
+
+    def _emit(self, r: Reading) -> None:
+        if self.on_reading:
+            self.on_reading(r)
+
+
+class PolledSensor(SensorDriver):
+    """An I2C chip has no stream of its own: a thread reads it back to back while streaming is on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._streaming = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @abstractmethod
+    def read(self) -> Reading:
+        """One complete reading (waits for the integration)."""
+
+    def stream(self, on: bool) -> None:
+        if on and self._thread is None:
+            self._thread = threading.Thread(target=self._poll, name=f"{self.name}-poll", daemon=True)
+            self._thread.start()
+        (self._streaming.set if on else self._streaming.clear)()
+
+    def _poll(self) -> None:
+        while not self._stop.is_set():
+            if not self._streaming.wait(0.1):
+                continue
+            try:
+                self._emit(self.read())
+            except (DeviceError, OSError) as exc:  # counted and reported; the next read retries
+                self.bad_frames += 1
+                self.last_error = str(exc)
+                self._stop.wait(0.2)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+            self._thread = None
