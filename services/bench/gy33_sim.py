@@ -25,6 +25,8 @@ class Gy33Sim:
         self.mode: int | None = None  # CONTINUOUS_RAW / CONTINUOUS_RGB while streaming
         self.white: np.ndarray | None = None
         self.bad_commands = 0
+        self.silent = False  # injected: the module stops sending
+        self.corrupt = 0  # injected: this many next frames go out with a wrong checksum
         self.commands: list[int] = []  # every valid command byte, for tests
         self._buf = bytearray()
         self._stop = threading.Event()
@@ -81,10 +83,18 @@ class Gy33Sim:
         rgb = np.clip(np.round(np.array([r, g, b]) / white * 255), 0, 255).astype(int)
         return p.frame(p.RGB, bytes(int(v) for v in rgb))
 
+    def _write(self, data: bytes) -> None:
+        if self.silent:
+            return
+        if self.corrupt > 0:
+            self.corrupt -= 1
+            data = data[:-1] + bytes([(data[-1] + 1) & 0xFF])
+        self.pty.write(data)
+
     def _send(self, kind: int) -> None:
         with self._lock:
             self.clock.sleep(self.integration_ms / 1000)
-            self.pty.write(self.frame(kind))
+            self._write(self.frame(kind))
 
     def _stream(self) -> None:
         while not self._stop.is_set():
@@ -95,7 +105,7 @@ class Gy33Sim:
             with self._lock:
                 self.clock.sleep(max(self.integration_ms, 100.0) / 1000, self._stop)  # ~10 Hz at most
                 if self.mode == mode:
-                    self.pty.write(self.frame(p.RAW if mode == p.CONTINUOUS_RAW else p.RGB))
+                    self._write(self.frame(p.RAW if mode == p.CONTINUOUS_RAW else p.RGB))
 
     def close(self) -> None:
         self._stop.set()

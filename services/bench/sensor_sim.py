@@ -27,6 +27,8 @@ class As7341BridgeSim:
         self.atime, self.astep, self.gain_index = 100, 999, 8
         self.led = True
         self.streaming = False
+        self.silent = False  # injected: the bridge stops answering
+        self.corrupt = 0  # injected: this many next lines go out with a wrong checksum
         self.seq = 0
         self._buf = b""
         self._stop = threading.Event()
@@ -38,6 +40,11 @@ class As7341BridgeSim:
         return (self.atime + 1) * (self.astep + 1) * 2.78e-3
 
     def _reply(self, text: str) -> None:
+        if self.silent:
+            return
+        if self.corrupt > 0 and text.startswith("AS7341"):
+            self.corrupt -= 1
+            text = text[:-2] + ("00" if text[-2:] != "00" else "11")
         self.pty.write((text + "\r\n").encode())
 
     def _on_bytes(self, data: bytes) -> None:

@@ -26,7 +26,12 @@ class Weigh(m.Args):
 
 
 class Inject(m.Args):
-    tip_blockage: float = Field(ge=0, lt=1, description="fraction of every aspiration lost")
+    """Faults for tests and demos; each field left out is left as it is."""
+
+    tip_blockage: float | None = Field(None, ge=0, lt=1, description="fraction of every aspiration lost")
+    as7341_gain_index: int | None = Field(None, ge=0, le=10, description="the bridge's gain (10 = 512x saturates)")
+    sensors_silent: bool | None = Field(None, description="every simulated sensor stops sending")
+    corrupt_lines: int | None = Field(None, ge=0, le=1000, description="next N sensor lines/frames corrupted")
 
 
 class BenchService(Service):
@@ -47,6 +52,7 @@ class BenchService(Service):
         self.devices: list[Any] = []
         self.ports: dict[str, str] = {}
         self._ticker_stop = threading.Event()
+        self.sensors: dict[str, Any] = {}
 
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -72,7 +78,8 @@ class BenchService(Service):
     def _open_sensors(self) -> None:
         from .sensor_sim import open_sensor_sims
 
-        for name, dev in open_sensor_sims(self.config, self.world).items():
+        self.sensors = open_sensor_sims(self.config, self.world)
+        for name, dev in self.sensors.items():
             self.devices.append(dev)
             self.ports[name] = str(dev.pty.path)
 
@@ -114,6 +121,15 @@ class BenchService(Service):
 
     @command("inject", Inject, motion=False)
     def inject(self, args: Inject, ctx: Context) -> dict[str, Any]:
-        """Fault injection for tests and demos (e.g. a partly blocked tip)."""
-        self.world.tip_blockage = args.tip_blockage
-        return {"tip_blockage": self.world.tip_blockage}
+        """Fault injection for tests and demos (a partly blocked tip, a saturating or silent sensor)."""
+        if args.tip_blockage is not None:
+            self.world.tip_blockage = args.tip_blockage
+        for dev in self.sensors.values():
+            if args.sensors_silent is not None:
+                dev.silent = args.sensors_silent
+            if args.corrupt_lines is not None:
+                dev.corrupt = args.corrupt_lines
+        if args.as7341_gain_index is not None and "as7341" in self.sensors:
+            self.sensors["as7341"].gain_index = args.as7341_gain_index
+        return {"tip_blockage": self.world.tip_blockage,
+                "sensors": {n: {"silent": d.silent, "corrupt": d.corrupt} for n, d in self.sensors.items()}}

@@ -137,11 +137,8 @@ class World:
                     vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_RESIDUAL_UL, self.pump_ul_s * dt)))
                     self._disturb(vessel)
                 if self._rinse and dt > 0:
-                    self._settle(vessel)
                     room = vessel.capacity_ul - vessel.volume_ul
-                    add = {"water": max(0.0, min(room, self.pump_ul_s * dt))}
-                    vessel.add(add)
-                    self._disturb(vessel, fresh=add)
+                    self.add(vessel, {"water": max(0.0, min(room, self.pump_ul_s * dt))})
             self._drain, self._rinse, self._pump_t = drain, rinse, now
 
     def set_stirrer(self, on: bool) -> None:
@@ -185,9 +182,7 @@ class World:
             if well is None:
                 self.log.append({"t": self.clock.now(), "kind": "spill", "ul": out})
                 return
-            self._settle(well)
-            well.add(parts)
-            self._disturb(well, fresh=parts)
+            self.add(well, parts)
             self.log.append({"t": self.clock.now(), "kind": "dispense", "into": well.ref, "ul": out})
 
     def _drop_tip(self) -> None:
@@ -202,6 +197,13 @@ class World:
     # ----------------------------------------------------------------- mixing (for the optics)
     def mixing_time_s(self) -> float:
         return 3.0 if self.stirring else 60.0
+
+    def add(self, well: Well, parts: dict[str, float]) -> None:
+        """Liquid arrives in a vessel: true contents at once, the sensor's view as it mixes in."""
+        with self.lock:
+            self._settle(well)
+            well.add(parts)
+            self._disturb(well, fresh=parts)
 
     def _settle(self, well: Well) -> None:
         mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))

@@ -34,6 +34,7 @@ class Tcs34725(PolledSensor):
                            field="gain_index")
         self.gain_index = gain_index
         self.seq = 0
+        self._led_bits = 0
 
     @staticmethod
     def atime_for(integration_ms: float) -> int:
@@ -74,9 +75,13 @@ class Tcs34725(PolledSensor):
 
     def light(self, on: bool) -> None:
         # The breakout's LED pin wired to INT (Adafruit's scheme): enabling the interrupt turns the LED off.
-        self._w(ENABLE, PON | AEN | (0 if on else AIEN))
+        self._led_bits = 0 if on else AIEN
+        self._w(ENABLE, PON | AEN | self._led_bits)
 
     def read(self) -> Reading:
+        # AVALID stays set once any cycle completed: restart the ADC so this reading is one fresh integration.
+        self._w(ENABLE, PON | self._led_bits)
+        self._w(ENABLE, PON | AEN | self._led_bits)
         deadline = time.monotonic() + self.timeout_s + self.integration_ms / 1000
         while not self._r(STATUS) & AVALID:
             if time.monotonic() > deadline:
