@@ -94,9 +94,17 @@ class LabwareSpec(Model):
         )
 
 
+class CarriageSensor(Model):
+    """A sensor riding on the carriage: it looks into whichever well is under it (offset from the tip)."""
+
+    dx: float = 0.0
+    dy: float = 0.0
+
+
 class DeckSpec(Model):
     clearance_mm: float = Field(10.0, ge=0)
     safe_z: float | None = None  # travel height; default: highest labware top + clearance
+    carriage_sensor: CarriageSensor | None = None  # instead of a fixed vessel marked `sensor = true`
     liquids: dict[str, LiquidSpec] = Field(default_factory=dict)
     labware: list[LabwareSpec] = Field(default_factory=list)
 
@@ -236,7 +244,12 @@ class Deck:
                            field="well")
         return wells[wn]
 
-    def sensor_vessel(self) -> Well | None:
+    def sensor_vessel(self, tip_xy: tuple[float, float] | None = None) -> Well | None:
+        """The well the colour sensor looks into: the fixed sensor vessel, or (carriage-mounted) the well
+        under the sensor when the tip is at `tip_xy`."""
+        cs = self.spec.carriage_sensor
+        if cs is not None:
+            return None if tip_xy is None else self.well_at(tip_xy[0] + cs.dx, tip_xy[1] + cs.dy)
         for lw in self.spec.labware:
             if lw.sensor:
                 return self.wells[lw.name]["A1"]

@@ -257,3 +257,30 @@ def test_ryb_measured_from_the_simulated_sensor_matches_expected_from_volumes():
                                                                            "blue": 50.0}
     with pytest.raises(Exception, match="no reference absorbance for blue"):
         ryb.measured(normalised(red=10, water=990), {"red": basis["red"], "yellow": basis["yellow"]})
+
+
+def test_a_carriage_mounted_sensor_reads_the_well_under_it():
+    from rainbot.services.bench.sensor_sim import vessel_transmission
+    from rainbot.services.bench.simconfig import example_deck
+    from rainbot.services.bench.world import World
+    from rainbot.shared.deck import Deck, DeckSpec, load_deck
+    from rainbot.shared.model import read_toml
+
+    raw = read_toml(example_deck())
+    for lw in raw["labware"]:
+        lw.pop("sensor", None)
+    raw["carriage_sensor"] = {"dx": 30.0, "dy": 0.0}
+    deck = Deck(DeckSpec.model_validate(raw), load_deck(example_deck()).limits)
+    clock = ManualClock()
+    world = World(deck, clock)
+    a1, a2 = deck.well("plate", "A1"), deck.well("plate", "A2")
+    world.add(a1, {"blue": 100.0, "water": 100.0})
+    clock.t = 600.0  # mixed by diffusion
+    o = optics(noise=False)
+    world.position = lambda: (a1.x - 30.0, a1.y, 300.0)
+    over_blue = vessel_transmission(world, o)
+    world.position = lambda: (a2.x - 30.0, a2.y, 300.0)
+    over_empty = vessel_transmission(world, o)
+    i630 = int(np.argmin(abs(WL - 630)))
+    assert over_blue[i630] < 0.1 and over_empty[i630] == pytest.approx(1.0)
+    assert deck.sensor_vessel() is None  # no fixed sensor vessel on this deck

@@ -105,7 +105,8 @@ class As7341BridgeSim:
 
 def vessel_transmission(world: World, optics: Optics) -> np.ndarray:
     """The transmission spectrum of the sensor's vessel as its light path sees it now (mid-mixing too)."""
-    vessel = world.deck.sensor_vessel()
+    x, y, _ = world.position()
+    vessel = world.deck.sensor_vessel((x, y))
     contents = world.seen_contents(vessel) if vessel is not None else {}
     dyes = {k: (v.dye, v.stock) for k, v in world.deck.spec.liquids.items()}
     return optics.transmission(contents, dyes)

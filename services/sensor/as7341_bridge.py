@@ -83,7 +83,6 @@ class As7341Bridge(SensorDriver):
             try:
                 reading = parse_reading(text)
             except FrameError as exc:  # counted and reported; the next line resynchronises
-                self.bad_frames += 1
-                self.last_error = str(exc)
+                self._bad(str(exc))
                 continue
             self._emit(reading.reading())

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 
 from ...shared.errors import DeviceError
 from .reading import Reading
+
+log = logging.getLogger(__name__)
 
 
 class SensorDriver(ABC):
@@ -31,6 +34,13 @@ class SensorDriver(ABC):
     @abstractmethod
     def stream(self, on: bool) -> None:
         """Push readings to `on_reading` at the sensor's own rate."""
+
+    def _bad(self, why: str) -> None:
+        """A bad frame or failed read: counted, kept as last_error, logged (the first 10, then every 100th)."""
+        self.bad_frames += 1
+        self.last_error = why
+        if self.bad_frames <= 10 or self.bad_frames % 100 == 0:
+            log.warning("%s: bad frame #%d: %s", self.name, self.bad_frames, why)
 
     def _emit(self, r: Reading) -> None:
         if self.on_reading:
@@ -63,8 +73,7 @@ class PolledSensor(SensorDriver):
             try:
                 self._emit(self.read())
             except (DeviceError, OSError) as exc:  # counted and reported; the next read retries
-                self.bad_frames += 1
-                self.last_error = str(exc)
+                self._bad(str(exc))
                 self._stop.wait(0.2)
 
     def close(self) -> None:

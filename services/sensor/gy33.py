@@ -88,7 +88,8 @@ class Gy33(SensorDriver):
                 continue
             for f in self.parser.feed(data):
                 self._on_frame(f)
-            self.bad_frames, self.last_error = self.parser.bad_frames, self.parser.last_error or self.last_error
+            while self.bad_frames < self.parser.bad_frames:
+                self._bad(self.parser.last_error or "bad frame")
 
     def _on_frame(self, f: p.Frame) -> None:
         if f.kind == p.RAW:
