@@ -102,3 +102,19 @@ def test_suggest_cli_initial_design_then_resume(tmp_path):
     obs.write_text("vR,vY,vB,vW,value\n1,1,1,9,0.3\n")
     bad = run("--observations", str(obs))
     assert bad.returncode == 2 and "vW=9 is outside 1..5" in bad.stderr
+
+
+def test_pool_spaces_use_the_proportion_model_only_when_declared_a_mixture(tmp_path):
+    pool = tmp_path / "pool.csv"
+    pool.write_text("a,b\n1,1\n2,2\n1,3\n3,1\n")
+    plain = Space.pool(pool)
+    assert not plain.mixture and not Optimiser(plain, "ceid").physics
+    mix = Space.pool(pool, mixture=True)
+    opt = Optimiser(mix, "ceid", seed=0, n_init=1)
+    assert opt.physics and Space.load().mixture
+    opt.tell((1, 1), 0.5)
+    assert (2, 2) not in opt.ask(3)  # 2/2 is 1/1's optical twin: never worth an experiment
+    zero = tmp_path / "zero.csv"
+    zero.write_text("a,b\n0,0\n1,1\n")
+    with pytest.raises(BadInput, match="a mixture needs some liquid"):
+        Space.pool(zero, mixture=True)

@@ -14,6 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = csub.add_parser("suggest", help="print the next batch as CSV (header: the variables' names)")
     s.add_argument("--space", help="space TOML (default: the published 435-point space)")
     s.add_argument("--pool", help="candidate pool CSV instead of a space")
+    s.add_argument("--mixture", action="store_true",
+                   help="with --pool: the variables are volumes of mixed liquids (enables the proportion model)")
     s.add_argument("--observations", help="OBS.csv: variables, value, optional s415..s680 (missing = none yet)")
     s.add_argument("--target", help="TARGET.csv: one row of s415..s680 (enables the physics surrogate)")
     s.add_argument("--n", type=int, default=4)
@@ -37,7 +39,7 @@ def cmd_suggest(args: argparse.Namespace) -> int:
     from .optimiser import Optimiser
     from .space import Space
 
-    space = Space.pool(args.pool) if args.pool else Space.load(args.space)
+    space = Space.pool(args.pool, args.mixture) if args.pool else Space.load(args.space)
     target = read_target(args.target) if args.target else None
     opt = Optimiser(space, args.strategy, args.seed, args.n_init, target=target)
     obs = read_observations(args.observations, space)

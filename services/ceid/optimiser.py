@@ -49,10 +49,12 @@ class Optimiser:
         self.n_init = n_init
         self.wavelengths = list(wavelengths or WAVELENGTHS)
         self.target = None if target is None else self._check_spectrum(target, "target")
-        self.physics = physics
+        self.physics = physics and space.mixture  # proportions and Beer-Lambert only mean something for mixtures
         self.history: list[Observation] = []
         self._seen: set[int] = set()
         self._grid_order: np.ndarray | None = None
+        self._proportions = ([tuple(np.round(f, 9)) for f in self._fractions(space.points)] if self.physics
+                             else [(i,) for i in range(len(space))])
 
     # ----------------------------------------------------------------- tell
     def _check_spectrum(self, s: list[float], where: str) -> np.ndarray:
@@ -90,6 +92,11 @@ class Optimiser:
         free = np.array([i for i in range(len(self.space)) if i not in self._seen], dtype=int)
         if len(free) == 0:
             return []
+        if self.physics and self.strategy == "ceid":
+            # An optical twin of an evaluated mixture (the same proportions) can only repeat its result.
+            seen = {self._proportions[i] for i in self._seen}
+            distinct = np.array([i for i in free if self._proportions[i] not in seen], dtype=int)
+            free = distinct if len(distinct) else free
         n = min(n, len(free))
         rng = np.random.default_rng([self.seed, len(self.history)])
         if self.strategy == "random":
@@ -140,8 +147,17 @@ class Optimiser:
         pred = 10.0 ** (-(self._fractions(self.space.points) @ basis))
         return frechet_many_same_grid(pred, self.target)
 
+    def features(self) -> np.ndarray:
+        """GP inputs. For mixtures (physics on): the liquids' volume fractions, scaled to [0, 1], since
+        a mixture's optics depend on its proportions only (2/2/2/2 looks like 1/1/1/1); else the scaled variables."""
+        if not self.physics:
+            return self.space.unit
+        f = self._fractions(self.space.points)
+        lo, hi = f.min(axis=0), f.max(axis=0)
+        return (f - lo) / np.where(hi > lo, hi - lo, 1)
+
     def _model_batch(self, free: np.ndarray, n: int) -> list[int]:
-        u = self.space.unit
+        u = self.features()
         xs = [self.space.index[o.candidate] for o in self.history]
         ys = np.array([o.value for o in self.history])
         phys = self.physics_prediction()

@@ -38,17 +38,24 @@ class Constraint(Model):
 class SpaceSpec(Model):
     variables: list[Variable] = Field(min_length=1)
     constraints: list[Constraint] = Field(default_factory=list)
+    # The variables are volumes of liquids mixed together: the optics depend on their proportions only,
+    # which the physics-informed surrogate uses (Beer-Lambert in the fractions).
+    mixture: bool = False
 
 
 class Space:
     """The feasible candidates as an (N, d) integer array, in a fixed (lexicographic) order."""
 
-    def __init__(self, names: list[str], points: np.ndarray, spec: SpaceSpec | None = None) -> None:
+    def __init__(self, names: list[str], points: np.ndarray, spec: SpaceSpec | None = None,
+                 mixture: bool | None = None) -> None:
         if len(points) == 0:
             raise BadInput("space: no feasible candidate", field="constraints")
         self.names = names
         self.points = np.asarray(points, dtype=int)
         self.spec = spec
+        self.mixture = bool(spec.mixture if mixture is None and spec is not None else mixture)
+        if self.mixture and (self.points <= 0).all(axis=1).any():
+            raise BadInput("space: a mixture needs some liquid in every candidate (a row of zeros)", field="mixture")
         self.index = {tuple(p): i for i, p in enumerate(self.points.tolist())}
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
         self.unit = (self.points - lo) / np.where(hi > lo, hi - lo, 1)  # scaled to [0, 1] for distances
@@ -81,7 +88,7 @@ class Space:
         return cls.from_spec(validate(SpaceSpec, read_toml(p), str(p)), str(p))
 
     @classmethod
-    def pool(cls, path: str | Path) -> Space:
+    def pool(cls, path: str | Path, mixture: bool = False) -> Space:
         """Candidates as rows of a CSV (header = variable names, integer values)."""
         p = Path(path)
         try:
@@ -99,7 +106,7 @@ class Space:
                 pts.append([int(x) for x in r])
             except ValueError as exc:
                 raise BadInput(f"{p}: row {i}: values must be integers ({exc})", field=f"row {i}") from exc
-        return cls(names, np.array(pts, dtype=int))
+        return cls(names, np.array(pts, dtype=int), mixture=mixture)
 
     def check(self, candidate: tuple[int, ...] | list[int], where: str = "candidate") -> int:
         """The index of a feasible candidate, or an error naming the rule it breaks."""
