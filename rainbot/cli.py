@@ -23,6 +23,7 @@ COMMANDS = [
     "rainbot.services.pipette.calibrate",
     "rainbot.services.sensor.cli",
     "rainbot.services.ceid.cli",
+    "rainbot.services.runner.cli",
     "rainbot.demo",
 ]
 

@@ -9,6 +9,7 @@ from typing import Any
 import zenoh
 
 from .config import RouterConfig, ZenohConfig
+from .errors import NotAlive
 
 _log_once = threading.Lock()
 _log_done = False
@@ -52,7 +53,12 @@ def zenoh_config(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.C
 
 def open_session(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.Session:
     _quiet_logs()
-    return zenoh.open(zenoh_config(zc, router))
+    try:
+        return zenoh.open(zenoh_config(zc, router))
+    except zenoh.ZError as exc:
+        where = ", ".join(zc.connect or zc.listen) or "(no endpoint configured)"
+        raise NotAlive(f"cannot open the bus session ({where}): is the router running (rainbot-svc router, "
+                       f"or rainbot-svc up)? [{str(exc).split(' at ')[0]}]", code="no_router") from exc
 
 
 def open_router(router: RouterConfig, base: ZenohConfig | None = None) -> zenoh.Session:

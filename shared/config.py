@@ -155,7 +155,7 @@ class SimConfig(Model):
     seed: int = 0
     moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
     dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
-    tip_blockage: float = Field(0.0, ge=0, lt=1)  # fraction of every aspiration lost (mis-dispense)
+    tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
 
 

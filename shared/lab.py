@@ -84,6 +84,11 @@ class Lab:
             self._deck = load_deck(self.config.path(self.config.deck), self.config.gantry.limits)
         return self._deck
 
+    def reload_deck(self):  # -> Deck
+        """Forget the tracking: the deck as its file describes it (a run log then replays onto it)."""
+        self._deck = None
+        return self.deck
+
     # ----------------------------------------------------------------- commands
     def call(self, service: str, verb: str, timeout: float = 30.0, **args: Any) -> dict[str, Any]:
         """Run `cmd/<verb>` on a service and wait for its outcome; raises the typed error it replies."""
@@ -174,8 +179,8 @@ class Lab:
         time.sleep(seconds / self.config.time_scale)
 
     # ----------------------------------------------------------------- composite operations
-    def transfer(self, source: str, destination: str, volume_ul: float) -> dict[str, Any]:
+    def transfer(self, source: str, destination: str, volume_ul: float, on_stage: Any = None) -> dict[str, Any]:
         """Move `volume_ul` from one vessel/well to another with a fresh tip (see pipette.transfer)."""
         from ..services.pipette.transfer import transfer
 
-        return transfer(self, source, destination, volume_ul)
+        return transfer(self, source, destination, volume_ul, on_stage)

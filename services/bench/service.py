@@ -28,7 +28,7 @@ class Weigh(m.Args):
 class Inject(m.Args):
     """Faults for tests and demos; each field left out is left as it is."""
 
-    tip_blockage: float | None = Field(None, ge=0, lt=1, description="fraction of every aspiration lost")
+    tip_blockage: float | None = Field(None, ge=0, lt=0.5, description="mean fraction lost per aspiration (erratic)")
     as7341_gain_index: int | None = Field(None, ge=0, le=10, description="the bridge's gain (10 = 512x saturates)")
     sensors_silent: bool | None = Field(None, description="every simulated sensor stops sending")
     corrupt_lines: int | None = Field(None, ge=0, le=1000, description="next N sensor lines/frames corrupted")

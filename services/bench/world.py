@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...shared.deck import Deck, Well
+from ..pipette.vessel import DRAIN_RESIDUAL_UL
 from .clock import Clock
 
 DISPENSE_CV = 0.0025  # per-actuation volume error (published gravimetric CV 0.18-0.30 %)
-DRAIN_RESIDUAL_UL = 10.0  # what the drain cannot reach
 
 
 @dataclass
@@ -76,7 +76,7 @@ class World:
         self.full_ul = full_ul
         self.tip: Tip | None = None
         self.stirring = False
-        self.tip_blockage = 0.0  # fraction of each aspiration lost (a partly blocked tip)
+        self.tip_blockage = 0.0  # mean fraction of each aspiration lost (a partly blocked tip, erratic)
         self.mixing: dict[str, Mixing] = {}
         self._drain = self._rinse = False
         self._pump_t = 0.0
@@ -160,7 +160,9 @@ class World:
                 tip.air_ul += vol
                 self.log.append({"t": self.clock.now(), "kind": "aspirate_air", "ul": vol})
                 return
-            drawn = min(vol * (1 - self.tip_blockage), well.volume_ul)
+            # A partly blocked tip draws erratically: each aspiration loses U(0, 2b) of its volume.
+            lost = min(0.95, self.rng.uniform(0, 2 * self.tip_blockage)) if self.tip_blockage > 0 else 0.0
+            drawn = min(vol * (1 - lost), well.volume_ul)
             parts = well.take(drawn)
             for k, v in parts.items():
                 tip.liquid[k] = tip.liquid.get(k, 0.0) + v

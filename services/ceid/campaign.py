@@ -7,8 +7,6 @@ starts, so `--resume LOG` continues without repeating one.
 from __future__ import annotations
 
 import csv
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -16,14 +14,14 @@ from typing import Any, Literal
 from pydantic import Field
 
 from ...shared import messages as m
+from ...shared.jsonlog import JsonLog
 from ...shared.model import Model, read_toml, validate
+from ..pipette import vessel
 from .objectives import spectral_distance
 from .optimiser import WAVELENGTHS, Observation, Optimiser
 from .space import Space
 
 UNIT_UL = 100.0
-DRAIN_S = 2.0  # drain pump on-time that empties the mixing vessel to its residual
-RINSE_STIR_S = 2.0
 BLANK_UL = 1300.0  # water for the blank: the largest formulation's volume
 
 
@@ -59,30 +57,6 @@ class Trial:
     spectrum: list[float]
 
 
-class CampaignLog:
-    """Append-only JSON lines, flushed and fsynced per record."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-
-    def append(self, record: dict[str, Any]) -> None:
-        with self.path.open("a") as fh:
-            fh.write(json.dumps(record) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    def read(self) -> list[dict[str, Any]]:
-        if not self.path.exists():
-            return []
-        out = []
-        for line in self.path.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                break  # a torn last line from a crash: everything before it stands
-        return out
-
-
 class Campaign:
     def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, log_path: str | Path | None = None,
                  echo: Any = print) -> None:
@@ -90,28 +64,14 @@ class Campaign:
         self.spec = spec
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.log = CampaignLog(log_path or self.out / "campaign.jsonl")
+        self.log = JsonLog(log_path or self.out / "campaign.jsonl")
         self.space = Space.load(spec.space)
         self.echo = echo
         self.trials: list[Trial] = []
 
     # ----------------------------------------------------------------- bench steps
-    def _empty_vessel(self) -> None:
-        self.lab.pipette.switch("drain", "seconds", DRAIN_S)
-        self.lab.deck.well(self.spec.vessel).contents.clear()
-
-    def _fill_water(self, volume_ul: float) -> None:
-        """Pump water into the (empty) vessel and stir; the tracked deck follows."""
-        lab = self.lab
-        lab.pipette.switch("rinse", "seconds", volume_ul / lab.config.pipette.pump_ul_s)
-        lab.deck.well(self.spec.vessel).add({"water": volume_ul})
-        lab.pipette.stir("seconds", RINSE_STIR_S)
-
     def _rinse(self) -> None:
-        self._empty_vessel()
-        if self.spec.rinse_ul > 0:
-            self._fill_water(self.spec.rinse_ul)
-            self._empty_vessel()
+        vessel.rinse(self.lab, self.spec.vessel, self.spec.rinse_ul)
 
     def prepare_and_measure(self, candidate: tuple[int, ...]) -> list[float]:
         self._rinse()
@@ -123,8 +83,8 @@ class Campaign:
 
     def references(self) -> None:
         """Dark and blank (water in the vessel) before the first experiment."""
-        self._empty_vessel()
-        self._fill_water(BLANK_UL)
+        vessel.drain(self.lab, self.spec.vessel)
+        vessel.fill(self.lab, self.spec.vessel, BLANK_UL)
         self.lab.sensor.dark(n=self.spec.readings)
         self.lab.sensor.blank(n=self.spec.readings)
 

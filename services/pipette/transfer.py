@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from ...shared.deck import Deck, Well
@@ -54,33 +55,65 @@ def aspirate_z(src: Well, volume_ul: float) -> float:
     return max(src.z_bottom + BOTTOM_GAP_MM, level_after - SUBMERGE_MM)
 
 
-def transfer(lab: Any, source: str, destination: str, volume_ul: float) -> dict[str, Any]:
+def book_part(src: Well, dst: Well | None, volume_ul: float) -> dict[str, float]:
+    """The tracked deck after one aspirated part reached `dst` (None: discarded to waste)."""
+    parts = src.take(volume_ul)
+    if dst is not None:
+        dst.add(parts)
+    return parts
+
+
+Stage = Callable[..., None]
+
+
+def transfer(lab: Any, source: str, destination: str, volume_ul: float,
+             on_stage: Stage | None = None) -> dict[str, Any]:
+    """One transfer with a fresh tip. `on_stage(stage, **data)` hears tip / aspirated / dispensed / ejected,
+    so a protocol run can log them and resume an interrupted transfer without repeating a dispense."""
     deck: Deck = lab.deck
     pc = lab.config.pipette
     src, dst, parts = check_transfer(deck, source, destination, volume_ul, pc.min_ul, pc.max_ul)
     g, p = lab.gantry, lab.pipette
+    note = on_stage or (lambda stage, **data: None)
     tip = deck.next_tip()
     g.to_well(tip.labware, tip.name, "above")
     g.to_well(tip.labware, tip.name, "bottom")
     p.pick_tip(tip.ref)
     deck.use_tip(tip)
+    note("tip", tip=tip.ref)
     g.to_well(tip.labware, tip.name, "above")
     moved: dict[str, float] = {}
     for v in parts:
         p.press(v)
         g.to_well(src.labware, src.name, "bottom", offset=aspirate_z(src, v) - src.z_bottom)
         p.release(source=src.ref)
+        note("aspirated", ul=v)
         lab.sleep(SETTLE_S)
         g.to_well(src.labware, src.name, "above")
         g.to_well(dst.labware, dst.name, "top", offset=-2.0)
         p.dispense()
+        for k, q in book_part(src, dst, v).items():  # the tracked deck follows what was commanded
+            moved[k] = moved.get(k, 0.0) + q
+        note("dispensed", ul=v)
         g.to_well(dst.labware, dst.name, "above")
         p.release()  # in air, at safe height
-        for k, q in src.take(v).items():  # the tracked deck follows what was commanded
-            moved[k] = moved.get(k, 0.0) + q
-    dst.add(moved)
-    waste = deck.waste()
-    g.to_well(waste.labware, waste.name, "top", offset=-5.0)
-    p.eject()
-    g.to_well(waste.labware, waste.name, "above")
+    discard_tip(lab)
+    note("ejected")
     return {"source": src.ref, "destination": dst.ref, "volume_ul": volume_ul, "tip": tip.ref, "moved": moved}
+
+
+def discard_tip(lab: Any) -> None:
+    """Into the waste: expel what the tip holds, release the plunger in air, eject."""
+    g, p = lab.gantry, lab.pipette
+    waste = lab.deck.waste()
+    g.to_well(waste.labware, waste.name, "top", offset=-5.0)
+    st = lab.state("pipette")
+    data = st.data if st is not None else {}
+    if data.get("plunger_mm", 0) > 0.01 and data.get("tip_volume_ul", 0) <= 0:
+        p.release()  # pressed before an aspiration that never came: draw air here
+    if data.get("tip_volume_ul", 0) > 0:
+        p.dispense()
+        p.release()
+    if data.get("tip", True):
+        p.eject()
+    g.to_well(waste.labware, waste.name, "above")

@@ -1,0 +1,88 @@
+"""`rainbot-svc run PROTOCOL.toml` and `rainbot-svc run-ctl pause|resume|abort`."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ...cli import add_config
+
+    p = sub.add_parser("run", help="run a protocol file on the bench (--dry-run: check it against the deck)")
+    add_config(p)
+    p.add_argument("protocol", help="protocol TOML (e.g. the shipped ryb-poc; see --list)")
+    p.add_argument("--dry-run", action="store_true", help="simulate against the deck only: volumes, tips, duration")
+    p.add_argument("--resume", metavar="RUNLOG", help="continue the run this log records (no step repeated)")
+    p.add_argument("--log", help="run log to write (default: run-<time>.jsonl beside the protocol's name)")
+    p.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("run-ctl", help="operator control of a protocol run: pause, resume, abort, state")
+    add_config(c)
+    c.add_argument("verb", choices=["pause", "resume", "abort", "state"])
+    c.set_defaults(func=cmd_ctl)
+
+
+def resolve_protocol(name: str) -> Path:
+    """A path, or the name of a protocol shipped with rainbot (services/runner/protocols/<name>.toml)."""
+    from importlib import resources
+
+    path = Path(name)
+    if path.exists() or path.suffix == ".toml":
+        return path
+    return Path(str(resources.files("rainbot.services.runner") / "protocols" / f"{name}.toml"))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from ...shared.config import load_config
+    from ...shared.deck import load_deck
+    from . import plan
+    from .protocol import load_protocol
+
+    path = resolve_protocol(args.protocol)
+    proto, digest = load_protocol(path)
+    cfg = load_config(args.config)
+    deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits)
+    dry = plan.dry_run(proto, deck, cfg)
+    if args.dry_run or (dry.problems and not args.resume):
+        print(f"{proto.name}: {len(proto.steps)} steps (dry run against {cfg.deck})")
+        print(plan.describe(dry, proto.vessel))
+        for prob in dry.problems:
+            print(f"PROBLEM {prob}")
+        if dry.problems:
+            print(f"{len(dry.problems)} problem(s): nothing runs")
+            return 2
+        return 0
+    return _run(cfg, proto, digest, Path(args.resume or args.log or f"run-{time.strftime('%Y%m%d-%H%M%S')}.jsonl"),
+                resume=bool(args.resume))
+
+
+def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
+    from ...shared.lab import Lab
+    from .runner import Runner, echo_stdout
+
+    with Lab.connect(cfg) as lab:
+        runner = Runner(cfg, lab, proto, digest, log_path, echo=echo_stdout)
+        runner.start()
+        try:
+            return runner.execute(resume)
+        finally:
+            runner.stop()
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from ...shared.config import load_config
+    from ...shared.errors import NotAlive
+    from ...shared.lab import Lab
+
+    with Lab.connect(load_config(args.config)) as lab:
+        if "run" not in lab.alive():
+            raise NotAlive("no protocol run is live on this bench")
+        if args.verb == "state":
+            st = lab.state("run")
+            data = st.data if st is not None else {}
+        else:
+            data = lab.call("run", args.verb, timeout=10.0)
+    print(", ".join(f"{k}={v}" for k, v in data.items() if v not in (None, "")))
+    return 0

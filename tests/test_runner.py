@@ -1,0 +1,197 @@
+"""Protocol runs: validation, the dry run's findings, a real run with pause/resume/abort and an e-stop,
+a SIGKILLed run resumed without repeating a transfer, and the RYB proof of concept."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rainbot.services.bench.simconfig import example_deck, sim_config
+from rainbot.shared.model import read_toml
+
+from .conftest import wait_for
+from .test_pipette_bench import start_bench
+
+ALL = ("gantry", "pipette", "sensor")
+
+
+def _toml(steps: list[dict], name: str = "test") -> str:
+    out = [f'name = "{name}"', ""]
+    for s in steps:
+        out.append("[[steps]]")
+        for k, v in s.items():
+            out.append(f"{k} = {json.dumps(v)}")
+        out.append("")
+    return "\n".join(out)
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", "run", *args], capture_output=True, text=True,
+                          timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def _records(path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_invalid_protocol_lists_every_problem_with_its_step(tmp_path):
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run").save(bench)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "mix", "volume_ul": -5},
+                          {"kind": "stir", "seconds": 3},
+                          {"kind": "mix"},
+                          {"kind": "measure", "name": "m", "n": 0}]))
+    out = _run(str(bad), "-c", str(bench), "--dry-run")
+    assert out.returncode == 2
+    for msg in ("step 1 (transfer): volume_ul: Input should be greater than 0", "step 2 (stir): unknown kind 'stir'",
+                "step 3 (mix): seconds: Field required", "step 4 (measure): n: Input should be greater than"):
+        assert msg in out.stderr, out.stderr
+    assert "4 problem(s)" in out.stderr
+
+
+def test_dry_run_reports_each_problem_with_its_step_and_nothing_runs(tmp_path):
+    deck = read_toml(example_deck())
+    for lw in deck["labware"]:
+        if lw["kind"] == "tiprack":
+            lw["rows"], lw["columns"] = 1, 2  # 4 tips on the deck
+    import tomli_w
+
+    deck_path = tmp_path / "deck.toml"
+    deck_path.write_bytes(tomli_w.dumps(deck).encode())
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run", deck=deck_path, router_port=1).save(bench)  # no router: nothing may be contacted
+    proto = tmp_path / "p.toml"
+    proto.write_text(_toml([
+        {"kind": "transfer", "source": "red", "destination": "plate:A1", "volume_ul": 500},
+        {"kind": "transfer", "source": "red", "destination": "plate:Z9", "volume_ul": 100},
+        {"kind": "transfer", "source": "red", "destination": "plate:A2", "volume_ul": 50},
+        {"kind": "transfer", "source": "yellow", "destination": "plate:A1", "volume_ul": 1500},
+        {"kind": "transfer", "source": "nowhere", "destination": "mix", "volume_ul": 100},
+        {"kind": "fill", "volume_ul": 20000},
+        {"kind": "transfer", "source": "mix", "destination": "plate:B1", "volume_ul": 300},
+        {"kind": "transfer", "source": "blue", "destination": "plate:B2", "volume_ul": 200},
+        {"kind": "transfer", "source": "blue", "destination": "plate:B3", "volume_ul": 200},
+        {"kind": "transfer", "source": "blue", "destination": "plate:B4", "volume_ul": 200},
+        {"kind": "transfer", "source": "blue", "destination": "plate:B5", "volume_ul": 200},
+        {"kind": "wait", "seconds": 60},
+    ]))
+    out = _run(str(proto), "-c", str(bench), "--dry-run")
+    assert out.returncode == 2, out.stdout + out.stderr
+    text = out.stdout
+    assert "step 2 (transfer): [bad_input] plate has no well 'Z9'" in text
+    assert "step 3 (transfer): [out_of_range] volume_ul: 50 uL is outside the pipette's range 100-1000 uL" in text
+    assert "step 4 (transfer): [overflow] plate:A1 would overflow" in text
+    assert "step 5 (transfer): [bad_input] unknown labware 'nowhere'" in text
+    assert "step 6 (fill): [overflow] mix would overflow" in text
+    assert "step 7 (transfer): [source_low] mix holds" in text  # the sensor vessel is empty: it would run dry
+    assert "step 10 (transfer)" not in text  # the fourth and last tip
+    assert "step 11 (transfer): [out_of_tips] out of tips" in text
+    assert "nothing runs" in text and "estimated duration" in text
+    assert "plate:A1" in text  # volumes per vessel after the steps
+
+    ok = tmp_path / "ok.toml"
+    ok.write_text(_toml([{"kind": "fill", "volume_ul": 1000}, {"kind": "transfer", "source": "red",
+                                                                "destination": "mix", "volume_ul": 200}]))
+    good = _run(str(ok), "-c", str(bench), "--dry-run")
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert "mix: water 1000 uL, red 200 uL" in good.stdout
+
+
+def _start_run(procs, path, proto, log, *extra):
+    return procs.rainbot("run", str(proto), "-c", str(path), "--log", str(log), *extra, name=f"run-{time.time()}")
+
+
+def _ctl(path, verb) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", "run-ctl", verb, "-c", str(path)], capture_output=True,
+                          text=True, timeout=30, stdin=subprocess.DEVNULL)
+
+
+def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_path):
+    path, _ = router
+    start_bench(procs, path, lab, services=ALL)
+    proto = tmp_path / "p.toml"
+    steps = [{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": 300} for k in (1, 2, 3)]
+    steps += [{"kind": "pause", "message": "check the plate"},
+              {"kind": "transfer", "source": "red", "destination": "plate:A4", "volume_ul": 300},
+              {"kind": "wait", "seconds": 600}]
+    proto.write_text(_toml(steps))
+    log = tmp_path / "run.jsonl"
+    run = _start_run(procs, path, proto, log)
+    wait_for(lambda: "run" in lab.alive(), 20, "the run on the bus")
+    assert _ctl(path, "pause").returncode == 0
+    wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "paused", 60, "paused")
+    paused_at = lab.state("run").data["step"]
+    time.sleep(0.5)
+    assert lab.state("run").data["step"] == paused_at  # nothing moves while paused
+    assert _ctl(path, "resume").returncode == 0
+
+    # An e-stop mid-transfer: the run waits for the operator; reset, resume: the transfer completes once.
+    wait_for(lambda: any(r.get("stage") == "aspirated" and r["step"] == 3 for r in _records(log)), 60, "step 3")
+    lab.estop()
+    wait_for(lambda: lab.state("run").data["state"] == "waiting", 20, "waiting after the e-stop")
+    assert "e-stop" in lab.state("run").data["message"]
+    assert _ctl(path, "resume").returncode == 0  # refused: still e-stopped
+    wait_for(lambda: "still e-stopped" in (lab.state("run").data["error"] or ""), 20, "resume refused")
+    for s in ("gantry", "pipette"):
+        lab.reset(s)
+    assert _ctl(path, "resume").returncode == 0
+    wait_for(lambda: lab.state("run").data["message"] == "check the plate", 120, "the pause step")
+    assert lab.state("run").data["waiting_for_operator"]
+    _ctl(path, "resume")
+    wait_for(lambda: lab.state("run").data.get("kind") == "wait", 120, "the wait step")
+    assert _ctl(path, "abort").returncode == 0
+    assert run.wait(timeout=60) == 3
+    recs = _records(log)
+    assert recs[-1]["kind"] == "finished" and recs[-1]["state"] == "aborted"
+    assert {r["step"] for r in recs if r["kind"] == "done"} == {1, 2, 3, 4, 5}
+    vols = lab.call("bench", "truth")["volumes"]
+    for k in (1, 2, 3, 4):
+        assert vols[f"plate:A{k}"]["red"] == pytest.approx(300, rel=0.03), vols  # step 3 not doubled nor lost
+
+
+def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, tmp_path):
+    path, _ = router
+    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    proto = tmp_path / "p.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "blue", "destination": f"plate:B{k}", "volume_ul": 1200}
+                            for k in (1, 2, 3)]))  # 1200 uL: two aspirations each
+    log = tmp_path / "run.jsonl"
+    run = _start_run(procs, path, proto, log)
+    # Killed between the two dispenses of step 2: half of it is in plate:B2 already.
+    wait_for(lambda: sum(1 for r in _records(log) if r.get("stage") == "dispensed" and r["step"] == 2) == 1, 120,
+             "step 2 half done")
+    run.send_signal(signal.SIGKILL)
+    run.wait(timeout=10)
+    wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
+    out = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "resuming 'test': 1 of 3 steps done, step 2 interrupted" in out.stdout
+    vols = lab.call("bench", "truth")["volumes"]
+    for k in (1, 2, 3):
+        assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=0.03), vols
+    done = [r["step"] for r in _records(log) if r["kind"] == "done"]
+    assert sorted(done) == [1, 2, 3] and len(done) == 3
+
+
+@pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.15, False)])
+def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
+    path, cfg = router
+    cfg.time_scale = 40.0
+    cfg.sim.tip_blockage = blockage
+    cfg.save(path)
+    start_bench(procs, path, lab, services=ALL)
+    log = tmp_path / "ryb.jsonl"
+    out = _run("ryb-poc", "-c", str(path), "--log", str(log), timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    mae = float(out.stdout.split("mean absolute error")[1].split("pp")[0])
+    rows = [r["ryb"] for r in _records(log) if r["kind"] == "result"]
+    assert len(rows) == 7
+    if ok:
+        assert mae <= 2.0, out.stdout
+    else:
+        assert mae > 5.0, out.stdout  # a blocked tip shows as a large error, not a wrong success
