@@ -7,7 +7,9 @@ query answers in the coordinates the gantry is commanded in. Rows run along +Y, 
 from __future__ import annotations
 
 import copy
+import json
 import math
+import os
 import re
 import string
 from dataclasses import dataclass, field
@@ -167,6 +169,7 @@ class Deck:
         self.labware: dict[str, LabwareSpec] = {}
         self.wells: dict[str, dict[str, Well]] = {}
         self.used_tips: set[str] = set()
+        self.tips_state: TipsState | None = None  # where used tips persist between processes
         self._build()
 
     # ----------------------------------------------------------------- construction and validation
@@ -220,7 +223,12 @@ class Deck:
             raise self._err(None, f"safe travel height {self.safe_z:g} is above Z travel ({lim.z.max:g})")
 
     def clone(self) -> Deck:
-        return copy.deepcopy(self)
+        """A copy to simulate on: its tips are not persisted."""
+        saved, self.tips_state = self.tips_state, None
+        try:
+            return copy.deepcopy(self)
+        finally:
+            self.tips_state = saved
 
     # ----------------------------------------------------------------- queries
     def highest_top(self) -> float:
@@ -315,6 +323,8 @@ class Deck:
 
     def use_tip(self, w: Well) -> None:
         self.used_tips.add(w.ref)
+        if self.tips_state is not None:
+            self.tips_state.save(self.used_tips)
 
     def waste(self) -> Well:
         wastes = self.of_kind("waste")
@@ -331,6 +341,40 @@ def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float,
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-def load_deck(path: str | Path, limits: Limits | None = None) -> Deck:
+class TipsState:
+    """The used tips, kept in a JSON file beside the bench config: every process that picks tips (a
+    campaign, a protocol run, a resumed one) starts from the tips really left on the racks."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def load(self) -> set[str]:
+        try:
+            data = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return set()
+        except ValueError as exc:
+            raise BadInput(f"{self.path}: unreadable used-tips file ({exc}); check the racks and run "
+                           "'rainbot-svc tips refill'", field="tips_state") from exc
+        if not isinstance(data, dict) or not isinstance(data.get("used"), list):
+            raise BadInput(f"{self.path}: expected {{\"used\": [tip refs]}}", field="tips_state")
+        return {str(t) for t in data["used"]}
+
+    def save(self, used: set[str]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump({"used": sorted(used)}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+
+def load_deck(path: str | Path, limits: Limits | None = None, tips_state: str | Path | None = None) -> Deck:
     spec = validate(DeckSpec, read_toml(path), str(path))
-    return Deck(spec, limits, source=str(path))
+    deck = Deck(spec, limits, source=str(path))
+    if tips_state is not None:
+        deck.tips_state = TipsState(tips_state)
+        known = {w.ref for rack in deck.of_kind("tiprack") for w in deck.wells[rack.name].values()}
+        deck.used_tips = deck.tips_state.load() & known
+    return deck

@@ -81,7 +81,8 @@ class Lab:
         if self._deck is None:
             from .deck import load_deck
 
-            self._deck = load_deck(self.config.path(self.config.deck), self.config.gantry.limits)
+            cfg = self.config
+            self._deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.tips_state))
         return self._deck
 
     def reload_deck(self):  # -> Deck

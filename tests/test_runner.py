@@ -176,6 +176,8 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
         assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=0.03), vols
     done = [r["step"] for r in _records(log) if r["kind"] == "done"]
     assert sorted(done) == [1, 2, 3] and len(done) == 3
+    tracked = set(json.loads((tmp_path / "tips-used.json").read_text())["used"])
+    assert tracked == set(lab.call("bench", "truth")["used_tips"])
 
 
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.15, False)])

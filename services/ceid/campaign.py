@@ -17,6 +17,8 @@ from ...shared import messages as m
 from ...shared.jsonlog import JsonLog
 from ...shared.model import Model, read_toml, validate
 from ..pipette import vessel
+from ..pipette.transfer import clear_cone
+from .approval import Proposal
 from .objectives import spectral_distance
 from .optimiser import WAVELENGTHS, Observation, Optimiser
 from .space import Space
@@ -37,7 +39,7 @@ class CampaignSpec(Model):
     batch: int = Field(4, ge=1, le=48)
     n_init: int = Field(8, ge=1)
     seed: int = 0
-    mode: Literal["auto"] = "auto"  # "approve" (operator in the loop) is not built yet: refused, not ignored
+    mode: Literal["auto", "approve"] = "auto"  # approve: each batch waits for an operator (see approval.py)
     vessel: str = "mix"
     rinse_ul: float = Field(1500.0, ge=0)
     stir_s: float = Field(10.0, ge=0)
@@ -59,7 +61,7 @@ class Trial:
 
 class Campaign:
     def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, log_path: str | Path | None = None,
-                 echo: Any = print) -> None:
+                 echo: Any = print, gate: Any = None) -> None:
         self.lab = lab
         self.spec = spec
         self.out = Path(out_dir)
@@ -68,6 +70,8 @@ class Campaign:
         self.space = Space.load(spec.space)
         self.echo = echo
         self.trials: list[Trial] = []
+        self.gate = gate  # an Approval service in approve mode (started by the caller, given the optimiser)
+        self.opt: Optimiser | None = None
 
     # ----------------------------------------------------------------- bench steps
     def _rinse(self) -> None:
@@ -100,6 +104,9 @@ class Campaign:
             elif r["kind"] == "observation":
                 prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
         self.lab.gantry.home()
+        held = clear_cone(self.lab)  # a stopped campaign may have left a tip on the cone
+        if held is not None:
+            self.echo(f"a tip was left on the cone: cleared into the waste ({held:g} uL)")
         if not records:
             self.references()
         if target is None:
@@ -109,8 +116,12 @@ class Campaign:
             target = self.prepare_and_measure(tuple(spec.target_formulation))
             self.log.append({"kind": "target", "candidate": spec.target_formulation, "spectrum": target,
                              "ts": m.utcnow()})
-        opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init, target=target)
+        opt = self.optimiser()
+        opt.set_target(target)
         opt.resume(prior)
+        for r in records:
+            if r["kind"] == "decision" and r["action"] == "rejected":
+                opt.exclude([tuple(c) for c in r["batch"]])
         best = float("inf")
         for i, o in enumerate(prior, start=1):
             best = min(best, o.value)
@@ -118,11 +129,9 @@ class Campaign:
         if prior:
             self.echo(f"resumed with {len(prior)} observations from {self.log.path}")
         while len(opt.history) < spec.budget:
-            batch = opt.ask(min(spec.batch, spec.budget - len(opt.history)))
+            batch = self._decide(opt, min(spec.batch, spec.budget - len(opt.history)))
             if not batch:
                 break
-            self.lab.put(self.lab.keys.proposal(), _Proposal(batch=[list(b) for b in batch],
-                                                            trial=len(opt.history) + 1))
             for cand in batch:
                 s = self.prepare_and_measure(cand)
                 value = spectral_distance(spec.objective, WAVELENGTHS, s, target)
@@ -134,6 +143,35 @@ class Campaign:
                                  "spectrum": s, "ts": m.utcnow()})
                 self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
         return self.trials
+
+    def optimiser(self) -> Optimiser:
+        """The campaign's optimiser (made once; an Approval gate checks edits against it)."""
+        if self.opt is None:
+            self.opt = Optimiser(self.space, self.spec.strategy, self.spec.seed, self.spec.n_init)
+        return self.opt
+
+    def _decide(self, opt: Optimiser, n: int) -> list[tuple[int, ...]]:
+        """The next batch: as proposed (auto), or as the operator approved or edited it (approve)."""
+        trial = len(opt.history) + 1
+        while True:
+            batch = opt.ask(n)
+            if not batch:
+                return []
+            if self.gate is None:
+                self.lab.put(self.lab.keys.proposal(), Proposal(batch=[list(b) for b in batch], trial=trial,
+                                                               status="auto"))
+                return batch
+            self.echo(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
+                      + "  ".join("/".join(map(str, c)) for c in batch)
+                      + "  (rainbot-svc ceid approve | edit | reject)")
+            action, decided = self.gate.propose(trial, batch)
+            self.log.append({"kind": "decision", "trial": trial, "action": action, "proposed": [list(c) for c in batch],
+                             "batch": [list(c) for c in decided], "ts": m.utcnow()})
+            self.echo(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
+                                       if decided != batch and action == "approved" else ""))
+            if action == "approved":
+                return decided
+            opt.exclude(decided)
 
     @property
     def best(self) -> Trial:
@@ -164,11 +202,6 @@ class Campaign:
         fig.savefig(png, dpi=120)
         plt.close(fig)
         return csv_path, png
-
-
-class _Proposal(m.Message):
-    trial: int
-    batch: list[list[int]]
 
 
 HEADER = "trial  vR  vY  vB  vW   value    best"

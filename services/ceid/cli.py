@@ -31,6 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--resume", help="campaign log to continue (observations kept, none repeated)")
     c.set_defaults(func=cmd_campaign)
 
+    for verb, hlp in (("approve", "run the pending batch of an approve-mode campaign"),
+                      ("reject", "discard the pending batch (its candidates are not proposed again)"),
+                      ("edit", "replace one candidate of the pending batch"),
+                      ("proposal", "show the pending batch")):
+        v = csub.add_parser(verb, help=hlp)
+        add_config(v)
+        if verb == "edit":
+            v.add_argument("--index", type=int, required=True, help="position in the batch, from 0")
+            v.add_argument("--candidate", required=True, help="comma-separated values, e.g. 4,3,4,2")
+        v.set_defaults(func=cmd_operator, verb=verb)
+
 
 def cmd_suggest(args: argparse.Namespace) -> int:
     import csv
@@ -58,9 +69,42 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     spec = load_campaign(args.campaign)
     with Lab.connect(args.config) as lab:
         camp = Campaign(lab, spec, args.out, log_path=args.resume)
-        print(HEADER)
-        camp.run()
+        if spec.mode == "approve":
+            from .approval import Approval
+
+            camp.gate = Approval(lab.config, camp.optimiser())
+            camp.gate.start()
+        try:
+            print(HEADER)
+            camp.run()
+        finally:
+            if camp.gate is not None:
+                camp.gate.stop()
         csv_path, png = camp.write_results()
     best = camp.best
     print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
+    return 0
+
+
+def cmd_operator(args: argparse.Namespace) -> int:
+    from ...shared.config import load_config
+    from ...shared.errors import BadInput, NotAlive
+    from ...shared.lab import Lab
+
+    with Lab.connect(load_config(args.config)) as lab:
+        if "ceid" not in lab.alive():
+            raise NotAlive("no approve-mode campaign is live on this bench")
+        if args.verb == "proposal":
+            st = lab.state("ceid")
+            out = st.data if st is not None else {}
+        elif args.verb == "edit":
+            try:
+                cand = [int(x) for x in args.candidate.split(",")]
+            except ValueError:
+                raise BadInput(f"--candidate: {args.candidate!r} is not comma-separated integers",
+                               field="candidate") from None
+            out = lab.call("ceid", "edit", index=args.index, candidate=cand)
+        else:
+            out = lab.call("ceid", args.verb)
+    print(", ".join(f"{k}={v}" for k, v in out.items()))
     return 0

@@ -52,6 +52,7 @@ class Optimiser:
         self.physics = physics and space.mixture  # proportions and Beer-Lambert only mean something for mixtures
         self.history: list[Observation] = []
         self._seen: set[int] = set()
+        self._excluded: set[int] = set()  # rejected by an operator: never proposed again
         self._grid_order: np.ndarray | None = None
         self._proportions = ([tuple(np.round(f, 9)) for f in self._fractions(space.points)] if self.physics
                              else [(i,) for i in range(len(space))])
@@ -64,6 +65,10 @@ class Optimiser:
         if not np.isfinite(arr).all():
             raise BadInput(f"{where}: spectrum values must be finite numbers", field=where)
         return arr
+
+    def set_target(self, spectrum: list[float]) -> None:
+        """The spectrum to match (measured once the target formulation is prepared, in a campaign)."""
+        self.target = self._check_spectrum(spectrum, "target")
 
     def tell(self, candidate: tuple[int, ...] | list[int], value: float,
              spectrum: list[float] | None = None, where: str = "observation") -> None:
@@ -81,6 +86,14 @@ class Optimiser:
         for i, o in enumerate(observations):
             self.tell(o.candidate, o.value, None if o.spectrum is None else list(o.spectrum), f"observation {i + 1}")
 
+    def exclude(self, candidates: list[tuple[int, ...]]) -> None:
+        """Never propose these (an operator rejected them); they may still be told if run anyway."""
+        for c in candidates:
+            self._excluded.add(self.space.check(c, "exclude"))
+
+    def is_new(self, candidate: tuple[int, ...]) -> bool:
+        return self.space.check(candidate) not in self._seen
+
     @property
     def best(self) -> Observation | None:
         return min(self.history, key=lambda o: o.value) if self.history else None
@@ -89,7 +102,8 @@ class Optimiser:
     def ask(self, n: int = 4) -> list[tuple[int, ...]]:
         if n < 1:
             raise BadInput("n: must be >= 1", field="n")
-        free = np.array([i for i in range(len(self.space)) if i not in self._seen], dtype=int)
+        free = np.array([i for i in range(len(self.space)) if i not in self._seen and i not in self._excluded],
+                        dtype=int)
         if len(free) == 0:
             return []
         if self.physics and self.strategy == "ceid":
@@ -102,7 +116,7 @@ class Optimiser:
         if self.strategy == "random":
             picks = rng.choice(free, size=n, replace=False)
         elif self.strategy == "grid":
-            picks = [i for i in self.grid_order() if i not in self._seen][:n]
+            picks = [i for i in self.grid_order() if i not in self._seen and i not in self._excluded][:n]
         elif len(self.history) < self.n_init:
             picks = self._maximin(free, min(n, self.n_init - len(self.history)) if self.history else n, rng)
             if len(picks) < n:

@@ -117,3 +117,14 @@ def discard_tip(lab: Any) -> None:
     if data.get("tip", True):
         p.eject()
     g.to_well(waste.labware, waste.name, "above")
+
+
+def clear_cone(lab: Any) -> float | None:
+    """After a stop: a tip left on the cone (or a pressed plunger) goes to the waste. Returns the uL
+    discarded, or None when the cone was already clear."""
+    st = lab.state("pipette")
+    if st is None or not (st.data.get("tip") or st.data.get("plunger_mm", 0) > 0.01):
+        return None
+    held = float(st.data.get("tip_volume_ul", 0.0))
+    discard_tip(lab)
+    return held

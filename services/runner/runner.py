@@ -23,7 +23,7 @@ from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, EStopped, RainbotError, Refused
 from ...shared.jsonlog import JsonLog
 from ...shared.service import Context, NoArgs, Service, command
-from ..pipette.transfer import book_part, discard_tip
+from ..pipette.transfer import book_part, clear_cone
 from ..pipette.vessel import fill, rinse
 from ..sensor import ryb
 from . import plan
@@ -219,13 +219,10 @@ class Runner(Service):
             raise EStopped(f"still e-stopped: {', '.join(stopped)} (rainbot-svc reset <service>)")
         self._estopped.clear()
         self.lab.gantry.home()
-        st = self.lab.state("pipette")
-        held = 0.0
-        if st is not None and (st.data.get("tip") or st.data.get("plunger_mm", 0) > 0.01):
-            held = st.data.get("tip_volume_ul", 0.0)
-            discard_tip(self.lab)
+        held = clear_cone(self.lab)
+        if held is not None:
             self.echo(f"  recovery: tip cleared into the waste ({held:g} uL discarded)")
-        self.log.append({"kind": "recovered", "step": step, "discarded_ul": held, "ts": m.utcnow()})
+        self.log.append({"kind": "recovered", "step": step, "discarded_ul": held or 0.0, "ts": m.utcnow()})
 
     def _run_step(self, i: int, step: p.Step) -> None:
         lab, vessel = self.lab, self.proto.vessel

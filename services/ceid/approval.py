@@ -1,0 +1,110 @@
+"""Approve mode: each proposed batch waits on the bus for an operator's approve, edit or reject.
+
+`rainbot-svc ceid approve | edit --index I --candidate 4,3,4,2 | reject` (or any bus client calling
+`rainbot/<cell>/ceid/cmd/<verb>`). An edit replaces one candidate with another feasible, unevaluated
+one and leaves the batch pending; a reject discards the batch and its candidates are not proposed again.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from pydantic import Field
+
+from ...shared import messages as m
+from ...shared.config import BenchConfig
+from ...shared.errors import BadInput, Refused
+from ...shared.service import Context, NoArgs, Service, command
+from .optimiser import Optimiser
+
+
+class Edit(m.Args):
+    index: int = Field(ge=0, description="position in the pending batch (0-based)")
+    candidate: list[int]
+
+
+class Proposal(m.Message):
+    trial: int  # the first trial number the batch would take
+    batch: list[list[int]]
+    status: str  # pending | approved | rejected | auto
+
+
+class Approval(Service):
+    name = "ceid"
+    actuator = False
+
+    def __init__(self, config: BenchConfig, optimiser: Optimiser) -> None:
+        super().__init__(config)
+        self.opt = optimiser
+        self.pending: list[tuple[int, ...]] | None = None
+        self.trial = 0
+        self.decided: str | None = None
+        self.edits = 0
+        self._cond = threading.Condition()
+
+    def state_data(self) -> dict[str, Any]:
+        return {"mode": "approve", "pending": None if self.pending is None else [list(c) for c in self.pending],
+                "trial": self.trial, "observations": len(self.opt.history), "edits": self.edits}
+
+    def publish(self, status: str) -> None:
+        if self.session is not None and self.pending is not None:
+            msg = Proposal(trial=self.trial, batch=[list(c) for c in self.pending], status=status)
+            self.session.put(self.keys.proposal(), m.encode(msg), encoding=m.MSGPACK)
+        self.publish_state()
+
+    def propose(self, trial: int, batch: list[tuple[int, ...]]) -> tuple[str, list[tuple[int, ...]]]:
+        """Block until the operator decides; returns ('approved', batch as edited) or ('rejected', batch)."""
+        with self._cond:
+            self.pending, self.trial, self.decided, self.edits = list(batch), trial, None, 0
+        self.publish("pending")
+        with self._cond:
+            while self.decided is None:
+                self._cond.wait(0.5)
+                self.check_abort()
+            decided, out = self.decided, list(self.pending or [])
+            self.pending = None
+        self.publish_state()
+        return decided, out
+
+    def _need_pending(self) -> list[tuple[int, ...]]:
+        if self.pending is None:
+            raise Refused("no batch is waiting for approval", code="nothing_pending")
+        return self.pending
+
+    @command("approve", NoArgs, motion=False)
+    def approve(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+        """Run the pending batch as it stands."""
+        with self._cond:
+            batch = self._need_pending()
+            self.decided = "approved"
+            self._cond.notify_all()
+        return {"approved": [list(c) for c in batch]}
+
+    @command("reject", NoArgs, motion=False)
+    def reject(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+        """Discard the pending batch; its candidates are not proposed again."""
+        with self._cond:
+            batch = self._need_pending()
+            self.decided = "rejected"
+            self._cond.notify_all()
+        return {"rejected": [list(c) for c in batch]}
+
+    @command("edit", Edit, motion=False)
+    def edit(self, args: Edit, ctx: Context) -> dict[str, Any]:
+        """Replace one candidate of the pending batch; the batch stays pending."""
+        with self._cond:
+            batch = self._need_pending()
+            if args.index >= len(batch):
+                raise BadInput(f"args.index: the batch has {len(batch)} candidates (0..{len(batch) - 1})",
+                               field="args.index")
+            cand = tuple(args.candidate)
+            self.opt.space.check(cand, "args.candidate")
+            if not self.opt.is_new(cand):
+                raise BadInput(f"args.candidate: {cand} was already evaluated", field="args.candidate")
+            if cand in batch:
+                raise BadInput(f"args.candidate: {cand} is already in the batch", field="args.candidate")
+            batch[args.index] = cand
+            self.edits += 1
+        self.publish("pending")
+        return {"pending": [list(c) for c in batch]}

@@ -1,0 +1,112 @@
+"""CEID campaigns over the bus: approve mode with an edit and a reject, and a killed campaign resumed."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+
+from .conftest import wait_for
+from .test_pipette_bench import start_bench
+
+ALL = ("gantry", "pipette", "sensor")
+
+
+def _campaign_file(tmp_path, **kw) -> str:
+    spec = {"target_formulation": [4, 3, 4, 2], "budget": 8, "batch": 4, "n_init": 4, "seed": 3, "readings": 3,
+            "stir_s": 5.0, "rinse_ul": 1000.0, **kw}
+    path = tmp_path / "campaign.toml"
+    path.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + "\n")
+    return str(path)
+
+
+def _ceid(path, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", "ceid", *args, "-c", str(path)], capture_output=True,
+                          text=True, timeout=30, stdin=subprocess.DEVNULL)
+
+
+def _fast(router):
+    path, cfg = router
+    cfg.time_scale = 40.0
+    cfg.save(path)
+    return path
+
+
+def _pending(lab):
+    st = lab.state("ceid")
+    return None if st is None else st.data["pending"]
+
+
+def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, tmp_path):
+    path = _fast(router)
+    start_bench(procs, path, lab, services=ALL)
+    proposals = []
+    lab.subscribe(lab.keys.proposal(), lambda k, d: proposals.append(d))
+    out = tmp_path / "out"
+    run = procs.rainbot("ceid", "campaign", _campaign_file(tmp_path, mode="approve"), "-c", str(path),
+                        "--out", str(out), name="campaign")
+    wait_for(lambda: "ceid" in lab.alive() and _pending(lab), 120, "the first batch pending")
+    first = [tuple(c) for c in _pending(lab)]
+    assert len(first) == 4
+    edit = next(c for c in [(2, 2, 2, 2), (1, 2, 3, 4), (5, 1, 1, 1)] if c not in first)
+    bad = _ceid(path, "edit", "--index", "0", "--candidate", "5,5,5,5")
+    assert bad.returncode == 2 and "violates constraints[0]" in bad.stderr
+    dup = _ceid(path, "edit", "--index", "0", "--candidate", ",".join(map(str, first[1])))
+    assert dup.returncode == 2 and "already in the batch" in dup.stderr
+    assert _ceid(path, "edit", "--index", "0", "--candidate", ",".join(map(str, edit))).returncode == 0
+    assert [tuple(c) for c in _pending(lab)] == [edit, *first[1:]]
+    assert _ceid(path, "approve").returncode == 0
+
+    wait_for(lambda: _pending(lab) and [tuple(c) for c in _pending(lab)] != [edit, *first[1:]], 180,
+             "the second batch pending")
+    second = [tuple(c) for c in _pending(lab)]
+    assert _ceid(path, "reject").returncode == 0
+    wait_for(lambda: _pending(lab) and [tuple(c) for c in _pending(lab)] != second, 60, "a new second batch")
+    third = [tuple(c) for c in _pending(lab)]
+    assert not set(third) & set(second)  # rejected candidates are not proposed again
+    assert _ceid(path, "approve").returncode == 0
+    assert run.wait(timeout=240) == 0, procs.log("campaign")
+
+    with (out / "trajectory.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    ran = [tuple(int(r[k]) for k in ("vR", "vY", "vB", "vW")) for r in rows]
+    assert ran == [edit, *first[1:], *third]
+    log = [json.loads(line) for line in (out / "campaign.jsonl").read_text().splitlines()]
+    assert [d["action"] for d in log if d["kind"] == "decision"] == ["approved", "rejected", "approved"]
+    assert any(p["status"] == "pending" for p in proposals)
+    assert _ceid(path, "approve").returncode == 2  # the campaign is gone: a clear error, not a hang
+
+
+def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, lab, tmp_path):
+    path = _fast(router)
+    start_bench(procs, path, lab, services=ALL)
+    out = tmp_path / "out"
+    camp = _campaign_file(tmp_path, budget=6)
+    run = procs.rainbot("ceid", "campaign", camp, "-c", str(path), "--out", str(out), name="campaign")
+    log = out / "campaign.jsonl"
+
+    def observations():
+        if not log.exists():
+            return []
+        return [json.loads(x) for x in log.read_text().splitlines() if '"observation"' in x]
+
+    wait_for(lambda: len(observations()) >= 2, 180, "two observations")
+    run.send_signal(signal.SIGKILL)
+    run.wait(timeout=10)
+    before = [tuple(o["candidate"]) for o in observations()]
+    res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign", camp, "-c", str(path), "--out",
+                          str(out), "--resume", str(log)], capture_output=True, text=True, timeout=300,
+                         stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"resumed with {len(before)} observations" in res.stdout
+    after = [tuple(o["candidate"]) for o in observations()]
+    assert after[:len(before)] == before and len(after) == 6 and len(set(after)) == 6
+    assert sum(1 for x in log.read_text().splitlines() if '"target"' in x) == 1  # the target was not re-made
+    with (out / "trajectory.csv").open() as fh:
+        assert [int(r["trial"]) for r in csv.DictReader(fh)] == [1, 2, 3, 4, 5, 6]
+    # The resumed process knew which tips the killed one had used: the tracking matches the world's racks.
+    tracked = set(json.loads((tmp_path / "tips-used.json").read_text())["used"])
+    assert tracked == set(lab.call("bench", "truth")["used_tips"]) and len(tracked) >= 28
+
