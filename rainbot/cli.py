@@ -24,6 +24,7 @@ COMMANDS = [
     "rainbot.services.sensor.cli",
     "rainbot.services.ceid.cli",
     "rainbot.services.runner.cli",
+    "rainbot.services.twin.cli",
     "rainbot.demo",
 ]
 

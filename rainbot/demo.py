@@ -35,6 +35,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
     try:
         bring_up(cfg, cfg_path, sup, sim=True)
+        rrd = _start_recorder(cfg, sup, out)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
                             seed=args.seed, strategy=args.strategy)
@@ -49,6 +50,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
     print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}")
+    if rrd is not None:
+        print(f"       twin recording {rrd} (open it: rerun {rrd}); raw bus messages {rrd.with_suffix('.jsonl')}")
+    else:
+        print("       (no twin recording: pip install 'rainbot[twin]')")
     print(f"       services' logs {out / 'logs'}")
     print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
     return 0
+
+
+def _start_recorder(cfg, sup, out: Path) -> Path | None:
+    """The recorder (the twin's .rrd), when rerun-sdk is installed; the demo runs without it otherwise."""
+    import importlib.util
+
+    from .shared.lab import Lab
+
+    if importlib.util.find_spec("rerun") is None:
+        return None
+    rrd = out / "bench.rrd"
+    rrd.unlink(missing_ok=True)
+    rrd.with_suffix(".jsonl").unlink(missing_ok=True)
+    with Lab.connect(cfg) as lab:
+        sup.start("recorder", ["recorder", "--out", str(rrd)], ready=lambda: "recorder" in lab.alive(), timeout=60)
+    return rrd

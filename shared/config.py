@@ -184,8 +184,10 @@ class BenchConfig(Model):
         return q if q.is_absolute() else Path(self.base_dir) / q
 
     def save(self, path: str | Path) -> None:
+        """Write as TOML; relative paths then mean what they mean to every process loading this file."""
         data = self.model_dump(mode="json", exclude={"base_dir"}, exclude_none=True)
         Path(path).write_text(tomli_w.dumps(data))
+        self.base_dir = str(Path(path).resolve().parent)
 
 
 def load_config(path: str | Path | None) -> BenchConfig:

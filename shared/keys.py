@@ -56,7 +56,15 @@ class Keys:
         """Each batch the CEID campaign proposes."""
         return f"{self.root}/ceid/proposal"
 
+    def observation(self) -> str:
+        """Each measured experiment of a CEID campaign (candidate, value, best so far)."""
+        return f"{self.root}/ceid/observation"
+
     # Wildcards used by clients.
+    @property
+    def everything(self) -> str:
+        return f"{self.root}/**"
+
     @property
     def all_estops(self) -> str:
         return f"{self.root}/estop/**"

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 
 def test_demo_short_campaign(tmp_path):
@@ -19,3 +21,14 @@ def test_demo_short_campaign(tmp_path):
     assert (out / "best_so_far.png").stat().st_size > 1000
     log = (out / "campaign.jsonl").read_text().splitlines()
     assert sum('"observation"' in line for line in log) == 4 and '"target"' in log[0]
+    # The twin's recording: a Rerun file the rerun tool reads, with the campaign's values in it.
+    rrd = out / "bench.rrd"
+    assert "twin recording" in r.stdout and rrd.stat().st_size > 10_000
+    rerun = Path(sys.executable).with_name("rerun")
+    stats = subprocess.run([str(rerun), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert stats.returncode == 0, stats.stderr
+    raw = [json.loads(x) for x in (out / "bench.jsonl").read_text().splitlines()]
+    assert sum(1 for x in raw if x["key"].endswith("/ceid/observation")) == 4
+    assert any(x["key"].endswith("/gantry/gcode") for x in raw)
+    tips = json.loads((out / "tips-used.json").read_text())["used"]
+    assert len(tips) == 4 * 5  # target + 4 experiments, 4 liquids each: every tip tracked

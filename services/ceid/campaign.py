@@ -141,6 +141,8 @@ class Campaign:
                 self.trials.append(t)
                 self.log.append({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
                                  "spectrum": s, "ts": m.utcnow()})
+                self.lab.put(self.lab.keys.observation(), ObservationMsg(trial=t.trial, candidate=list(cand),
+                                                                        value=value, best=best, spectrum=s))
                 self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
         return self.trials
 
@@ -202,6 +204,14 @@ class Campaign:
         fig.savefig(png, dpi=120)
         plt.close(fig)
         return csv_path, png
+
+
+class ObservationMsg(m.Message):
+    trial: int
+    candidate: list[int]
+    value: float
+    best: float
+    spectrum: list[float]
 
 
 HEADER = "trial  vR  vY  vB  vW   value    best"
