@@ -50,6 +50,24 @@ def add_service(sub: argparse._SubParsersAction, name: str, help: str, target: s
     p.set_defaults(func=run)
 
 
+def operator_call(config: str | None, service: str, verb: str, absent: str, **args: object) -> int:
+    """An operator's verb on a live run or campaign (`state`: its current state); prints the answer."""
+    from .shared.config import load_config
+    from .shared.errors import NotAlive
+    from .shared.lab import Lab
+
+    with Lab.connect(load_config(config)) as lab:
+        if service not in lab.alive():
+            raise NotAlive(absent)
+        if verb == "state":
+            st = lab.state(service)
+            out = st.data if st is not None else {}
+        else:
+            out = lab.call(service, verb, timeout=10.0, **args)
+    print(", ".join(f"{k}={v}" for k, v in out.items() if v not in (None, "")))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rainbot-svc",

@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
 from .conftest import wait_for
 from .test_pipette_bench import start_bench
 
@@ -110,3 +112,37 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
     tracked = set(json.loads((tmp_path / "tips-used.json").read_text())["used"])
     assert tracked == set(lab.call("bench", "truth")["used_tips"]) and len(tracked) >= 28
 
+
+
+def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage_sensor(procs, router, lab,
+                                                                                         tmp_path):
+    import tomli_w
+    from rainbot.services.bench.simconfig import example_deck
+    from rainbot.shared.model import read_toml
+
+    path, cfg = router
+    deck = read_toml(example_deck())
+    for lw in deck["labware"]:
+        lw.pop("sensor", None)
+    deck["carriage_sensor"] = {"dx": 30.0, "dy": 0.0}
+    (tmp_path / "deck.toml").write_bytes(tomli_w.dumps(deck).encode())
+    cfg.deck = str(tmp_path / "deck.toml")
+    cfg.time_scale = 40.0
+    cfg.save(path)
+    start_bench(procs, path, lab, services=ALL)
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign",
+                          _campaign_file(tmp_path, prepare="wells", budget=2, batch=2, n_init=2), "-c", str(path),
+                          "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stdout + res.stderr
+    log = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
+    wheres = [r["where"] for r in log if "where" in r]
+    assert wheres == ["plate:A1", "plate:A2", "plate:A3", "plate:A4"]  # blank, target, two experiments
+    vols = lab.call("bench", "truth")["volumes"]
+    assert sum(vols["plate:A1"].values()) == pytest.approx(1300, rel=0.02) and set(vols["plate:A1"]) == {"water"}
+    target = vols["plate:A2"]
+    assert target["red"] == pytest.approx(400, rel=0.03) and target["blue"] == pytest.approx(400, rel=0.03)
+    obs = [r for r in log if r["kind"] == "observation"]
+    assert all(0 < r["value"] < 1 for r in obs)
+    blank_like = [v for v in next(r for r in log if r["kind"] == "target")["spectrum"]]
+    assert max(blank_like) < 0.9  # the sensor read the dyed well, not the blank or thin air

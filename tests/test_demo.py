@@ -20,7 +20,8 @@ def test_demo_short_campaign(tmp_path):
     assert [float(x["best_so_far"]) for x in rows] == sorted((float(x["best_so_far"]) for x in rows), reverse=True)
     assert (out / "best_so_far.png").stat().st_size > 1000
     log = (out / "campaign.jsonl").read_text().splitlines()
-    assert sum('"observation"' in line for line in log) == 4 and '"target"' in log[0]
+    assert sum('"observation"' in line for line in log) == 4
+    assert '"references"' in log[0] and '"target"' in log[1]
     # The twin's recording: a Rerun file the rerun tool reads, with the campaign's values in it.
     rrd = out / "bench.rrd"
     assert "twin recording" in r.stdout and rrd.stat().st_size > 10_000

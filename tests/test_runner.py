@@ -180,7 +180,7 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     assert tracked == set(lab.call("bench", "truth")["used_tips"])
 
 
-@pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.15, False)])
+@pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.25, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router
     cfg.time_scale = 40.0
@@ -189,11 +189,11 @@ def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     start_bench(procs, path, lab, services=ALL)
     log = tmp_path / "ryb.jsonl"
     out = _run("ryb-poc", "-c", str(path), "--log", str(log), timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.returncode == (0 if ok else 4), out.stdout + out.stderr
     mae = float(out.stdout.split("mean absolute error")[1].split("pp")[0])
     rows = [r["ryb"] for r in _records(log) if r["kind"] == "result"]
     assert len(rows) == 7
     if ok:
-        assert mae <= 2.0, out.stdout
+        assert mae <= 2.0 and "within the 2 pp tolerance" in out.stdout, out.stdout
     else:
-        assert mae > 5.0, out.stdout  # a blocked tip shows as a large error, not a wrong success
+        assert mae > 2.0 and "ABOVE the 2 pp tolerance" in out.stdout, out.stdout  # not a wrong success

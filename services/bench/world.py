@@ -197,8 +197,10 @@ class World:
         self.tip = None
 
     # ----------------------------------------------------------------- mixing (for the optics)
-    def mixing_time_s(self) -> float:
-        return 3.0 if self.stirring else 60.0
+    def mixing_time_s(self, well: Well) -> float:
+        """Stirred vessels on a running stirrer mix in seconds; everything else by diffusion and convection."""
+        on_stirrer = self.deck.labware[well.labware].stirred
+        return 3.0 if self.stirring and on_stirrer else 60.0
 
     def add(self, well: Well, parts: dict[str, float]) -> None:
         """Liquid arrives in a vessel: true contents at once, the sensor's view as it mixes in."""
@@ -210,7 +212,7 @@ class World:
     def _settle(self, well: Well) -> None:
         mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))
         now = self.clock.now()
-        k = 1 - np.exp(-(now - mx.t) / self.mixing_time_s())
+        k = 1 - np.exp(-(now - mx.t) / self.mixing_time_s(well))
         keys = set(mx.seen) | set(well.contents)
         mx.seen = {q: mx.seen.get(q, 0.0) + (well.contents.get(q, 0.0) - mx.seen.get(q, 0.0)) * k for q in keys}
         mx.t = now

@@ -14,6 +14,8 @@ from typing import Any, Literal
 from pydantic import Field
 
 from ...shared import messages as m
+from ...shared.deck import Well
+from ...shared.errors import BadInput, Refused
 from ...shared.jsonlog import JsonLog
 from ...shared.model import Model, read_toml, validate
 from ..pipette import vessel
@@ -40,7 +42,12 @@ class CampaignSpec(Model):
     n_init: int = Field(8, ge=1)
     seed: int = 0
     mode: Literal["auto", "approve"] = "auto"  # approve: each batch waits for an operator (see approval.py)
+    # Where each formulation is made: the stirred sensor vessel, emptied and rinsed between experiments,
+    # or a fresh well of `plate` each time, read by a carriage-mounted sensor after `settle_s`.
+    prepare: Literal["vessel", "wells"] = "vessel"
     vessel: str = "mix"
+    plate: str = "plate"
+    settle_s: float = Field(240.0, ge=0)
     rinse_ul: float = Field(1500.0, ge=0)
     stir_s: float = Field(10.0, ge=0)
     readings: int = Field(5, ge=1, le=100)
@@ -72,25 +79,67 @@ class Campaign:
         self.trials: list[Trial] = []
         self.gate = gate  # an Approval service in approve mode (started by the caller, given the optimiser)
         self.opt: Optimiser | None = None
+        self._used_wells: set[str] = set()
+        if spec.prepare == "wells":
+            deck = lab.deck
+            if deck.spec.carriage_sensor is None:
+                raise BadInput("prepare: 'wells' needs a carriage-mounted sensor to read each well (the deck has "
+                               "no carriage_sensor)", field="prepare")
+            deck.well(spec.plate)  # names the plate or raises
 
     # ----------------------------------------------------------------- bench steps
     def _rinse(self) -> None:
         vessel.rinse(self.lab, self.spec.vessel, self.spec.rinse_ul)
 
-    def prepare_and_measure(self, candidate: tuple[int, ...]) -> list[float]:
+    def _next_well(self) -> Well:
+        for w in self.lab.deck.wells[self.spec.plate].values():
+            if not w.contents and w.ref not in self._used_wells:
+                self._used_wells.add(w.ref)
+                return w
+        raise Refused(f"{self.spec.plate} has no empty well left for the next formulation", code="plate_full")
+
+    def _sensor_over(self, well: Well) -> None:
+        deck = self.lab.deck
+        cs = deck.spec.carriage_sensor
+        self.lab.gantry.move_to(well.x - cs.dx, well.y - cs.dy, deck.safe_z)
+
+    def _where(self) -> str:
+        """The vessel to prepare the next formulation in (rinsed, or a fresh well)."""
+        if self.spec.prepare == "wells":
+            return self._next_well().ref
         self._rinse()
-        for liquid, units in zip(self.spec.liquids, candidate, strict=True):
-            if units > 0:
-                self.lab.transfer(liquid, self.spec.vessel, units * self.spec.unit_ul)
-        self.lab.pipette.stir("seconds", self.spec.stir_s)
+        return self.spec.vessel
+
+    def _measure(self, where: str, mixed: bool) -> list[float]:
+        if self.spec.prepare == "wells":
+            if mixed:
+                self.lab.sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out
+            self._sensor_over(self.lab.deck.well(where))
+        elif mixed:
+            self.lab.pipette.stir("seconds", self.spec.stir_s)
         return self.lab.sensor.measure(n=self.spec.readings)["normalised"]
 
-    def references(self) -> None:
-        """Dark and blank (water in the vessel) before the first experiment."""
-        vessel.drain(self.lab, self.spec.vessel)
-        vessel.fill(self.lab, self.spec.vessel, BLANK_UL)
+    def prepare_and_measure(self, candidate: tuple[int, ...]) -> tuple[list[float], str]:
+        where = self._where()
+        for liquid, units in zip(self.spec.liquids, candidate, strict=True):
+            if units > 0:
+                self.lab.transfer(liquid, where, units * self.spec.unit_ul)
+        return self._measure(where, mixed=True), where
+
+    def references(self) -> str:
+        """Dark and blank (clear water where formulations are made) before the first experiment."""
+        if self.spec.prepare == "wells":
+            where = self._next_well().ref
+            self.lab.transfer("water", where, BLANK_UL)
+            self._sensor_over(self.lab.deck.well(where))
+        else:
+            where = self.spec.vessel
+            vessel.drain(self.lab, where)
+            vessel.fill(self.lab, where, BLANK_UL)
         self.lab.sensor.dark(n=self.spec.readings)
         self.lab.sensor.blank(n=self.spec.readings)
+        self.log.append({"kind": "references", "where": where, "ts": m.utcnow()})
+        return where
 
     # ----------------------------------------------------------------- the loop
     def run(self) -> list[Trial]:
@@ -98,6 +147,7 @@ class Campaign:
         records = self.log.read()
         target = spec.target_spectrum
         prior: list[Observation] = []
+        self._used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
         for r in records:
             if r["kind"] == "target":
                 target = r["spectrum"]
@@ -107,15 +157,15 @@ class Campaign:
         held = clear_cone(self.lab)  # a stopped campaign may have left a tip on the cone
         if held is not None:
             self.echo(f"a tip was left on the cone: cleared into the waste ({held:g} uL)")
-        if not records:
+        if not any(r["kind"] == "references" for r in records):
             self.references()
         if target is None:
             if spec.target_formulation is None:
                 raise ValueError("campaign needs target_spectrum or target_formulation")
             self.echo(f"preparing the target {tuple(spec.target_formulation)}")
-            target = self.prepare_and_measure(tuple(spec.target_formulation))
+            target, where = self.prepare_and_measure(tuple(spec.target_formulation))
             self.log.append({"kind": "target", "candidate": spec.target_formulation, "spectrum": target,
-                             "ts": m.utcnow()})
+                             "where": where, "ts": m.utcnow()})
         opt = self.optimiser()
         opt.set_target(target)
         opt.resume(prior)
@@ -133,14 +183,14 @@ class Campaign:
             if not batch:
                 break
             for cand in batch:
-                s = self.prepare_and_measure(cand)
+                s, where = self.prepare_and_measure(cand)
                 value = spectral_distance(spec.objective, WAVELENGTHS, s, target)
                 opt.tell(cand, value, s)
                 best = min(best, value)
                 t = Trial(len(opt.history), cand, value, best, s)
                 self.trials.append(t)
                 self.log.append({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
-                                 "spectrum": s, "ts": m.utcnow()})
+                                 "spectrum": s, "where": where, "ts": m.utcnow()})
                 self.lab.put(self.lab.keys.observation(), ObservationMsg(trial=t.trial, candidate=list(cand),
                                                                         value=value, best=best, spectrum=s))
                 self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")

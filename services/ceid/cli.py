@@ -63,6 +63,7 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
+    from ...shared.errors import RainbotError
     from ...shared.lab import Lab
     from .campaign import HEADER, Campaign, load_campaign
 
@@ -77,6 +78,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         try:
             print(HEADER)
             camp.run()
+        except RainbotError as exc:  # the log holds every observation so far: say how to go on
+            raise type(exc)(f"{exc}\ncampaign stopped after {len(camp.trials)} observations; fix the cause, then "
+                            f"continue with: rainbot-svc ceid campaign {args.campaign} --resume {camp.log.path}",
+                            code=exc.code, field=exc.field) from exc
         finally:
             if camp.gate is not None:
                 camp.gate.stop()
@@ -87,24 +92,15 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_operator(args: argparse.Namespace) -> int:
-    from ...shared.config import load_config
-    from ...shared.errors import BadInput, NotAlive
-    from ...shared.lab import Lab
+    from ...cli import operator_call
+    from ...shared.errors import BadInput
 
-    with Lab.connect(load_config(args.config)) as lab:
-        if "ceid" not in lab.alive():
-            raise NotAlive("no approve-mode campaign is live on this bench")
-        if args.verb == "proposal":
-            st = lab.state("ceid")
-            out = st.data if st is not None else {}
-        elif args.verb == "edit":
-            try:
-                cand = [int(x) for x in args.candidate.split(",")]
-            except ValueError:
-                raise BadInput(f"--candidate: {args.candidate!r} is not comma-separated integers",
-                               field="candidate") from None
-            out = lab.call("ceid", "edit", index=args.index, candidate=cand)
-        else:
-            out = lab.call("ceid", args.verb)
-    print(", ".join(f"{k}={v}" for k, v in out.items()))
-    return 0
+    extra: dict[str, object] = {}
+    if args.verb == "edit":
+        try:
+            extra = {"index": args.index, "candidate": [int(x) for x in args.candidate.split(",")]}
+        except ValueError:
+            raise BadInput(f"--candidate: {args.candidate!r} is not comma-separated integers",
+                           field="candidate") from None
+    verb = "state" if args.verb == "proposal" else args.verb
+    return operator_call(args.config, "ceid", verb, "no approve-mode campaign is live on this bench", **extra)

@@ -72,17 +72,6 @@ def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
-    from ...shared.config import load_config
-    from ...shared.errors import NotAlive
-    from ...shared.lab import Lab
+    from ...cli import operator_call
 
-    with Lab.connect(load_config(args.config)) as lab:
-        if "run" not in lab.alive():
-            raise NotAlive("no protocol run is live on this bench")
-        if args.verb == "state":
-            st = lab.state("run")
-            data = st.data if st is not None else {}
-        else:
-            data = lab.call("run", args.verb, timeout=10.0)
-    print(", ".join(f"{k}={v}" for k, v in data.items() if v not in (None, "")))
-    return 0
+    return operator_call(args.config, "run", args.verb, "no protocol run is live on this bench")

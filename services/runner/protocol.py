@@ -92,6 +92,7 @@ class Protocol(Model):
     name: str = Field(min_length=1)
     description: str = ""
     vessel: str = "mix"  # the stirred, sensed vessel that empty/fill/mix/measure act on
+    ryb_tolerance_pp: float = Field(2.0, gt=0)  # the RYB check passes when the mean absolute error is within this
     steps: list[Step] = Field(min_length=1)
 
 

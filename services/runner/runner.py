@@ -294,10 +294,16 @@ class Runner(Service):
         done = sum(1 for r in self.log.read() if r.get("kind") == "done")
         self.echo(f"\n{self.proto.name}: {state}; {done} of {len(self.proto.steps)} steps done in "
                   f"{time.monotonic() - self._t0:.0f} s; log {self.log.path}")
-        if self.ryb_rows:
-            self.echo(f"RYB: {len(self.ryb_rows)} measurements, mean absolute error {self.ryb_mae:.2f} pp "
-                      "(published: 2 pp)")
-        return 0 if state == "done" else 3
+        if not self.ryb_rows:
+            return 0 if state == "done" else 3
+        tol = self.proto.ryb_tolerance_pp
+        mae = self.ryb_mae or 0.0
+        verdict = (f"within the {tol:g} pp tolerance" if mae <= tol else
+                   f"ABOVE the {tol:g} pp tolerance: check the pipetting (tips, calibration) and the references")
+        self.echo(f"RYB: {len(self.ryb_rows)} measurements, mean absolute error {mae:.2f} pp, {verdict}")
+        if state != "done":
+            return 3
+        return 0 if mae <= tol else 4  # the run finished; its check did not pass
 
 
 def echo_stdout(line: str) -> None:
