@@ -62,8 +62,8 @@ def throughput(seconds: float, tmp: Path) -> dict[str, float]:
     clock = Clock(1000)
     world = World(load_deck(example_deck()), clock)
     gy = Gy33Sim(tmp / "gy33", lambda: o.transmission({"water": 1000}, DYES),
-                 SimSensor(o, tcs34725_responses(), np.random.default_rng(0)), clock)
-    bridge = As7341BridgeSim(tmp / "as7341", world, o)
+                 SimSensor(o, tcs34725_responses(), np.random.default_rng(0)), clock, min_period_s=0.0)
+    bridge = As7341BridgeSim(tmp / "as7341", world, o, min_period_s=0.0)
     bridge.atime, bridge.astep = 0, 0  # 2.8 us integration: the line rate is the limit
     try:
         drv = Gy33(str(tmp / "gy33"), integration_ms=2.4)

@@ -31,11 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("service")
     p.set_defaults(func=cmd_reset)
 
-    p = sub.add_parser("tips", help="tips left per rack; 'refill' after putting fresh racks on the deck")
+    p = sub.add_parser("deck", help="the deck as it is now (tips left, volumes); refill-tips or reset it")
     add_config(p)
-    p.add_argument("action", nargs="?", choices=["show", "refill"], default="show")
-    p.add_argument("--rack", help="refill only this rack")
-    p.set_defaults(func=cmd_tips)
+    p.add_argument("action", nargs="?", choices=["show", "refill-tips", "reset"], default="show",
+                   help="refill-tips after loading fresh racks; reset after refilling everything as the deck file says")
+    p.add_argument("--rack", help="with refill-tips: only this rack")
+    p.set_defaults(func=cmd_deck)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -108,23 +109,26 @@ def cmd_reset(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_tips(args: argparse.Namespace) -> int:
+def cmd_deck(args: argparse.Namespace) -> int:
     from .shared.config import load_config
-    from .shared.deck import load_deck
+    from .shared.deck import DeckState, load_deck
     from .shared.errors import BadInput
 
     cfg = load_config(args.config)
-    deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.tips_state))
+    if args.action == "reset":
+        DeckState(cfg.path(cfg.deck_state)).clear()
+    deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
     racks = [r.name for r in deck.of_kind("tiprack")]
-    if args.action == "refill":
+    if args.action == "refill-tips":
         if args.rack is not None and args.rack not in racks:
             raise BadInput(f"--rack: {args.rack!r} is not a tip rack on this deck ({', '.join(racks)})", field="rack")
-        keep = {t for t in deck.used_tips if args.rack is not None and not t.startswith(f"{args.rack}:")}
-        assert deck.tips_state is not None
-        deck.tips_state.save(keep)
-        deck.used_tips = keep
+        deck.used_tips = {t for t in deck.used_tips if args.rack is not None and not t.startswith(f"{args.rack}:")}
+        deck.save()
     for r in racks:
         wells = deck.wells[r]
         left = sum(1 for w in wells.values() if w.ref not in deck.used_tips)
         print(f"{r}: {left} of {len(wells)} tips left")
+    for w in deck.all_wells():
+        if w.contents:
+            print(f"{w.ref}: " + ", ".join(f"{k} {v:.0f} uL" for k, v in w.contents.items()))
     return 0

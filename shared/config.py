@@ -163,7 +163,7 @@ class BenchConfig(Model):
     cell: str = "bench"
     time_scale: float = Field(1.0, gt=0, le=1000)  # simulated seconds per wall second (1 on real hardware)
     deck: str = "deck.toml"
-    tips_state: str = "tips-used.json"  # used tips, shared by every process that picks tips (beside this file)
+    deck_state: str = "deck-state.json"  # used tips and contents, shared by every process (beside this file)
     services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor"])
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()

@@ -12,6 +12,7 @@ import math
 import os
 import re
 import string
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -123,6 +124,7 @@ class Well:
     capacity_ul: float
     single: bool = False  # the labware's only well: referred to by the labware's name alone
     contents: dict[str, float] = field(default_factory=dict)  # liquid -> uL
+    on_change: Callable[[], None] | None = field(default=None, repr=False, compare=False)  # persists the deck
 
     @property
     def ref(self) -> str:
@@ -140,6 +142,8 @@ class Well:
         for liq, v in parts.items():
             if v > 0:
                 self.contents[liq] = self.contents.get(liq, 0.0) + v
+        if self.on_change:
+            self.on_change()
 
     def take(self, volume_ul: float) -> dict[str, float]:
         """Remove a volume of the (well-mixed) contents; returns the parts removed."""
@@ -152,7 +156,14 @@ class Well:
             self.contents[k] -= out[k]
             if self.contents[k] <= 1e-9:
                 del self.contents[k]
+        if self.on_change:
+            self.on_change()
         return out
+
+    def clear(self) -> None:
+        self.contents.clear()
+        if self.on_change:
+            self.on_change()
 
 
 def well_names(rows: int, columns: int) -> list[str]:
@@ -169,7 +180,7 @@ class Deck:
         self.labware: dict[str, LabwareSpec] = {}
         self.wells: dict[str, dict[str, Well]] = {}
         self.used_tips: set[str] = set()
-        self.tips_state: TipsState | None = None  # where used tips persist between processes
+        self.state: DeckState | None = None  # where used tips and contents persist between processes
         self._build()
 
     # ----------------------------------------------------------------- construction and validation
@@ -223,12 +234,49 @@ class Deck:
             raise self._err(None, f"safe travel height {self.safe_z:g} is above Z travel ({lim.z.max:g})")
 
     def clone(self) -> Deck:
-        """A copy to simulate on: its tips are not persisted."""
-        saved, self.tips_state = self.tips_state, None
+        """A copy to simulate on: nothing it does is persisted."""
+        saved, self.state = self.state, None
         try:
-            return copy.deepcopy(self)
+            twin = copy.deepcopy(self)
         finally:
-            self.tips_state = saved
+            self.state = saved
+        for w in twin.all_wells():
+            w.on_change = None
+        return twin
+
+    def all_wells(self) -> list[Well]:
+        return [w for ws in self.wells.values() for w in ws.values()]
+
+    def persist(self, state: DeckState) -> None:
+        """From now on every tip used and every change of contents is saved to `state`."""
+        self.state = state
+        for w in self.all_wells():
+            w.on_change = self.save
+
+    def save(self) -> None:
+        """Persist the tips and contents now (done after every change when the deck has a state file)."""
+        if self.state is not None:
+            self.state.save(self)
+
+    def snapshot(self) -> dict:
+        return {"used": sorted(self.used_tips),
+                "contents": {w.ref: dict(w.contents) for w in self.all_wells() if w.contents}}
+
+    def restore(self, snap: dict) -> None:
+        """Set tips and contents to a snapshot (refs the deck does not have are refused)."""
+        by_ref = {w.ref: w for w in self.all_wells()}
+        unknown = [r for r in [*snap.get("used", []), *snap.get("contents", {})] if r not in by_ref]
+        if unknown:
+            raise BadInput(f"deck state names wells this deck does not have: {', '.join(sorted(unknown)[:5])}",
+                           field="deck_state")
+        saved, self.state = self.state, None  # one save at the end, not one per well
+        try:
+            self.used_tips = set(snap.get("used", []))
+            for w in self.all_wells():
+                w.contents = {k: float(v) for k, v in snap.get("contents", {}).get(w.ref, {}).items()}
+        finally:
+            self.state = saved
+        self.save()
 
     # ----------------------------------------------------------------- queries
     def highest_top(self) -> float:
@@ -323,8 +371,7 @@ class Deck:
 
     def use_tip(self, w: Well) -> None:
         self.used_tips.add(w.ref)
-        if self.tips_state is not None:
-            self.tips_state.save(self.used_tips)
+        self.save()
 
     def waste(self) -> Well:
         wastes = self.of_kind("waste")
@@ -341,40 +388,48 @@ def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float,
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-class TipsState:
-    """The used tips, kept in a JSON file beside the bench config: every process that picks tips (a
-    campaign, a protocol run, a resumed one) starts from the tips really left on the racks."""
+class DeckState:
+    """What changes on the deck (used tips, every well's contents) in a JSON file beside the bench config,
+    so every process (a campaign, a protocol run, a resumed one, a dry run) starts from the deck as it is."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
 
-    def load(self) -> set[str]:
+    def load(self) -> dict | None:
         try:
             data = json.loads(self.path.read_text())
         except FileNotFoundError:
-            return set()
+            return None
         except ValueError as exc:
-            raise BadInput(f"{self.path}: unreadable used-tips file ({exc}); check the racks and run "
-                           "'rainbot-svc tips refill'", field="tips_state") from exc
-        if not isinstance(data, dict) or not isinstance(data.get("used"), list):
-            raise BadInput(f"{self.path}: expected {{\"used\": [tip refs]}}", field="tips_state")
-        return {str(t) for t in data["used"]}
+            raise BadInput(f"{self.path}: unreadable deck state ({exc}); check the deck and run "
+                           "'rainbot-svc deck reset'", field="deck_state") from exc
+        if not (isinstance(data, dict) and isinstance(data.get("used"), list)
+                and isinstance(data.get("contents"), dict)):
+            raise BadInput(f"{self.path}: expected {{\"used\": [...], \"contents\": {{...}}}}", field="deck_state")
+        return data
 
-    def save(self, used: set[str]) -> None:
+    def save(self, deck: Deck) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
         with open(tmp, "w") as f:
-            json.dump({"used": sorted(used)}, f)
+            json.dump(deck.snapshot(), f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
 
+    def clear(self) -> None:
+        """Forget everything: the deck is as its file describes it (fresh racks, full tubes)."""
+        self.path.unlink(missing_ok=True)
 
-def load_deck(path: str | Path, limits: Limits | None = None, tips_state: str | Path | None = None) -> Deck:
+
+def load_deck(path: str | Path, limits: Limits | None = None, state: str | Path | None = None) -> Deck:
+    """The deck from its file; with `state`, as it is now (tips used, contents) and kept so."""
     spec = validate(DeckSpec, read_toml(path), str(path))
     deck = Deck(spec, limits, source=str(path))
-    if tips_state is not None:
-        deck.tips_state = TipsState(tips_state)
-        known = {w.ref for rack in deck.of_kind("tiprack") for w in deck.wells[rack.name].values()}
-        deck.used_tips = deck.tips_state.load() & known
+    if state is not None:
+        ds = DeckState(state)
+        snap = ds.load()
+        if snap is not None:
+            deck.restore(snap)
+        deck.persist(ds)
     return deck

@@ -82,7 +82,7 @@ class Lab:
             from .deck import load_deck
 
             cfg = self.config
-            self._deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.tips_state))
+            self._deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
         return self._deck
 
     def reload_deck(self):  # -> Deck

@@ -31,5 +31,5 @@ def test_demo_short_campaign(tmp_path):
     raw = [json.loads(x) for x in (out / "bench.jsonl").read_text().splitlines()]
     assert sum(1 for x in raw if x["key"].endswith("/ceid/observation")) == 4
     assert any(x["key"].endswith("/gantry/gcode") for x in raw)
-    tips = json.loads((out / "tips-used.json").read_text())["used"]
+    tips = json.loads((out / "deck-state.json").read_text())["used"]
     assert len(tips) == 4 * 5  # target + 4 experiments, 4 liquids each: every tip tracked

@@ -176,14 +176,17 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
         assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=0.03), vols
     done = [r["step"] for r in _records(log) if r["kind"] == "done"]
     assert sorted(done) == [1, 2, 3] and len(done) == 3
-    tracked = set(json.loads((tmp_path / "tips-used.json").read_text())["used"])
-    assert tracked == set(lab.call("bench", "truth")["used_tips"])
+    state = json.loads((tmp_path / "deck-state.json").read_text())
+    assert set(state["used"]) == set(lab.call("bench", "truth")["used_tips"])  # tracking = the world's racks
+    for k in (1, 2, 3):
+        assert state["contents"][f"plate:B{k}"]["blue"] == pytest.approx(vols[f"plate:B{k}"]["blue"], rel=0.03)
+    assert state["contents"]["blue"]["blue"] == pytest.approx(vols["blue"]["blue"], rel=0.01)
 
 
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.25, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router
-    cfg.time_scale = 40.0
+    cfg.time_scale = 20.0 if ok else 40.0  # at x40 a millisecond of relay jitter is ~5 % of a small press
     cfg.sim.tip_blockage = blockage
     cfg.save(path)
     start_bench(procs, path, lab, services=ALL)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -18,8 +19,9 @@ REF_T_MS = 100.0  # a clear-water blank reads the sensor's reference counts at 1
 
 class Gy33Sim:
     def __init__(self, path: str | Path, transmission: Callable[[], np.ndarray], sensor: SimSensor,
-                 clock: Clock) -> None:
+                 clock: Clock, min_period_s: float = 0.01) -> None:
         self.transmission, self.sensor, self.clock = transmission, sensor, clock
+        self.min_period_s = min_period_s  # wall-time floor between frames (see sensor_sim.MIN_PERIOD_S)
         self.integration_ms = 100.0
         self.led_level = 0
         self.mode: int | None = None  # CONTINUOUS_RAW / CONTINUOUS_RGB while streaming
@@ -102,10 +104,12 @@ class Gy33Sim:
             if mode is None:
                 self._stop.wait(0.02)
                 continue
+            t0 = time.monotonic()
             with self._lock:
                 self.clock.sleep(max(self.integration_ms, 100.0) / 1000, self._stop)  # ~10 Hz at most
                 if self.mode == mode:
                     self._write(self.frame(p.RAW if mode == p.CONTINUOUS_RAW else p.RGB))
+            self._stop.wait(max(0.0, self.min_period_s - (time.monotonic() - t0)))
 
     def close(self) -> None:
         self._stop.set()

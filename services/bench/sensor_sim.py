@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +18,15 @@ from .world import World
 
 REF_T_MS = (100 + 1) * (999 + 1) * 2.78e-3  # the bridge's defaults: ATIME 100, ASTEP 999
 REF_GAIN = 128.0
+# Streaming sims send at most every 10 ms of wall time: at x40 a 100 ms integration would otherwise mean
+# 400 readings/s, whose GIL load delays the relay board's frames and so the simulated plunger's timing.
+MIN_PERIOD_S = 0.01
 
 
 class As7341BridgeSim:
-    def __init__(self, path: str | Path, world: World, optics: Optics) -> None:
+    def __init__(self, path: str | Path, world: World, optics: Optics, min_period_s: float = MIN_PERIOD_S) -> None:
         self.world = world
+        self.min_period_s = min_period_s
         self.optics = optics
         self.sensor = SimSensor(optics, as7341_responses(), world.rng)
         self.atime, self.astep, self.gain_index = 100, 999, 8
@@ -96,7 +101,9 @@ class As7341BridgeSim:
             if not self.streaming:
                 self._stop.wait(0.02)
                 continue
+            t0 = time.monotonic()
             self._measure_once()
+            self._stop.wait(max(0.0, self.min_period_s - (time.monotonic() - t0)))
 
     def close(self) -> None:
         self._stop.set()

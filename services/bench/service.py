@@ -9,7 +9,7 @@ from pydantic import Field
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
-from ...shared.deck import TipsState, load_deck
+from ...shared.deck import DeckState, load_deck
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
 from .clock import Clock
@@ -56,7 +56,7 @@ class BenchService(Service):
 
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        TipsState(self.config.path(self.config.tips_state)).save(set())  # a fresh simulated bench: full racks
+        DeckState(self.config.path(self.config.deck_state)).clear()  # a fresh simulated bench: full racks and tubes
         self.printer = KlipperSim(self.config.gantry.limits, self.clock)
         self.world.position = self.printer.position
         self.printer.on_line = self.world.tick

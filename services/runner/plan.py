@@ -17,6 +17,8 @@ from ..pipette.transfer import SETTLE_S, book_part, check_transfer
 from ..pipette.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, pumped_vessel
 from . import protocol as p
 
+BLANK_DYE_TRACE = 0.001  # a rinse leaves traces; a thousandth of the volume is optically nothing
+
 
 @dataclass
 class Row:
@@ -81,8 +83,8 @@ def book(step: p.Step, deck: Deck, cfg: BenchConfig, vessel: str) -> str:
     if isinstance(step, p.Blank):
         well = deck.well(vessel)
         dyes = dye_volumes(deck, well)
-        if dyes or well.volume_ul <= 0:
-            raise Refused(f"blank: {well.ref} must hold clear water, holds "
+        if sum(dyes.values()) > BLANK_DYE_TRACE * well.volume_ul or well.volume_ul <= 0:
+            raise Refused(f"blank: {well.ref} must hold clear water (dye below {BLANK_DYE_TRACE:.1%}), holds "
                           f"{_fmt(well.contents) or 'nothing'}", code="not_blank")
         return f"dark and blank of {well.ref}"
     if isinstance(step, p.ReferenceDye):

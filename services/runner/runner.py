@@ -51,8 +51,8 @@ class Runner(Service):
         self.results: dict[str, Any] = {}
         self.ryb_rows: list[dict[str, Any]] = []
         self._go = threading.Event()
-        self._pause = threading.Event()
-        self._abort = threading.Event()
+        self._pause_req = threading.Event()
+        self._abort_req = threading.Event()
         self._estopped = threading.Event()
         self._t0 = time.monotonic()
 
@@ -73,22 +73,22 @@ class Runner(Service):
         """Pause at the next step boundary."""
         if self.run_state in ("done", "aborted"):
             raise Refused(f"the run is {self.run_state}", code="finished")
-        self._pause.set()
+        self._pause_req.set()
         return self.state_data()
 
     @command("resume", NoArgs, motion=False)
     def resume(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Continue a paused run, or one waiting for the operator."""
-        if self.run_state not in ("paused", "waiting") and not self._pause.is_set():
+        if self.run_state not in ("paused", "waiting") and not self._pause_req.is_set():
             raise Refused(f"nothing to resume: the run is {self.run_state}", code="not_paused")
-        self._pause.clear()
+        self._pause_req.clear()
         self._go.set()
         return self.state_data()
 
     @command("abort", NoArgs, motion=False)
     def abort(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Stop at the next step boundary (or now, if paused or waiting); the log stays resumable."""
-        self._abort.set()
+        self._abort_req.set()
         self._go.set()
         return self.state_data()
 
@@ -103,15 +103,17 @@ class Runner(Service):
         self.echo(f"\n  [{state}] {message}" + (f"\n  error: {error}" if error else "") +
                   "\n  (rainbot-svc run-ctl resume | abort)")
         while not self._go.wait(0.2):
-            pass
-        return not self._abort.is_set()
+            if self._stop.is_set():  # the process is stopping (SIGTERM): the log stays resumable
+                return False
+        return not self._abort_req.is_set()
 
     # ----------------------------------------------------------------- the run
     def execute(self, resume: bool) -> int:
         if resume:
             self._check_log()
         else:
-            self.log.append({"kind": "start", "protocol": self.proto.name, "digest": self.digest, "ts": m.utcnow()})
+            self.log.append({"kind": "start", "protocol": self.proto.name, "digest": self.digest,
+                             "deck": self.lab.deck.snapshot(), "ts": m.utcnow()})
         done, open_steps = self._rebuild()
         n = len(self.proto.steps)
         if resume:
@@ -127,9 +129,9 @@ class Runner(Service):
             if i in done:
                 i += 1
                 continue
-            if self._abort.is_set():
+            if self._abort_req.is_set():
                 return self._finish("aborted")
-            if self._pause.is_set() and not self._wait_for_operator("paused", f"paused before step {i}"):
+            if self._pause_req.is_set() and not self._wait_for_operator("paused", f"paused before step {i}"):
                 return self._finish("aborted")
             step = self.proto.steps[i - 1]
             self._set("running", f"step {i}/{n}: {step.kind}")
@@ -169,6 +171,8 @@ class Runner(Service):
         records = self.log.read()
         cfg = self.config
         deck = self.lab.reload_deck()
+        start = next(r for r in records if r.get("kind") == "start")
+        deck.restore(start["deck"])  # the deck as this run found it; the log replays onto it
         done = {r["step"] for r in records if r.get("kind") == "done"}
         by_step: dict[int, list[dict[str, Any]]] = {}
         for r in records:
@@ -239,7 +243,7 @@ class Runner(Service):
         elif isinstance(step, p.Mix):
             lab.pipette.stir("seconds", step.seconds)
         elif isinstance(step, p.Wait):
-            if self._abort.wait(step.seconds / self.config.time_scale):
+            if self._abort_req.wait(step.seconds / self.config.time_scale):
                 raise _Aborted
         elif isinstance(step, p.Pause):
             if not self._wait_for_operator("waiting", step.message):
