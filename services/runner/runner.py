@@ -311,4 +311,10 @@ class Runner(Service):
 
 
 def echo_stdout(line: str) -> None:
-    print(line, file=sys.stdout, flush=True)
+    """Progress lines redraw in place on a terminal; everything else (and all of it in a log) line by line."""
+    if sys.stdout.isatty():
+        if line.startswith("["):
+            print("\r" + line.ljust(100)[:100], end="", flush=True)
+            return
+        print("\r" + " " * 100 + "\r", end="")
+    print(line, flush=True)
