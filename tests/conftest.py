@@ -16,6 +16,9 @@ from rainbot.up import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]
+# Volumes moved on a time-scaled simulated bench: at x20 a millisecond of scheduling jitter on a loaded
+# 2-core machine is ~3 % of a 300 uL press. The checks using this are about right vs doubled or lost.
+VOL_REL = 0.08
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:

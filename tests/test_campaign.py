@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from .conftest import wait_for
+from .conftest import VOL_REL, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -139,10 +139,10 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
     wheres = [r["where"] for r in log if "where" in r]
     assert wheres == ["plate:A1", "plate:A2", "plate:A3", "plate:A4"]  # blank, target, two experiments
     vols = lab.call("bench", "truth")["volumes"]
-    assert sum(vols["plate:A1"].values()) == pytest.approx(1300, rel=0.02) and set(vols["plate:A1"]) == {"water"}
+    assert sum(vols["plate:A1"].values()) == pytest.approx(1300, rel=VOL_REL) and set(vols["plate:A1"]) == {"water"}
     target = vols["plate:A2"]
     # x40 simulated time: a millisecond of relay jitter is 5 % of a 400 uL press
-    assert target["red"] == pytest.approx(400, rel=0.08) and target["blue"] == pytest.approx(400, rel=0.08)
+    assert target["red"] == pytest.approx(400, rel=VOL_REL) and target["blue"] == pytest.approx(400, rel=VOL_REL)
     obs = [r for r in log if r["kind"] == "observation"]
     assert all(0 < r["value"] < 1 for r in obs)
     blank_like = [v for v in next(r for r in log if r["kind"] == "target")["spectrum"]]

@@ -7,7 +7,7 @@ from rainbot.services.bench.relay_sim import LcusSim
 from rainbot.services.pipette.relay import LcusBoard, lcus_frame
 from rainbot.shared.errors import BadInput, EStopped, Refused
 
-from .conftest import wait_for
+from .conftest import VOL_REL, wait_for
 
 
 def test_lcus_frames_byte_exact_and_status_query(tmp_path):
@@ -74,7 +74,7 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     res = lab.transfer("red", "mix", 300)
     truth = lab.call("bench", "truth")
     moved = truth["volumes"]["mix"]["red"]
-    assert moved == pytest.approx(300, rel=0.03), truth
+    assert moved == pytest.approx(300, rel=VOL_REL), truth
     assert truth0["volumes"]["red"]["red"] - truth["volumes"]["red"]["red"] == pytest.approx(moved, rel=1e-6)
     assert truth["tip"] is None and truth["used_tips"] == [res["tip"]]
     assert lab.deck.well("mix").contents == {"red": 300}
@@ -116,7 +116,7 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     assert after["actuations"] == before["actuations"] + 2  # only the press and the release
     assert not any(after["relays"].values())
     assert after["tip_volume_ul"] == pytest.approx(200) and after["tip_liquid"] == "red"
-    assert lab.call("bench", "truth")["tip"]["liquid"]["red"] == pytest.approx(200, rel=0.03)
+    assert lab.call("bench", "truth")["tip"]["liquid"]["red"] == pytest.approx(200, rel=VOL_REL)
 
 
 def test_estop_during_actuation_drops_every_channel_and_latches(procs, router, lab):

@@ -19,7 +19,7 @@ REF_T_MS = 100.0  # a clear-water blank reads the sensor's reference counts at 1
 
 class Gy33Sim:
     def __init__(self, path: str | Path, transmission: Callable[[], np.ndarray], sensor: SimSensor,
-                 clock: Clock, min_period_s: float = 0.01) -> None:
+                 clock: Clock, min_period_s: float = 0.05) -> None:
         self.transmission, self.sensor, self.clock = transmission, sensor, clock
         self.min_period_s = min_period_s  # wall-time floor between frames (see sensor_sim.MIN_PERIOD_S)
         self.integration_ms = 100.0

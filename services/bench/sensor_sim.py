@@ -18,9 +18,10 @@ from .world import World
 
 REF_T_MS = (100 + 1) * (999 + 1) * 2.78e-3  # the bridge's defaults: ATIME 100, ASTEP 999
 REF_GAIN = 128.0
-# Streaming sims send at most every 10 ms of wall time: at x40 a 100 ms integration would otherwise mean
-# 400 readings/s, whose GIL load delays the relay board's frames and so the simulated plunger's timing.
-MIN_PERIOD_S = 0.01
+# Streaming sims send at most every 50 ms of wall time: at x40 a 100 ms integration would otherwise mean
+# 400 readings/s, whose load (parsing, publishing, routing) delays the relay board's frames on a 2-core
+# machine, and so the simulated plunger's timing.
+MIN_PERIOD_S = 0.05
 
 
 class As7341BridgeSim:

@@ -170,7 +170,7 @@ class SensorService(Service):
         """The next n readings of one sensor that start after this call (fresh light, not a cached one)."""
         t0 = time.monotonic()
         per = 0.3 / self.config.time_scale
-        deadline = t0 + self.cfg.timeout_s + n * per * 2
+        deadline = t0 + self.cfg.timeout_s + n * max(per, 0.1) * 2  # a simulated sensor streams <= 20 Hz
         d = self.drivers[name]
         with self._cond:
             while True:
