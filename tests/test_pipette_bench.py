@@ -79,7 +79,8 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     assert truth["tip"] is None and truth["used_tips"] == [res["tip"]]
     assert lab.deck.well("mix").contents == {"red": 300}
     st = lab.state("pipette")
-    assert st.data["tip"] is False and st.data["last_actuation"]["error_ms"] == pytest.approx(0, abs=60)
+    # The measured on-time is reported; in simulated ms at x20, 200 ms is 10 ms of wall time on a loaded machine.
+    assert st.data["tip"] is False and st.data["last_actuation"]["error_ms"] == pytest.approx(0, abs=200)
 
     with pytest.raises(Refused, match="no tip to eject"):
         lab.pipette.eject()

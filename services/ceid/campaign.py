@@ -51,6 +51,7 @@ class CampaignSpec(Model):
     rinse_ul: float = Field(1500.0, ge=0)
     stir_s: float = Field(10.0, ge=0)
     readings: int = Field(5, ge=1, le=100)
+    sensor: Literal["as7341", "gy33", "tcs34725"] | None = None  # default: the bench's default sensor
 
 
 def load_campaign(path: str | Path) -> CampaignSpec:
@@ -80,6 +81,7 @@ class Campaign:
         self.gate = gate  # an Approval service in approve mode (started by the caller, given the optimiser)
         self.opt: Optimiser | None = None
         self._used_wells: set[str] = set()
+        self.wavelengths: list[float] = list(WAVELENGTHS)  # replaced by the sensor's, once it has measured
         if spec.prepare == "wells":
             deck = lab.deck
             if deck.spec.carriage_sensor is None:
@@ -117,7 +119,9 @@ class Campaign:
             self._sensor_over(self.lab.deck.well(where))
         elif mixed:
             self.lab.pipette.stir("seconds", self.spec.stir_s)
-        return self.lab.sensor.measure(n=self.spec.readings)["normalised"]
+        res = self.lab.sensor.measure(n=self.spec.readings, sensor=self.spec.sensor)
+        self.wavelengths = list(res["wavelengths"])  # the sensor's channels (8 for the AS7341, 3 for RGB)
+        return res["normalised"]
 
     def prepare_and_measure(self, candidate: tuple[int, ...]) -> tuple[list[float], str]:
         where = self._where()
@@ -136,9 +140,10 @@ class Campaign:
             where = self.spec.vessel
             vessel.drain(self.lab, where)
             vessel.fill(self.lab, where, BLANK_UL)
-        self.lab.sensor.dark(n=self.spec.readings)
-        self.lab.sensor.blank(n=self.spec.readings)
-        self.log.append({"kind": "references", "where": where, "ts": m.utcnow()})
+        self.lab.sensor.dark(n=self.spec.readings, sensor=self.spec.sensor)
+        blank = self.lab.sensor.blank(n=self.spec.readings, sensor=self.spec.sensor)
+        self.wavelengths = list(blank["wavelengths"])
+        self.log.append({"kind": "references", "where": where, "wavelengths": self.wavelengths, "ts": m.utcnow()})
         return where
 
     # ----------------------------------------------------------------- the loop
@@ -149,6 +154,8 @@ class Campaign:
         prior: list[Observation] = []
         self._used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
         for r in records:
+            if r["kind"] in ("references", "target") and "wavelengths" in r:
+                self.wavelengths = r["wavelengths"]
             if r["kind"] == "target":
                 target = r["spectrum"]
             elif r["kind"] == "observation":
@@ -165,8 +172,9 @@ class Campaign:
             self.echo(f"preparing the target {tuple(spec.target_formulation)}")
             target, where = self.prepare_and_measure(tuple(spec.target_formulation))
             self.log.append({"kind": "target", "candidate": spec.target_formulation, "spectrum": target,
-                             "where": where, "ts": m.utcnow()})
+                             "wavelengths": self.wavelengths, "where": where, "ts": m.utcnow()})
         opt = self.optimiser()
+        opt.wavelengths = list(self.wavelengths)
         opt.set_target(target)
         opt.resume(prior)
         for r in records:
@@ -184,7 +192,7 @@ class Campaign:
                 break
             for cand in batch:
                 s, where = self.prepare_and_measure(cand)
-                value = spectral_distance(spec.objective, WAVELENGTHS, s, target)
+                value = spectral_distance(spec.objective, self.wavelengths, s, target)
                 opt.tell(cand, value, s)
                 best = min(best, value)
                 t = Trial(len(opt.history), cand, value, best, s)

@@ -193,7 +193,8 @@ class SensorService(Service):
         counts = np.array([r.counts for r in rs], dtype=float)
         mean = counts.mean(axis=0)
         sd = counts.std(axis=0, ddof=1) if len(rs) > 1 else np.zeros_like(mean)
-        return {"sensor": name, "channels": list(rs[0].channels), "counts": mean.tolist(), "counts_sd": sd.tolist(),
+        return {"sensor": name, "channels": list(rs[0].channels), "wavelengths": list(rs[0].wavelengths),
+                "counts": mean.tolist(), "counts_sd": sd.tolist(),
                 "n": len(rs), "full_scale": rs[0].full_scale, "integration_ms": rs[0].integration_ms,
                 "gain": rs[0].gain}
 
@@ -214,7 +215,6 @@ class SensorService(Service):
         per = self._normalised(name, rs)
         spectrum = per.mean(axis=0)
         out.update({
-            "wavelengths": list(rs[0].wavelengths),
             "normalised": spectrum.tolist(),
             "normalised_sd": (per.std(axis=0, ddof=1) if len(rs) > 1 else np.zeros(per.shape[1])).tolist(),
             "normalisation": self.cfg.normalisation,
