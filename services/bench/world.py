@@ -69,6 +69,9 @@ class World:
         self.deck = deck
         self.clock = clock
         self.rng = np.random.default_rng(seed)
+        # Its own stream: the n-th aspiration's loss depends on the seed only, not on how sensor noise
+        # draws interleave with it across threads.
+        self.blockage_rng = np.random.default_rng([seed, 7])
         self.lock = threading.RLock()
         self.position: Callable[[], tuple[float, float, float]] = lambda: (0.0, 0.0, 505.0)
         self.plunger = Actuator(stroke_mm, speed_mm_s)
@@ -161,7 +164,7 @@ class World:
                 self.log.append({"t": self.clock.now(), "kind": "aspirate_air", "ul": vol})
                 return
             # A partly blocked tip draws erratically: each aspiration loses U(0, 2b) of its volume.
-            lost = min(0.95, self.rng.uniform(0, 2 * self.tip_blockage)) if self.tip_blockage > 0 else 0.0
+            lost = min(0.95, self.blockage_rng.uniform(0, 2 * self.tip_blockage)) if self.tip_blockage > 0 else 0.0
             drawn = min(vol * (1 - lost), well.volume_ul)
             parts = well.take(drawn)
             for k, v in parts.items():
