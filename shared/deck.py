@@ -9,7 +9,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import re
 import string
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from pydantic import Field, model_validator
 
 from .config import Limits
 from .errors import BadInput, Refused
+from .jsonlog import write_json_atomic
 from .model import Model, read_toml, validate
 
 _WELL = re.compile(r"^([A-Z])(\d{1,2})$")
@@ -409,13 +409,7 @@ class DeckState:
         return data
 
     def save(self, deck: Deck) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(deck.snapshot(), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        write_json_atomic(self.path, deck.snapshot())
 
     def clear(self) -> None:
         """Forget everything: the deck is as its file describes it (fresh racks, full tubes)."""

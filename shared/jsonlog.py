@@ -1,4 +1,5 @@
-"""Append-only JSON-lines logs (campaigns, protocol runs): each record flushed and fsynced before the next step."""
+"""JSON on disk that survives a crash: append-only JSON-lines logs (campaigns, protocol runs), each record
+flushed and fsynced before the next step, and whole files replaced atomically (references, deck state)."""
 
 from __future__ import annotations
 
@@ -29,3 +30,15 @@ class JsonLog:
             except ValueError:
                 break  # a torn last line from a crash: everything before it stands
         return out
+
+
+def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:
+    """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=indent)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, p)

@@ -5,6 +5,11 @@ from __future__ import annotations
 import threading
 import time
 
+# Streaming simulated sensors send at most every 50 ms of wall time: at x40 a 100 ms integration would
+# otherwise mean 400 readings/s, whose load (parsing, publishing, routing) delays the relay board's
+# frames on a 2-core machine, and so the simulated plunger's timing.
+STREAM_MIN_PERIOD_S = 0.05
+
 
 class Clock:
     def __init__(self, scale: float = 1.0) -> None:

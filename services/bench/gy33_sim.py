@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sensor import gy33_protocol as p
-from .clock import Clock
+from .clock import STREAM_MIN_PERIOD_S, Clock
 from .optics import SimSensor
 from .pty import PtyDevice
 
@@ -19,9 +19,9 @@ REF_T_MS = 100.0  # a clear-water blank reads the sensor's reference counts at 1
 
 class Gy33Sim:
     def __init__(self, path: str | Path, transmission: Callable[[], np.ndarray], sensor: SimSensor,
-                 clock: Clock, min_period_s: float = 0.05) -> None:
+                 clock: Clock, min_period_s: float = STREAM_MIN_PERIOD_S) -> None:
         self.transmission, self.sensor, self.clock = transmission, sensor, clock
-        self.min_period_s = min_period_s  # wall-time floor between frames (see sensor_sim.MIN_PERIOD_S)
+        self.min_period_s = min_period_s  # wall-time floor between frames
         self.integration_ms = 100.0
         self.led_level = 0
         self.mode: int | None = None  # CONTINUOUS_RAW / CONTINUOUS_RGB while streaming

@@ -11,6 +11,7 @@ import numpy as np
 
 from ...shared.config import BenchConfig
 from ..sensor.bridge_protocol import GAINS, BridgeReading, format_reading
+from .clock import STREAM_MIN_PERIOD_S
 from .gy33_sim import Gy33Sim
 from .optics import Optics, SimSensor, as7341_responses, load_optics, tcs34725_responses
 from .pty import PtyDevice
@@ -18,14 +19,11 @@ from .world import World
 
 REF_T_MS = (100 + 1) * (999 + 1) * 2.78e-3  # the bridge's defaults: ATIME 100, ASTEP 999
 REF_GAIN = 128.0
-# Streaming sims send at most every 50 ms of wall time: at x40 a 100 ms integration would otherwise mean
-# 400 readings/s, whose load (parsing, publishing, routing) delays the relay board's frames on a 2-core
-# machine, and so the simulated plunger's timing.
-MIN_PERIOD_S = 0.05
 
 
 class As7341BridgeSim:
-    def __init__(self, path: str | Path, world: World, optics: Optics, min_period_s: float = MIN_PERIOD_S) -> None:
+    def __init__(self, path: str | Path, world: World, optics: Optics,
+                 min_period_s: float = STREAM_MIN_PERIOD_S) -> None:
         self.world = world
         self.min_period_s = min_period_s
         self.optics = optics

@@ -102,19 +102,17 @@ def transfer(lab: Any, source: str, destination: str, volume_ul: float,
     return {"source": src.ref, "destination": dst.ref, "volume_ul": volume_ul, "tip": tip.ref, "moved": moved}
 
 
-def discard_tip(lab: Any) -> None:
-    """Into the waste: expel what the tip holds, release the plunger in air, eject."""
+def discard_tip(lab: Any, held_ul: float = 0.0, pressed: bool = False, tip: bool = True) -> None:
+    """Into the waste: expel what the tip holds, release a pressed plunger in air, eject."""
     g, p = lab.gantry, lab.pipette
     waste = lab.deck.waste()
     g.to_well(waste.labware, waste.name, "top", offset=-5.0)
-    st = lab.state("pipette")
-    data = st.data if st is not None else {}
-    if data.get("plunger_mm", 0) > 0.01 and data.get("tip_volume_ul", 0) <= 0:
-        p.release()  # pressed before an aspiration that never came: draw air here
-    if data.get("tip_volume_ul", 0) > 0:
+    if held_ul > 0:
         p.dispense()
         p.release()
-    if data.get("tip", True):
+    elif pressed:
+        p.release()  # pressed before an aspiration that never came: draw air here
+    if tip:
         p.eject()
     g.to_well(waste.labware, waste.name, "above")
 
@@ -123,8 +121,10 @@ def clear_cone(lab: Any) -> float | None:
     """After a stop: a tip left on the cone (or a pressed plunger) goes to the waste. Returns the uL
     discarded, or None when the cone was already clear."""
     st = lab.state("pipette")
-    if st is None or not (st.data.get("tip") or st.data.get("plunger_mm", 0) > 0.01):
+    data = st.data if st is not None else {}
+    tip, pressed = bool(data.get("tip")), data.get("plunger_mm", 0) > 0.01
+    if not (tip or pressed):
         return None
-    held = float(st.data.get("tip_volume_ul", 0.0))
-    discard_tip(lab)
+    held = float(data.get("tip_volume_ul", 0.0))
+    discard_tip(lab, held, pressed, tip)
     return held

@@ -40,15 +40,6 @@ class DryRun:
         return sum(r.seconds for r in self.rows)
 
 
-def dye_liquid(deck: Deck, dye: str) -> str:
-    """The deck's liquid that carries `dye` (its name, or the liquid whose dye it is)."""
-    for name, spec in deck.spec.liquids.items():
-        if spec.dye == dye:
-            return name
-    raise Refused(f"the deck has no liquid with dye {dye!r} (liquids: {', '.join(deck.spec.liquids)})",
-                  code="no_dye")
-
-
 def dye_volumes(deck: Deck, well: Well) -> dict[str, float]:
     """The well's contents by dye (water and undyed liquids dropped)."""
     out: dict[str, float] = {}

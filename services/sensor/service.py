@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import threading
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ from pydantic import Field
 from ...shared import messages as m
 from ...shared.config import BenchConfig, SensorConfig
 from ...shared.errors import BadInput, CommandTimeout, DeviceError, Refused
+from ...shared.jsonlog import write_json_atomic
 from ...shared.service import Context, Service, command
 from . import ryb
 from .driver import SensorDriver
@@ -113,12 +113,7 @@ class SensorService(Service):
         return out
 
     def _save_refs(self) -> None:
-        tmp = Path(str(self.refs_path) + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(self.refs, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.refs_path)
+        write_json_atomic(self.refs_path, self.refs, indent=1)
 
     # ----------------------------------------------------------------- hooks
     def open(self) -> None:
