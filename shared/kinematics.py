@@ -53,6 +53,26 @@ class Move:
         r = s - ta - tc
         return d_acc + vp * tc + vp * r - 0.5 * self.a * r**2
 
+    def time_at(self, distance: float) -> float:
+        """When the move has covered `distance` mm (the inverse of travelled)."""
+        ta, tc, vp = self._profile()
+        d = self.distance
+        x = min(max(distance, 0.0), d)
+        if d == 0:
+            return self.t0
+        d_acc = 0.5 * self.a * ta**2
+        if x <= d_acc:
+            return self.t0 + math.sqrt(2 * x / self.a)
+        if x <= d_acc + vp * tc:
+            return self.t0 + ta + (x - d_acc) / vp
+        r = d - x  # left to go, decelerating
+        return self.t_end - math.sqrt(max(0.0, 2 * r / self.a))
+
+    def point_at(self, distance: float) -> tuple[float, float, float]:
+        d = self.distance
+        f = 1.0 if d == 0 else min(1.0, max(0.0, distance / d))
+        return tuple(a + (b - a) * f for a, b in zip(self.start, self.end, strict=True))  # type: ignore[return-value]
+
     def position(self, t: float) -> tuple[float, float, float]:
         d = self.distance
         if d == 0:

@@ -1,9 +1,13 @@
-"""A Klipper-faithful simulated printer: klippy's G-code responses and a trapezoidal toolhead.
+"""A simulated Klipper host (klippy) that answers as the real one does (../shared/klipper transcripts).
 
-Response formats follow klippy/gcode.py, toolhead.py and kinematics/cartesian.py (see
-../shared/devices.md section 1). `execute(line)` answers one line as the tty would (ending in
-`ok`); `emergency_stop()` may be called from any thread and cuts motion at once. The tty front end
-(`KlipperPty`) matches M112 on read, ahead of queued commands, as klippy does.
+It reads a Klipper printer.cfg (with includes, as klippy does: `printer_cfg`), so limits, homing
+directions, a `[homing_override]`, `[respond]`, `[force_move]` and gcode macros come from the same
+files a real printer uses. Commands are parsed with klippy's rules (traditional `G1 X10` words, and
+`KEY=VALUE` parameters for extended commands), answered with klippy's texts, and executed one at a
+time by one worker fed by every front end (the pty, Moonraker's API). The host's states follow klippy:
+ready; shutdown after M112 (motion refused, M114 and GET_POSITION still answer); after FIRMWARE_RESTART
+`ok`, then `// Klipper state: Disconnect`, deaf for `restart_s`, the lines that arrived meanwhile
+answered "not ready", then `// Klipper state: Ready`, nothing homed, the position reset to zero.
 """
 
 from __future__ import annotations
@@ -11,300 +15,524 @@ from __future__ import annotations
 import math
 import queue
 import re
+import shlex
 import threading
 from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
 from pathlib import Path
 
-from ...shared.config import Limits
-from ...shared.kinematics import Move, plan
 from .clock import Clock
-from .pty import PtyDevice
+from .klipper_macros import Coord, MacroError, Macros
+from .printer_cfg import PrinterConfig, load_printer_config
+from .toolhead_sim import Toolhead
 
-SHUTDOWN_BLOCK = [
-    "// Shutdown due to M112 command",
-    "// Once the underlying issue is corrected, use the",
-    '// "FIRMWARE_RESTART" command to reset the firmware, reload the',
-    "// config, and restart the host software.",
-    "// Printer is shutdown",
-    "!! Shutdown due to M112 command",
-]
-NOT_READY_OK = {"M110", "M112", "M115", "RESTART", "FIRMWARE_RESTART", "ECHO", "STATUS", "HELP", "M105"}
-_N_PREFIX = re.compile(r"^N\d+\s*", re.IGNORECASE)
-_PARAM = re.compile(r"([A-Z])([-+]?[0-9]*\.?[0-9]*(?:[eE][-+]?\d+)?)")
-HOMING_SPEED = {"X": 50.0, "Y": 50.0, "Z": 20.0}
+SHUTDOWN_TAIL = ("Once the underlying issue is corrected, use the\n"
+                 '"FIRMWARE_RESTART" command to reset the firmware, reload the\n'
+                 "config, and restart the host software.\nPrinter is shutdown\n")
+STARTUP_MESSAGE = ("Printer is not ready\nThe klippy host software is attempting to connect.  Please\n"
+                   "retry in a few moments.\n")
+READY_MESSAGE = "Printer is ready"
+BUFFER_S = 1.0  # klippy delays a G1's ok while more than about this much motion is queued
+DISCONNECT_NOTICE_S = 0.03  # the restart's "Klipper state: Disconnect" follows its ok by ~30 ms
+NOT_READY_OK = {"M110", "M112", "M115", "RESTART", "FIRMWARE_RESTART", "ECHO", "STATUS", "HELP", "M118", "RESPOND"}
+MOTION = {"G0", "G1", "G4", "G28", "M400", "M18", "M84", "SET_KINEMATIC_POSITION"}
+_WORDS = re.compile(r"([A-Z_]+|[A-Z*])")
+_EXTENDED = re.compile(r"^\s*(?:N[0-9]+\s*)?(?P<cmd>[a-zA-Z_][a-zA-Z0-9_]+)(?:\s+|$)(?P<args>[^#*;]*?)\s*(?:[#*;].*)?$")
+_READY = object()
 
 
 class GcodeError(Exception):
-    pass
+    """What klippy reports as `!!` (a multi-line message is sent as `//` lines first)."""
+
+
+@dataclass(frozen=True)
+class Result:
+    """One line's answer: what the terminal shows (ending in ok), and the error's own text if it failed."""
+
+    lines: list[str]
+    error: str | None = None
+
+
+def error_lines(msg: str) -> list[str]:
+    lines = [ln.strip() for ln in msg.strip().split("\n")]
+    out = [f"// {ln}" for ln in lines] if len(lines) > 1 else []
+    return [*out, f"!! {lines[0]}"]
+
+
+def _info(msg: str) -> list[str]:
+    return [f"// {ln.strip()}" for ln in msg.strip().split("\n")]
+
+
+def _traditional(cmd: str) -> bool:
+    """klippy's test: a letter followed by a number (G1, M114) is a traditional command."""
+    try:
+        float(cmd[1:])
+    except (ValueError, IndexError):
+        return False
+    return cmd[:1].isalpha() and cmd[:1].isupper()
+
+
+class Command:
+    """One parsed line: its command, parameters (as klippy's GCodeCommand gives them) and raw text."""
+
+    def __init__(self, line: str) -> None:
+        self.origline = line
+        text = line.split(";", 1)[0].strip()
+        parts = _WORDS.split(text.upper())
+        self.cmd = ""
+        if len(parts) >= 3 and parts[1] != "N":
+            self.cmd = parts[1] + parts[2].strip()
+        elif len(parts) >= 5 and parts[1] == "N":
+            self.cmd = parts[3] + parts[4].strip()
+        self.params = {parts[i]: parts[i + 1].strip() for i in range(1, len(parts) - 1, 2)}
+        self.commandline = text
+
+    def extended(self) -> dict[str, str]:
+        """KEY=VALUE parameters of an extended command (values may be quoted)."""
+        mt = _EXTENDED.match(self.commandline)
+        if mt is None:
+            raise GcodeError(f"Malformed command '{self.commandline}'")
+        try:
+            pairs = [arg.split("=", 1) for arg in shlex.split(mt.group("args"))]
+            return {k.upper(): v for k, v in pairs}
+        except ValueError as exc:
+            raise GcodeError(f"Malformed command '{self.commandline}'") from exc
+
+    def raw_params(self) -> str:
+        """The text after the command's name (what M118 and a macro's `rawparams` see)."""
+        head = self.commandline.split(None, 1)
+        return head[1] if len(head) > 1 else ""
+
+    def float(self, key: str) -> float | None:
+        if key not in self.params:
+            return None
+        try:
+            v = float(self.params[key])
+        except ValueError as exc:
+            raise GcodeError(f"Unable to parse move '{self.commandline}'") from exc
+        if not math.isfinite(v):
+            raise GcodeError(f"Unable to parse move '{self.commandline}'")
+        return v
 
 
 class KlipperSim:
-    def __init__(self, limits: Limits | None = None, clock: Clock | None = None,
-                 restart_s: float = 1.0) -> None:
-        self.limits = limits or Limits()
+    def __init__(self, config: PrinterConfig | str | Path, clock: Clock | None = None, restart_s: float = 1.05,
+                 position: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        self.cfg = config if isinstance(config, PrinterConfig) else load_printer_config(config)
         self.clock = clock or Clock()
         self.restart_s = restart_s
+        c = self.cfg
+        self.toolhead = Toolhead(self.clock.now, c.max_velocity, c.max_accel, c.max_z_velocity, c.max_z_accel,
+                                 position, c.square_corner_velocity)
+        self.macros = Macros(c.macros)
         self.state = "ready"  # ready | shutdown | startup
+        self.state_message = READY_MESSAGE
         self.homed: set[str] = set()
-        self.gcode_pos = [0.0, 0.0, 0.0, 0.0]  # last commanded X Y Z E
+        self.offset = list(position)  # physical - kinematic, per axis; homing makes it zero
+        self.base = [0.0, 0.0, 0.0, 0.0]  # G92 offsets
+        self.commanded = [0.0, 0.0, 0.0, 0.0]  # kinematic position of the last queued move (and E)
         self.absolute = True
-        self.speed = 25.0  # mm/s (Klipper's initial)
-        self.moves: list[Move] = []
-        self._pos = (0.0, 0.0, 0.0)  # where the toolhead rests when no move is active
+        self.speed = 25.0  # mm/s: klippy's initial
+        self.connected = True  # the API socket is up (Moonraker sees klippy)
+        self.restarted_at = -math.inf
+        self._cut = threading.Event()  # set by a shutdown: abandons every wait
+        self._deaf_until = 0.0
+        self._in_override = False
+        self._q: queue.Queue = queue.Queue()
         self._lock = threading.RLock()
-        self._cut = threading.Event()  # set by an emergency stop: abandons waits
-        self.on_state: Callable[[str], None] | None = None  # async "// Klipper state" lines
-        # Called before each line: the world sees every resting position (a tip pressed on, then lifted).
-        self.on_line: Callable[[], None] | None = None
+        self.on_state: Callable[[str], None] | None = None  # async "// Klipper state: X" lines
+        self.on_broadcast: Callable[[list[str]], None] | None = None  # API commands' output, echoed on the tty
+        self.on_line: Callable[[], None] | None = None  # before each line: the world sees every resting position
         self.halted_at: tuple[float, float, float] | None = None
-
-    # ----------------------------------------------------------------- toolhead
-    def position(self) -> tuple[float, float, float]:
-        """The live toolhead position (interpolated along the active move)."""
-        with self._lock:
-            t = self.clock.now()
-            while self.moves and self.moves[0].t_end <= t:
-                self._pos = self.moves.pop(0).end
-            if self.moves and self.moves[0].t0 <= t:
-                return self.moves[0].position(t)
-            return self._pos
-
-    def busy(self) -> bool:
-        with self._lock:
-            return bool(self.moves) and self.moves[-1].t_end > self.clock.now()
-
-    def _last_planned(self) -> tuple[tuple[float, float, float], float]:
-        if self.moves:
-            return self.moves[-1].end, max(self.moves[-1].t_end, self.clock.now())
-        return self.position(), self.clock.now()
-
-    def _queue_move(self, end: tuple[float, float, float], speed: float) -> None:
-        start, t0 = self._last_planned()
-        lim = self.limits
-        mv = plan(start, end, t0, speed, lim.max_velocity, lim.max_accel, lim.max_z_velocity, lim.max_z_accel)
-        if mv.distance > 0:
-            self.moves.append(mv)
-
-    def _wait_moves(self) -> None:
-        with self._lock:
-            t_end = self.moves[-1].t_end if self.moves else 0.0
-        if not self.clock.wait_until(t_end, self._cut):
-            raise GcodeError("Shutdown due to M112 command")
-
-    def emergency_stop(self) -> None:
-        """M112: motion stops where it is; the printer is shut down."""
-        with self._lock:
-            self._pos = self.position()
-            self.moves.clear()
-            self.halted_at = self._pos
-            self.state = "shutdown"
-            self._cut.set()
-
-    # ----------------------------------------------------------------- G-code
-    def execute(self, line: str) -> list[str]:
-        """Answer one line exactly as klippy's tty does: info lines, maybe `!! msg`, then `ok`."""
-        if self.on_line:
-            self.on_line()
-        raw = line.split(";", 1)[0].strip()
-        raw = _N_PREFIX.sub("", raw)
-        if not raw:
-            return ["ok"]
-        parts = raw.split()
-        cmd = parts[0].upper()
-        if cmd == "M112":
-            self.emergency_stop()
-            return ["// Klipper state: Shutdown", "ok"]
-        with self._lock:
-            if self.state == "shutdown" and cmd not in NOT_READY_OK:
-                return [*SHUTDOWN_BLOCK, "ok"]
-            if self.state == "startup" and cmd not in NOT_READY_OK:
-                return ["// Printer is not ready", "!! Printer is not ready", "ok"]
-        try:
-            out = self._dispatch(cmd, raw)
-        except GcodeError as exc:
-            msg = str(exc)
-            if msg.startswith("Shutdown due to M112"):
-                return [*SHUTDOWN_BLOCK, "ok"]
-            return [f"!! {msg}", "ok"]
-        return out
-
-    def _params(self, raw: str) -> dict[str, float]:
-        out: dict[str, float] = {}
-        for tok in raw.split()[1:]:
-            mt = _PARAM.fullmatch(tok.upper())
-            if not mt:
-                raise GcodeError(f"Malformed command '{raw}'")
-            try:
-                val = float(mt.group(2))
-            except ValueError as exc:
-                raise GcodeError(f"Unable to parse '{tok}' as a float") from exc
-            if not math.isfinite(val):
-                raise GcodeError(f"Unable to parse '{tok}' as a float")
-            out[mt.group(1)] = val
-        return out
-
-    def _dispatch(self, cmd: str, raw: str) -> list[str]:
-        if cmd in ("G0", "G1"):
-            return self._g1(raw)
-        if cmd == "G28":
-            return self._g28(raw)
-        if cmd == "M400":
-            self._wait_moves()
-            return ["ok"]
-        if cmd == "M114":
-            x, y, z, e = self.gcode_pos
-            return [f"X:{x:.3f} Y:{y:.3f} Z:{z:.3f} E:{e:.3f}", "ok"]
-        if cmd == "G90":
-            self.absolute = True
-            return ["ok"]
-        if cmd == "G91":
-            self.absolute = False
-            return ["ok"]
-        if cmd == "G92":
-            p = self._params(raw)
-            for i, ax in enumerate("XYZE"):
-                if ax in p:
-                    self.gcode_pos[i] = p[ax]
-            return ["ok"]
-        if cmd == "G4":
-            p = self._params(raw)
-            self._wait_moves()
-            if not self.clock.sleep(p.get("P", 0.0) / 1000.0, self._cut):
-                raise GcodeError("Shutdown due to M112 command")
-            return ["ok"]
-        if cmd == "G20":
-            raise GcodeError("Machine does not support G20 (inches) command")
-        if cmd in ("G21", "M110", "M82", "M83"):
-            return ["ok"]
-        if cmd == "M115":
-            return ["ok FIRMWARE_NAME:Klipper FIRMWARE_VERSION:v0.12.0-sim"]
-        if cmd == "M105":
-            return ["ok T:0"]
-        if cmd == "STATUS":
-            label = {"ready": "Ready", "shutdown": "Shutdown", "startup": "Startup"}[self.state]
-            return [f"// Klipper state: {label}", "ok"]
-        if cmd in ("FIRMWARE_RESTART", "RESTART"):
-            self._restart()
-            return ["ok"]
-        if cmd == "ECHO":
-            return [f"// {raw[5:]}", "ok"]
-        if cmd == "HELP":
-            return ["// Available extended commands:", "// STATUS: Report the printer status", "ok"]
-        return [f'// Unknown command:"{cmd}"', "ok"]
-
-    def _g1(self, raw: str) -> list[str]:
-        p = self._params(raw)
-        if "F" in p:
-            if p["F"] <= 0:
-                raise GcodeError(f"Invalid speed in '{raw}'")
-            self.speed = p["F"] / 60.0
-        new = list(self.gcode_pos)
-        for i, ax in enumerate("XYZE"):
-            if ax in p:
-                new[i] = p[ax] if self.absolute else self.gcode_pos[i] + p[ax]
-        end = tuple(new[:3])
-        moving = [ax for i, ax in enumerate("XYZ") if abs(new[i] - self.gcode_pos[i]) > 1e-9]
-        fmt = "{:.3f} {:.3f} {:.3f} [{:.3f}]".format(*new)
-        if any(ax.lower() not in self.homed for ax in moving):
-            raise GcodeError(f"Must home axis first: {fmt}")
-        for i, ax in enumerate("xyz"):
-            axis = getattr(self.limits, ax)
-            if ax.upper() in moving and not (axis.min <= new[i] <= axis.max):
-                raise GcodeError(f"Move out of range: {fmt}")
-        with self._lock:
-            self._queue_move(end, self.speed)  # type: ignore[arg-type]
-            self.gcode_pos = new
-        return ["ok"]
-
-    def _g28(self, raw: str) -> list[str]:
-        axes = [a for a in "XYZ" if a in raw.upper().split()[1:] or f"{a}0" in raw.upper()] or list("XYZ")
-        self._wait_moves()
-        lim = self.limits
-        home = {"X": lim.x.min, "Y": lim.y.min, "Z": lim.z.max}  # this bench homes Z to the top
-        for ax in ("Z", "X", "Y"):  # Z first: lift clear before X/Y move
-            if ax not in axes:
-                continue
-            i = "XYZ".index(ax)
-            with self._lock:
-                start, _ = self._last_planned()
-                end = list(start)
-                end[i] = home[ax]
-                self._queue_move(tuple(end), HOMING_SPEED[ax])  # type: ignore[arg-type]
-            self._wait_moves()
-            with self._lock:
-                self.homed.add(ax.lower())
-                self.gcode_pos[i] = home[ax]
-        return ["ok"]
-
-    def _restart(self) -> None:
-        with self._lock:
-            self.state = "startup"
-            self.homed.clear()
-            self.moves.clear()
-            self._pos = self.position()
-            self.gcode_pos = [*self._pos, 0.0]
-            self.absolute = True
-        if self.on_state:
-            self.on_state("Disconnect")
-
-        def ready() -> None:
-            self.clock.sleep(self.restart_s)
-            with self._lock:
-                self._cut.clear()
-                self.state = "ready"
-            if self.on_state:
-                self.on_state("Ready")
-
-        threading.Thread(target=ready, daemon=True).start()
-
-    def status(self) -> dict:
-        """Klipper's status objects as Moonraker's objects/query reports them."""
-        pos = self.position()
-        return {
-            "toolhead": {
-                "position": [*pos, self.gcode_pos[3]],
-                "homed_axes": "".join(a for a in "xyz" if a in self.homed),
-                "axis_minimum": [self.limits.x.min, self.limits.y.min, self.limits.z.min, 0.0],
-                "axis_maximum": [self.limits.x.max, self.limits.y.max, self.limits.z.max, 0.0],
-            },
-            "webhooks": {"state": self.state},
-        }
-
-
-class KlipperPty:
-    """klippy's pseudo-terminal: lines in, responses out; M112 is matched on read."""
-
-    def __init__(self, sim: KlipperSim, path: str | Path) -> None:
-        self.sim = sim
-        self._buf = b""
-        self._q: queue.Queue[str | None] = queue.Queue()
-        self.pty = PtyDevice(path, self._on_bytes, name="klipper")
-        self.received: list[str] = []  # every line received, for tests and the recorder
-        sim.on_state = lambda st: self._write([f"// Klipper state: {st}"])
-        self._worker = threading.Thread(target=self._run, name="klipper-sim", daemon=True)
+        self.restarts = 0
+        self.max_queued_s = 0.0  # the most motion ever queued by G1 moves (homing is one move by nature)
+        self.homing_log: list[tuple[str, bool]] = []  # (axis, towards +) in the order homed, for tests
+        self._worker = threading.Thread(target=self._work, name="klippy", daemon=True)
         self._worker.start()
 
-    def _write(self, lines: list[str]) -> None:
-        self.pty.write(("\n".join(lines) + "\n").encode())
+    # ----------------------------------------------------------------- positions
+    def position(self) -> tuple[float, float, float]:
+        """Where the carriage physically is now (the world's truth)."""
+        return self.toolhead.position()
 
-    def _on_bytes(self, data: bytes) -> None:
-        self._buf += data
-        while b"\n" in self._buf:
-            line, self._buf = self._buf.split(b"\n", 1)
-            text = line.decode("ascii", "replace").strip()
-            self.received.append(text)
-            if text.split(";", 1)[0].strip().upper() == "M112":
-                self._write(self.sim.execute(text))  # jumps the queue
-            else:
-                self._q.put(text)
+    def live_kinematic(self) -> list[float]:
+        p = self.toolhead.position()
+        return [p[i] - self.offset[i] for i in range(3)]
 
-    def _run(self) -> None:
+    def limits(self) -> tuple[list[float], list[float]]:
+        r = self.cfg.rails
+        return [r[a].position_min for a in "xyz"], [r[a].position_max for a in "xyz"]
+
+    # ----------------------------------------------------------------- front ends
+    def submit(self, line: str, broadcast: bool = False) -> Future:
+        """Queue a line for the one command processor; the future gets its Result."""
+        fut: Future = Future()
+        self._q.put((line, fut, broadcast))
+        return fut
+
+    def _work(self) -> None:
         while True:
-            line = self._q.get()
-            if line is None:
+            item = self._q.get()
+            if item is None:
                 return
-            self._write(self.sim.execute(line))
+            if item is _READY:
+                self._become_ready()
+                continue
+            line, fut, broadcast = item
+            left = (self._deaf_until - self.clock.now()) / self.clock.scale
+            if left > 0:
+                threading.Event().wait(left)  # klippy reads nothing while it restarts
+            res = self.run(line)
+            if broadcast and self.on_broadcast:
+                self.on_broadcast([ln for ln in res.lines if not (ln == "ok" or ln.startswith("ok "))])
+            fut.set_result(res)
 
     def close(self) -> None:
+        self._cut.set()
         self._q.put(None)
-        self.pty.close()
+
+    def _notify(self, state: str) -> None:
+        if self.on_state:
+            self.on_state(state)
+
+    # ----------------------------------------------------------------- state changes
+    def emergency_stop(self, reason: str = "M112 command") -> None:
+        """Shut down now (M112 seen on read, or Moonraker's emergency_stop): motion stops where it is."""
+        with self._lock:
+            if self.state == "shutdown":
+                return
+            self.halted_at = self.toolhead.stop()  # M114 still reports the commanded end, as klippy does
+            self.state = "shutdown"
+            self.state_message = f"Shutdown due to {reason}\n{SHUTDOWN_TAIL}"
+            self._cut.set()
+        self._notify("Shutdown")
+
+    def restart(self) -> None:
+        """FIRMWARE_RESTART: the host reloads; deaf for restart_s; then not homed, position zero."""
+        with self._lock:
+            self.toolhead.stop()
+            self.state, self.state_message = "startup", STARTUP_MESSAGE
+            self.connected = False
+            self.restarts += 1
+            now = self.clock.now()
+            self.restarted_at = now
+            self._deaf_until = now + self.restart_s
+            self.homed.clear()
+            p = self.toolhead.position()
+            self.offset = list(p)
+            self.commanded = [0.0, 0.0, 0.0, 0.0]
+            self.base = [0.0, 0.0, 0.0, 0.0]
+            self.absolute, self.speed = True, 25.0
+
+        def back() -> None:
+            self.clock.sleep(self.restart_s)
+            self._q.put(_READY)
+
+        threading.Thread(target=back, daemon=True).start()
+        # The notice follows the restart's ok (by ~30 ms on a real host; never before it here).
+        threading.Timer(max(DISCONNECT_NOTICE_S / self.clock.scale, 0.005), self._notify, ("Disconnect",)).start()
+
+    def _become_ready(self) -> None:
+        with self._lock:
+            if self.state != "startup":
+                return
+            self._cut.clear()
+            self.state, self.state_message = "ready", READY_MESSAGE
+            self.connected = True
+        self._notify("Ready")
+
+    def deafen(self, seconds: float) -> None:
+        """A test fault: the host reads nothing for `seconds` (simulated), then answers what queued up."""
+        self._deaf_until = max(self._deaf_until, self.clock.now() + seconds)
+
+    # ----------------------------------------------------------------- one line, as klippy's tty answers it
+    def execute(self, line: str) -> list[str]:
+        return self.run(line).lines
+
+    def run(self, line: str) -> Result:
+        if self.on_line:
+            self.on_line()
+        out: list[str] = []
+        ack, error = "", None
+        try:
+            ack = self._run(Command(line), out)
+        except GcodeError as exc:
+            error = str(exc)
+            out.extend(error_lines(error))
+        out.append(f"ok {ack}" if ack else "ok")
+        return Result(out, error)
+
+    def _run(self, c: Command, out: list[str]) -> str:
+        cmd = c.cmd
+        if not cmd:
+            return ""
+        if cmd == "M112":
+            self.emergency_stop()
+            return ""
+        if cmd == "M105":
+            return "T:0"
+        if self.state == "startup" and cmd not in NOT_READY_OK:
+            raise GcodeError(self.state_message)
+        if self.state == "shutdown" and cmd in MOTION:
+            raise GcodeError(self.state_message)
+        handler = getattr(self, f"_cmd_{cmd}", None)
+        if handler is not None and (cmd not in ("RESPOND", "M118") or self.cfg.respond) and \
+                (cmd != "SET_KINEMATIC_POSITION" or self.cfg.force_move):
+            return handler(c, out) or ""
+        if cmd in self.macros:
+            return self._macro(c, out)
+        if self.state != "ready":
+            raise GcodeError(self.state_message)
+        if cmd in ("M21", "M107", "M82", "M83", "G21", "M110") or (cmd in ("M104", "M140", "M106") and
+                                                                     not (c.float("S") or 0)):
+            return ""
+        out.extend(_info(f'Unknown command:"{cmd}"'))
+        return ""
+
+    # ----------------------------------------------------------------- status and queries
+    def status(self) -> dict:
+        """klippy's status objects (printer.* in macros, objects/query in Moonraker)."""
+        lo, hi = self.limits()
+        live = self.live_kinematic()
+        return {
+            "toolhead": {"position": Coord(*self.commanded), "homed_axes": "".join(a for a in "xyz" if a in self.homed),
+                         "axis_minimum": Coord(*lo, 0), "axis_maximum": Coord(*hi, 0),
+                         "max_velocity": self.cfg.max_velocity, "max_accel": self.cfg.max_accel},
+            "motion_report": {"live_position": Coord(*live, self.commanded[3])},
+            "webhooks": {"state": self.state, "state_message": self.state_message},
+            "configfile": {"settings": self.cfg.settings},
+            "gcode_move": {"position": Coord(*self.commanded), "absolute_coordinates": self.absolute,
+                           "speed": self.speed * 60},
+        }
+
+    def _cmd_STATUS(self, c: Command, out: list[str]) -> str:
+        if self.state == "ready":
+            out.append("// Klipper state: Ready")
+            return ""
+        raise GcodeError(self.state_message.rstrip() + "\nKlipper state: Not ready")
+
+    def _cmd_M115(self, c: Command, out: list[str]) -> str:
+        return "FIRMWARE_NAME:Klipper FIRMWARE_VERSION:?"
+
+    def _cmd_M114(self, c: Command, out: list[str]) -> str:
+        x, y, z, e = (self.commanded[i] - self.base[i] for i in range(4))
+        out.append(f"X:{x:.3f} Y:{y:.3f} Z:{z:.3f} E:{e:.3f}")
+        return ""
+
+    def _cmd_GET_POSITION(self, c: Command, out: list[str]) -> str:
+        r = self.cfg.rails
+        phys = [self.commanded[i] + self.offset[i] for i in range(3)]
+        k = self.commanded
+        fmt = lambda labels, vals: " ".join(f"{a}:{v:.6f}" for a, v in zip(labels, vals, strict=True))  # noqa: E731
+        lines = [
+            "mcu: " + " ".join(f"{r[a].name}:{round(phys[i] * r[a].steps_per_mm)}" for i, a in enumerate("xyz")),
+            "stepper: " + fmt([r[a].name for a in "xyz"], k[:3]),
+            "kinematic: " + fmt("XYZ", k[:3]),
+            "toolhead: " + fmt("XYZE", k),
+            "gcode: " + fmt("XYZE", [k[i] - self.base[i] for i in range(4)]),
+            "gcode base: " + fmt("XYZE", self.base),
+            "gcode homing: " + fmt("XYZ", [0.0, 0.0, 0.0]),
+        ]
+        out.extend(_info("\n".join(lines)))
+        return ""
+
+    def _cmd_QUERY_ENDSTOPS(self, c: Command, out: list[str]) -> str:
+        out.append(" ".join(f"{self.cfg.rails[a].name}:open" for a in "xyz"))  # virtual endstops: open at rest
+        return ""
+
+    def _cmd_HELP(self, c: Command, out: list[str]) -> str:
+        names = sorted({n[5:] for n in dir(self) if n.startswith("_cmd_")} | set(self.macros.names))
+        out.extend(_info("Available extended commands:\n" + "\n".join(names)))
+        return ""
+
+    def _cmd_ECHO(self, c: Command, out: list[str]) -> str:
+        c.extended()
+        out.extend(_info(c.commandline))
+        return ""
+
+    def _cmd_M118(self, c: Command, out: list[str]) -> str:
+        msg = c.raw_params()
+        out.append(f"echo: {msg}" if msg else "echo:")
+        return ""
+
+    def _cmd_RESPOND(self, c: Command, out: list[str]) -> str:
+        p = c.extended()
+        prefix = {"echo": "echo:", "command": "//", "error": "!!"}
+        kind = p.get("TYPE")
+        pre = "echo:"
+        if kind is not None:
+            if kind.lower() not in prefix:
+                raise GcodeError(f"RESPOND TYPE '{kind}' is invalid. Must be one of 'echo', 'command', or 'error'")
+            pre = prefix[kind.lower()]
+        pre = p.get("PREFIX", pre)
+        msg = p.get("MSG", "")
+        out.append(f"{pre} {msg}" if msg else pre)
+        return ""
+
+    # ----------------------------------------------------------------- state commands
+    def _cmd_FIRMWARE_RESTART(self, c: Command, out: list[str]) -> str:
+        self.restart()
+        return ""
+
+    _cmd_RESTART = _cmd_FIRMWARE_RESTART
+
+    def _cmd_G90(self, c: Command, out: list[str]) -> str:
+        self.absolute = True
+        return ""
+
+    def _cmd_G91(self, c: Command, out: list[str]) -> str:
+        self.absolute = False
+        return ""
+
+    def _cmd_G92(self, c: Command, out: list[str]) -> str:
+        for i, ax in enumerate("XYZE"):
+            v = c.float(ax)
+            if v is not None:
+                self.base[i] = self.commanded[i] - v
+        return ""
+
+    def _cmd_G20(self, c: Command, out: list[str]) -> str:
+        raise GcodeError("Machine does not support G20 (inches) command")
+
+    # ----------------------------------------------------------------- motion
+    def _wait(self, until: float) -> bool:
+        """Wait for simulated time `until`; False when a shutdown cut it short."""
+        return self.clock.wait_until(until, self._cut)
+
+    def _cmd_G1(self, c: Command, out: list[str]) -> str:
+        f = c.float("F")
+        if f is not None:
+            if f <= 0:
+                raise GcodeError(f"Invalid speed in '{c.commandline}'")
+            speed = f / 60.0
+        else:
+            speed = self.speed
+        new = list(self.commanded)
+        for i, ax in enumerate("XYZE"):
+            v = c.float(ax)
+            if v is not None:
+                new[i] = (v + self.base[i]) if self.absolute else self.commanded[i] + v
+        lo, hi = self.limits()
+        for i, ax in enumerate("xyz"):  # the first moving axis at fault names the error, as klippy's check does
+            if abs(new[i] - self.commanded[i]) <= 1e-12:
+                continue
+            if ax not in self.homed or not lo[i] <= new[i] <= hi[i]:
+                msg = "Must home axis first" if ax not in self.homed else "Move out of range"
+                raise GcodeError("{}: {:.3f} {:.3f} {:.3f} [{:.3f}]".format(msg, *new))
+        self.speed = speed
+        with self._lock:
+            target = tuple(new[i] + self.offset[i] for i in range(3))
+            self.toolhead.move(target, speed)  # type: ignore[arg-type]
+            self.commanded = new
+            self.max_queued_s = max(self.max_queued_s, self.toolhead.queued_s())  # the look-ahead audit (G1s)
+        # klippy holds the ok while more than about a second of motion is queued ahead
+        self._wait(self.toolhead.idle_at() - BUFFER_S)
+        return ""
+
+    _cmd_G0 = _cmd_G1
+
+    def _cmd_M400(self, c: Command, out: list[str]) -> str:
+        self._wait(self.toolhead.idle_at())  # a shutdown ends the wait: plain ok, as klippy answers
+        return ""
+
+    def _cmd_G4(self, c: Command, out: list[str]) -> str:
+        ms = c.float("P") or 0.0
+        if self._wait(self.toolhead.idle_at()):
+            self._wait(self.clock.now() + ms / 1000.0)
+        return ""
+
+    def _cmd_M18(self, c: Command, out: list[str]) -> str:
+        self._wait(self.toolhead.idle_at())
+        self.homed.clear()
+        return ""
+
+    _cmd_M84 = _cmd_M18
+
+    def _cmd_SET_KINEMATIC_POSITION(self, c: Command, out: list[str]) -> str:
+        p = c.extended()
+        self._wait(self.toolhead.idle_at())
+        phys = self.toolhead.position()
+        for i, ax in enumerate("XYZ"):
+            if ax in p:
+                try:
+                    self.commanded[i] = float(p[ax])
+                except ValueError as exc:
+                    raise GcodeError(f"Unable to parse '{p[ax]}' as a float") from exc
+            self.offset[i] = phys[i] - self.commanded[i]
+        self.homed |= {"x", "y", "z"}
+        return ""
+
+    # ----------------------------------------------------------------- homing
+    def _cmd_G28(self, c: Command, out: list[str]) -> str:
+        axes = "".join(a for a in "XYZ" if a in c.params) or "XYZ"
+        ho = self.cfg.homing_override
+        if ho is not None and not self._in_override and set(axes) & set(ho.axes):
+            for a, v in ho.set_position.items():
+                i = "xyz".index(a)
+                phys = self.toolhead.position()[i]
+                self.commanded[i] = v
+                self.offset[i] = phys - v
+                self.homed.add(a)
+            self._in_override = True
+            try:
+                for line in ho.gcode:
+                    self._run(Command(line), out)
+            finally:
+                self._in_override = False
+            for a in axes:
+                if a.lower() not in self.homed:
+                    raise GcodeError(f"homing_override did not home requested axis {a}")
+            return ""
+        sz = self.cfg.safe_z_home
+        if sz is not None and not self._in_override and "Z" in axes:
+            return self._safe_z_home(axes, sz)
+        for a in "XYZ":  # klippy's cartesian kinematics home one axis after another, in this order
+            if a in axes:
+                self._home_axis(a.lower())
+        return ""
+
+    def _safe_z_home(self, axes: str, sz) -> str:
+        if sz.z_hop and "z" not in self.homed:  # lift before anything else, from wherever Z is
+            p = self.toolhead.position()
+            self.toolhead.move((p[0], p[1], p[2] + sz.z_hop), sz.z_hop_speed)
+        for a in "XY":
+            if a in axes:
+                self._home_axis(a.lower())
+        p = self.toolhead.position()
+        self.toolhead.move((sz.x + self.offset[0], sz.y + self.offset[1], p[2]), sz.speed)
+        self._home_axis("z")
+        return ""
+
+    def _home_axis(self, ax: str) -> None:
+        rail = self.cfg.rails[ax]
+        i = "xyz".index(ax)
+        self.homing_log.append((ax, rail.homing_positive_dir))
+        if not self._wait(self.toolhead.idle_at()):
+            raise GcodeError(self.state_message)
+        p = list(self.toolhead.position())
+        p[i] = rail.position_endstop  # the endstop's place in the physical frame
+        self.toolhead.move(tuple(p), rail.homing_speed)  # type: ignore[arg-type]
+        r = rail.homing_retract_dist
+        if r > 0:  # retract, then a second, slower approach
+            q = list(p)
+            q[i] += -r if rail.homing_positive_dir else r
+            self.toolhead.move(tuple(q), rail.homing_speed)  # type: ignore[arg-type]
+            self.toolhead.move(tuple(p), rail.second_homing_speed)  # type: ignore[arg-type]
+        if not self._wait(self.toolhead.idle_at()):
+            raise GcodeError(self.state_message)
+        self.offset[i] = 0.0
+        self.commanded[i] = rail.position_endstop
+        self.homed.add(ax)
+
+    # ----------------------------------------------------------------- macros
+    def _macro(self, c: Command, out: list[str]) -> str:
+        params = c.extended() if not _traditional(c.cmd) else {k: v for k, v in c.params.items() if k != c.cmd[0]}
+        try:
+            lines = self.macros.render(c.cmd, self.status(), params, c.raw_params(),
+                                       lambda msg: out.extend(_info(msg)))
+        except MacroError as exc:
+            raise GcodeError(str(exc)) from exc
+        for line in lines:
+            self._run(Command(line), out)
+        return ""

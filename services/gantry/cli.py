@@ -8,5 +8,4 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     from ...cli import add_service
 
-    add_service(sub, "gantry", "run the gantry service (Klipper or Moonraker printer)",
-                "rainbot.services.gantry.service:GantryService")
+    add_service(sub, "gantry")

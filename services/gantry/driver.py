@@ -1,23 +1,65 @@
-"""The one interface both printer drivers (Klipper tty, Moonraker HTTP) implement."""
+"""The one interface both printer drivers (Klipper's terminal, Moonraker's HTTP API) implement."""
 
 from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 from ...shared.errors import DeviceError
 
 Traffic = Callable[[str, str], None]  # (direction "tx" | "rx", line)
 
 
+@dataclass(frozen=True)
+class PrinterSetup:
+    """What the printer's own configuration says about its axes and homing (from RAINBOT_REPORT, or
+    Moonraker's configfile status): the facts the gantry checks before it homes or moves."""
+
+    axis_minimum: tuple[float, float, float]
+    axis_maximum: tuple[float, float, float]
+    z_homing_positive_dir: bool | None
+    z_position_endstop: float | None
+    z_endstop_pin: str | None
+    homing_override: str | None  # the override's gcode, or None without one
+    safe_z_home: bool
+    respond: bool
+
+    @classmethod
+    def from_status(cls, toolhead: dict[str, Any], settings: dict[str, Any]) -> PrinterSetup:
+        """From klippy's status objects (toolhead, configfile.settings), as Moonraker serves them."""
+        z = settings.get("stepper_z", {})
+        ho = settings.get("homing_override")
+        return cls(tuple(float(v) for v in toolhead["axis_minimum"][:3]),  # type: ignore[arg-type]
+                   tuple(float(v) for v in toolhead["axis_maximum"][:3]),  # type: ignore[arg-type]
+                   z.get("homing_positive_dir"), _float(z.get("position_endstop")), z.get("endstop_pin"),
+                   None if ho is None else str(ho.get("gcode", "")), "safe_z_home" in settings, "respond" in settings)
+
+    @classmethod
+    def from_report(cls, report: dict[str, Any]) -> PrinterSetup:
+        """From the JSON the RAINBOT_REPORT macro (deploy/klipper/rainbot.cfg) prints."""
+        return cls(tuple(float(v) for v in report["axis_minimum"][:3]),  # type: ignore[arg-type]
+                   tuple(float(v) for v in report["axis_maximum"][:3]),  # type: ignore[arg-type]
+                   report.get("z_homing_positive_dir"), _float(report.get("z_position_endstop")),
+                   report.get("z_endstop_pin"), report.get("homing_override"), bool(report.get("safe_z_home")),
+                   bool(report.get("respond")))
+
+
+def _float(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
 class PrinterDriver(ABC):
     def __init__(self) -> None:
         self.on_traffic: Traffic | None = None
-        self.state = "unknown"
+        self.state = "unknown"  # the printer's: ready | startup | shutdown | error
+        self.estop_report: dict[str, Any] | None = None  # how the last emergency stop reached the printer
+        self.quiet = False  # True while the link is checked: those lines are not the bench's G-code traffic
 
     def _log(self, direction: str, line: str) -> None:
-        if self.on_traffic is not None:
+        if self.on_traffic is not None and not self.quiet:
             self.on_traffic(direction, line)
 
     @abstractmethod
@@ -28,35 +70,40 @@ class PrinterDriver(ABC):
 
     @abstractmethod
     def run(self, lines: list[str], timeout: float) -> list[str]:
-        """Send G-code lines in order; return the info lines. A `!!` fails it with Klipper's message."""
+        """Send G-code lines in order, each answered within `timeout` wall seconds; returns the info lines.
+        A `!!` fails it with Klipper's message."""
 
     @abstractmethod
     def emergency_stop(self) -> None:
-        """Halt now, from any thread, ahead of anything queued."""
+        """Halt now, from any thread, ahead of anything queued; never blocks the caller."""
 
     @abstractmethod
     def printer_state(self) -> str:
-        """ready | startup | shutdown | error."""
+        """ready | startup | shutdown | error, as the printer reports it now."""
 
     @abstractmethod
     def position(self) -> tuple[float, float, float]:
         """The last commanded position (M114 / toolhead.position)."""
 
     @abstractmethod
+    def setup(self) -> PrinterSetup | None:
+        """The printer's axis limits and homing setup; None when it cannot say (rainbot.cfg missing)."""
+
+    @abstractmethod
     def _restart(self) -> None:
         """Ask for a firmware restart (does not wait)."""
 
-    def firmware_restart(self, timeout: float = 30.0) -> None:
+    def firmware_restart(self, timeout: float = 60.0) -> None:
         """FIRMWARE_RESTART, then wait until the printer reports Ready."""
         self._restart()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            time.sleep(0.1)
             try:
                 if self.printer_state() == "ready":
                     return
             except DeviceError:
-                continue  # not answering while it restarts
+                pass  # not answering while it restarts
+            time.sleep(0.1)
         raise DeviceError(f"printer not Ready within {timeout:g} s after FIRMWARE_RESTART")
 
 

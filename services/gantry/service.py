@@ -1,10 +1,18 @@
-"""`rainbot-svc gantry`: the printer as a deck-aware, homing-guarded, e-stoppable motion service."""
+"""`rainbot-svc gantry`: the printer as a deck-aware, homing-guarded, e-stoppable motion service.
+
+Safety, in the order a command meets it: the printer's own setup is checked at connect (Z homes to
+the top, a [homing_override] lifts Z before X and Y move, its limits contain ours: setup_check.py);
+no motion before homing; every target inside the travel and every straight segment above the deck;
+travel at the deck's safe height; speeds within the printer's and a plan no longer than max_move_s.
+Motion goes to the printer in pieces, never more than `lookahead_s` of it queued, so if this process
+dies the carriage stops within that time even when nothing else acts.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
-import time
 from typing import Any, Literal
 
 from pydantic import Field
@@ -12,9 +20,10 @@ from pydantic import Field
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.deck import Deck, load_deck
-from ...shared.errors import BadInput, Refused
+from ...shared.errors import BadInput, DeviceError, EStopped, RainbotError, Refused
 from ...shared.kinematics import Move, plan
 from ...shared.service import Context, NoArgs, Service, command
+from . import setup_check
 from .driver import PrinterDriver, make_driver
 
 Vec = tuple[float, float, float]
@@ -46,27 +55,50 @@ class GantryService(Service):
         self.deck = deck or load_deck(config.path(config.deck), self.cfg.limits)
         self.homed: set[str] = set()
         self.pos: Vec | None = None  # last known position; None before the first home
-        self._plan: list[Move] = []  # the moves of the command in progress, for interpolation
+        self.setup_problems: list[str] | None = None  # None: not checked yet (printer not answering)
+        self._plan: list[Move] = []  # the moves of the command in progress, in device time, for interpolation
         self._plan_lock = threading.Lock()
-        self._t0 = time.monotonic()
 
     # ----------------------------------------------------------------- lifecycle hooks
     def open(self) -> None:
         self.driver.on_traffic = self._traffic
-        self.driver.open()
         try:
+            self.driver.open()
             self.driver.printer_state()
-        except Exception as exc:
-            self.fault = f"printer not answering: {exc}"
+        except RainbotError as exc:
+            self.fault = f"printer not answering: {exc.message}"
+            return
         if self.driver.state == "shutdown":
             self.fault = "printer is shut down: reset (FIRMWARE_RESTART) needed"
+        try:
+            self._check_setup()
+        except RainbotError as exc:
+            self.fault = exc.message
+
+    def _check_setup(self) -> list[str]:
+        """Read the printer's limits and homing setup and compare them with ours (named, every one)."""
+        try:
+            setup = self.driver.setup()
+        except RainbotError as exc:
+            self.setup_problems = None
+            raise DeviceError(f"cannot read the printer's setup: {exc.message}", code="printer_setup") from exc
+        self.setup_problems = setup_check.problems(setup, self.cfg.limits, self.deck)
+        if self.setup_problems:
+            self.fault = "printer setup: " + "; ".join(self.setup_problems)
+        return self.setup_problems
+
+    def _require_setup(self) -> None:
+        problems = self.setup_problems if self.setup_problems is not None else self._check_setup()
+        if problems:
+            raise Refused("the printer is not set up as the gantry needs (docs/klipper.md): " + "; ".join(problems),
+                          code="printer_setup")
 
     def make_safe(self) -> None:
         if self._moving():
             self.driver.emergency_stop()
 
     def halt(self) -> None:
-        self.driver.emergency_stop()
+        self.driver.emergency_stop()  # both drivers return at once (Moonraker's POST runs on its own thread)
         frozen = self.live_position()
         with self._plan_lock:
             self._plan.clear()
@@ -74,11 +106,31 @@ class GantryService(Service):
         self.homed.clear()
 
     def reset_device(self) -> None:
-        self.driver.firmware_restart(timeout=self.cfg.timeout_s)
+        self.driver.firmware_restart(timeout=self.cfg.restart_timeout_s)
         self.homed.clear()
+        self._check_setup()  # a restart reloads printer.cfg: someone may have fixed (or broken) it
 
     def close(self) -> None:
         self.driver.close()
+
+    def check_link(self) -> None:
+        self.driver.quiet = True  # a STATUS a second is not traffic worth logging
+        try:
+            self.driver.printer_state()  # keeps printer_state the printer's own, too (its own stop button, say)
+        finally:
+            self.driver.quiet = False
+
+    def reopen(self) -> None:
+        self.driver.close()
+        self.driver.open()
+        self.driver.printer_state()
+
+    def make_safe_after_loss(self) -> None:
+        """Whatever the printer did while we could not see it: stop it; it must be restarted and homed."""
+        self.driver.emergency_stop()
+        with self._plan_lock:
+            self._plan.clear()
+        self.homed.clear()
 
     def state_hz(self) -> float:
         return 25.0 if self._moving() else self.min_state_hz
@@ -90,21 +142,20 @@ class GantryService(Service):
             "homed_axes": "".join(a for a in "xyz" if a in self.homed),
             "moving": self._moving(),
             "printer_state": self.driver.state,
+            "printer_setup": self.setup_problems,
+            "estop": self.driver.estop_report,
             "safe_z": self.deck.safe_z,
         }
 
     # ----------------------------------------------------------------- position model
-    def _sim_now(self) -> float:
-        return (time.monotonic() - self._t0) * self.config.time_scale
-
     def _moving(self) -> bool:
         with self._plan_lock:
-            return bool(self._plan) and self._plan[-1].t_end > self._sim_now()
+            return bool(self._plan) and self._plan[-1].t_end > self.clock.now()
 
     def live_position(self) -> Vec | None:
-        """Interpolated between commanded points while moving (the same trapezoids Klipper plans)."""
+        """Interpolated along the planned moves while moving (the trapezoids Klipper plans)."""
         with self._plan_lock:
-            t = self._sim_now()
+            t = self.clock.now()
             for mv in self._plan:
                 if t < mv.t_end:
                     return mv.position(t)
@@ -120,11 +171,10 @@ class GantryService(Service):
     # ----------------------------------------------------------------- checks (before any byte is sent)
     def _check_speed(self, speed: float | None, field: str = "args.speed") -> float:
         v = self.cfg.travel_speed if speed is None else speed
-        if not v > 0:
-            raise BadInput(f"{field}: speed must be > 0 mm/s, got {v:g}", field=field)
-        if v > self.cfg.limits.max_velocity:
-            raise BadInput(f"{field}: {v:g} mm/s exceeds the printer's limit {self.cfg.limits.max_velocity:g} mm/s",
-                           field=field)
+        lim = self.cfg.limits.max_velocity
+        if not self.cfg.min_speed <= v <= lim:
+            raise BadInput(f"{field}: {v:g} mm/s is outside {self.cfg.min_speed:g}..{lim:g} mm/s "
+                           "(gantry.min_speed .. the printer's max_velocity)", field=field, code="out_of_range")
         return v
 
     def _check_target(self, p: Vec) -> None:
@@ -161,33 +211,60 @@ class GantryService(Service):
             prev = p
         return points
 
-    # ----------------------------------------------------------------- execution
-    def _execute(self, points: list[Vec], speed: float, ctx: Context) -> Vec:
+    def _plan_moves(self, points: list[Vec], speed: float) -> list[Move]:
+        """The trapezoids Klipper will run (from t=0), refused when the whole plan is too long."""
         lim = self.cfg.limits
-        start = self.pos
-        assert start is not None
-        lines = []
-        moves = []
-        t = self._sim_now()
-        prev = start
+        moves, t, prev = [], 0.0, self.pos
+        assert prev is not None
         for p in points:
             v = min(speed, self.cfg.z_speed) if (p[0], p[1]) == (prev[0], prev[1]) else speed
-            lines.append(f"G1 X{p[0]:.3f} Y{p[1]:.3f} Z{p[2]:.3f} F{v * 60:.0f}")
             mv = plan(prev, p, t, v, lim.max_velocity, lim.max_accel, lim.max_z_velocity, lim.max_z_accel)
             moves.append(mv)
-            t = mv.t_end
-            prev = p
-        target = points[-1]
+            t, prev = mv.t_end, p
+        if t > self.cfg.max_move_s:
+            raise Refused(f"the move would take {t:.0f} s, over gantry.max_move_s ({self.cfg.max_move_s:g} s): "
+                          "raise the speed", code="too_long")
+        return moves
+
+    # ----------------------------------------------------------------- execution
+    def _execute(self, points: list[Vec], speed: float, ctx: Context) -> Vec:
+        moves = self._plan_moves(points, speed)
+        cfg, clock = self.cfg, self.clock
+        piece_s = cfg.lookahead_s / 2
+        pieces: list[tuple[Vec, float, float]] = []  # (end, planned end time, speed)
+        for mv in moves:
+            n = max(1, math.ceil(mv.duration / piece_s))
+            for k in range(1, n + 1):
+                d = mv.distance * k / n
+                pieces.append((mv.point_at(d), mv.time_at(d), mv.v))
+        start, target = self.pos, points[-1]
+        assert start is not None
         ctx.emit("move_started", start=list(start), target=list(target), waypoints=[list(p) for p in points])
+        margin = cfg.timeout_margin_s
+        self.driver.run(["G90"], timeout=margin)
+        t0 = clock.now()
         with self._plan_lock:
-            self._plan = moves
+            self._plan = [dataclasses.replace(mv, t0=mv.t0 + t0) for mv in moves]
         self.publish_state()
         try:
-            self.driver.run(["G90", *lines, "M400"], timeout=self.cfg.timeout_s)
+            for i, ((x, y, z), t_end, v) in enumerate(pieces):
+                # Send the next piece only once the queue ahead of it has room: never more than lookahead_s.
+                if i and not clock.wait_until(t0 + t_end - cfg.lookahead_s, self._abort):
+                    raise EStopped(f"{self.name}: stopped by e-stop")
+                ahead = max(0.0, t0 + t_end - clock.now())
+                self.driver.run([f"G1 X{x:.3f} Y{y:.3f} Z{z:.3f} F{v * 60:.1f}"], timeout=clock.wall(ahead) + margin)
+                # The printer took this piece no later than its ok. The first one starts the motion; one taken
+                # after the motion before it had ended (we, or the link, were late) restarts it from rest.
+                ok_at = clock.now()
+                if i == 0 or ok_at > t0 + pieces[i - 1][1]:
+                    t0 = ok_at - (pieces[i - 1][1] if i else 0.0)
+                    with self._plan_lock:
+                        self._plan = [dataclasses.replace(mv, t0=mv.t0 + t0) for mv in moves]
+            left = max(0.0, t0 + moves[-1].t_end - clock.now())
+            self.driver.run(["M400"], timeout=clock.wall(left) + margin)
         finally:
             with self._plan_lock:
-                done = not self.estopped
-                if done:
+                if not self.estopped:
                     self._plan.clear()
         self.check_abort()
         self.pos = target
@@ -197,12 +274,20 @@ class GantryService(Service):
     # ----------------------------------------------------------------- commands
     @command("home")
     def home(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
-        """G28: Z to the top of travel, then X and Y."""
+        """G28 (the printer's [homing_override] lifts Z to the top first, then homes X and Y)."""
+        self._require_setup()
         ctx.emit("home_started")
-        self.driver.run(["G28", "M400"], timeout=self.cfg.timeout_s)
+        margin = self.cfg.timeout_margin_s
+        self.driver.run(["G28"], timeout=self.clock.wall(self.cfg.home_timeout_s) + margin)
+        self.driver.run(["M400"], timeout=margin)
         self.check_abort()
         self.pos = self.driver.position()
         self.homed = {"x", "y", "z"}
+        lim = self.cfg.limits
+        inside = (min(max(self.pos[0], lim.x.min), lim.x.max), min(max(self.pos[1], lim.y.min), lim.y.max),
+                  self.pos[2])
+        if inside != self.pos:  # a printer homing beyond our limits (X -7, say): into them, at the top
+            self._execute([inside], self.cfg.travel_speed, ctx)
         ctx.emit("home_done", position=list(self.pos))
         return {"position": list(self.pos)}
 
