@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 import pytest
@@ -95,7 +96,9 @@ def test_gy33_driver_over_pty_streams_raw_readings_led_and_integration(tmp_path)
         assert r.sensor == "gy33" and r.channels == ("r", "g", "b", "clear") and r.full_scale == 43008
         red, _green, bl, clear = r.counts
         assert bl > 1.5 * red  # blue dye absorbs red light
-        assert sim.commands[:2] == [p.INTEGRATION[100.0], p.LED_BASE] and p.CONTINUOUS_RAW in sim.commands
+        # Streaming left over from before is stopped first; each command then gets the module's ~100 ms.
+        assert sim.commands[:4] == [p.STOP, p.INTEGRATION[100.0], p.LED_BASE, p.CONTINUOUS_RAW]
+        assert sim.dropped == 0
         drv.light(False)
         wait_for(lambda: sim.led_level == 10, 5, "LED off")
         n = len(got)
@@ -115,6 +118,51 @@ def test_gy33_driver_over_pty_streams_raw_readings_led_and_integration(tmp_path)
         wait_for(lambda: sim.mode is None, 5, "continuous output ended")
     finally:
         drv.close()
+        sim.close()
+
+
+def test_gy33_module_streams_until_a5_80_keeps_it_and_loses_commands_sent_too_soon(tmp_path):
+    import serial
+
+    o = optics()
+    clock = Clock(1)
+    blue = mix(o, blue=300, water=700)
+    sim = Gy33Sim(tmp_path / "gy33", lambda: blue, SimSensor(o, tcs34725_responses(), np.random.default_rng(1)), clock)
+    raw = serial.Serial(str(tmp_path / "gy33"), 9600, timeout=0.05)
+    parser = p.FrameParser()
+    frames: list = []
+
+    def read_for(seconds: float) -> list:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            frames.extend(parser.feed(raw.read(64)))
+        return frames
+
+    try:
+        raw.write(p.command(p.OUTPUT | p.OUT_RAW | p.OUT_LUX))  # raw and lux/colour frames, continuously
+        time.sleep(0.15)
+        raw.write(p.command(p.QUERY_RGB))  # one RGB frame; the streaming goes on
+        got = read_for(0.6)
+        kinds = [f.kind for f in got]
+        assert kinds.count(p.RGB) == 1 and kinds.count(p.RAW) >= 3 and kinds.count(p.LUX) >= 3
+        lux = next(f for f in got if f.kind == p.LUX)
+        assert p.colours(lux.values()[2]) == ["blue"]  # the colour field is a bit field: bit 7 blue
+        raw.write(p.set_address(0x33))
+        time.sleep(0.15)
+        raw.write(p.command(p.QUERY_ADDRESS, p.ADDRESS_HEADER))
+        got = read_for(0.3)
+        assert [f.values() for f in got if f.kind == p.ADDRESS][-1] == (0x66,)  # the 8-bit form of 0x33
+        raw.close()
+        raw = serial.Serial(str(tmp_path / "gy33"), 9600, timeout=0.05)  # the host reopens: still streaming
+        frames.clear()
+        assert any(f.kind == p.RAW for f in read_for(0.4))
+        raw.write(p.command(p.STOP) + p.led(10))  # back to back: the LED command comes too soon and is lost
+        time.sleep(0.3)
+        assert sim.mode is None and sim.led_level == 3 and sim.dropped == 1
+        frames.clear()
+        assert read_for(0.4) == []  # A5 80: silent
+    finally:
+        raw.close()
         sim.close()
 
 
@@ -142,8 +190,10 @@ def test_tcs34725_driver_against_the_register_level_chip():
         assert max(drv.read().counts) == 0  # LED off (interrupt enabled), no dark counts in this model
     finally:
         drv.close()
+    bus.chips[0x29] = Tcs34725Chip(lambda lit: green, sensor, Clock(200), chip_id=0x10)
+    Tcs34725(bus).open()  # the 0x10 variant (Adafruit's driver accepts it too)
     bus.chips[0x29] = Tcs34725Chip(lambda lit: green, sensor, Clock(200), chip_id=0x12)
-    with pytest.raises(DeviceError, match="expected 0x44 or 0x4D"):
+    with pytest.raises(DeviceError, match="expected one of 0x44, 0x4D, 0x10"):
         Tcs34725(bus).open()
     with pytest.raises(DeviceError, match="no answer"):
         Tcs34725(SimBus()).open()
@@ -156,12 +206,17 @@ def test_as7341_driver_two_smux_passes_against_the_register_level_chip():
     bus = SimBus()
     chip = As7341Chip(lambda lit: red if lit else None, sensor, Clock(1000))
     bus.attach(0x39, chip)
+    # LED_ACT alone (what our driver once wrote) does not light it: the LED driver needs CONFIG.LED_SEL.
+    bus.write_byte_data(0x39, 0xA9, 0x10)
+    bus.write_byte_data(0x39, 0x74, 0x83)
+    assert not chip.led_on()
+    bus.write_byte_data(0x39, 0xA9, 0x00)
     drv = As7341I2c(bus, atime=50, astep=999, gain_index=7)
     drv.open()
     try:
-        assert chip.led_on() and chip.atime == 50 and chip.astep == 999
+        assert chip.led_on() and chip.regs[0x70] & 0x08 and chip.atime == 50 and chip.astep == 999
         r = drv.read()
-        assert chip.smux_writes == 2
+        assert chip.smux_writes == 2 and chip.smux_block_writes == 0  # the RAM one register at a time
         t_ratio = 51 * 1000 * 2.78e-3 / 280.78
         want = sensor.observe(sensor.expected(red), t_ratio, 64 / 128, 51000)
         assert r.counts == pytest.approx(tuple(int(v) for v in want), abs=1)  # F1..F8, clear, NIR in order

@@ -133,7 +133,8 @@ AS7341_CHANNELS = ["f1", "f2", "f3", "f4", "f5", "f6", "f7", "f8", "clear", "nir
 
 
 class As7341Chip(Chip):
-    """AS7341: ENABLE/SMUX/SP_EN sequencing, AVALID after (ATIME+1)(ASTEP+1) x 2.78 us, LED in bank 0x60."""
+    """AS7341: ENABLE/SMUX/SP_EN sequencing, AVALID after (ATIME+1)(ASTEP+1) x 2.78 us, LED in bank 0x60
+    (CONFIG.LED_SEL and LED.LED_ACT both needed)."""
 
     def __init__(self, light: Light, sensor: SimSensor, clock: Clock) -> None:
         self.light, self.sensor, self.clock = light, sensor, clock
@@ -144,6 +145,7 @@ class As7341Chip(Chip):
         self.smux_ram = bytearray(20)
         self.routing: dict[int, list[str]] = {}  # ADC -> photodiodes (halves) summed into it
         self.smux_writes = 0
+        self.smux_block_writes = 0  # multi-byte writes into the SMUX RAM (the references write it a byte at a time)
         self._sp_t: float | None = None
         self._latched = False
 
@@ -159,7 +161,8 @@ class As7341Chip(Chip):
         return (self.atime + 1) * (self.astep + 1) * 2.78e-6
 
     def led_on(self) -> bool:
-        return bool(self.regs[0x74] & 0x80)
+        """Lit only when CONFIG.LED_SEL gives the LED driver the LDR pin and LED.LED_ACT is set."""
+        return bool(self.regs[0x74] & 0x80) and bool(self.regs[0x70] & 0x08)
 
     def _apply_smux(self) -> None:
         self.routing = {}
@@ -201,6 +204,8 @@ class As7341Chip(Chip):
         return out
 
     def write(self, register: int, data: list[int]) -> None:
+        if register <= 0x13 and len(data) > 1:
+            self.smux_block_writes += 1
         for i, v in enumerate(data):
             r = (register + i) & 0xFF
             if r <= 0x13:

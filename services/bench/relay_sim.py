@@ -1,34 +1,50 @@
-"""An LCUS-1/2/4/8 (CH340) relay board on a pty: 4-byte frames, the 0xFF status query.
+"""An LCUS-1/2/4/8 (CH340) relay board: 4-byte frames, the 0xFF status query.
 
-Its channels drive the world's actuators through a role map (the same map as the pipette's config).
+As the board does, it handles one frame at a time: a frame that arrives while it is still busy with the
+previous one (`busy_s` of device time) is lost, so a driver that sends all-off frames back to back
+leaves relays on. Unplugged (a test fault), every relay drops, as the board's USB power goes.
+Its channels drive the world's actuators through a role map (the same map as the pipette's config),
+each change applied at the moment its frame arrived: the link is a loopback datagram socket whose
+kernel receive stamps make the plunger's travel independent of when the simulator gets to read
+(services/bench/datagram_device.py says why a pty cannot).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
-from .pty import PtyDevice
+from .clock import Clock
+from .datagram_device import DatagramDevice
+
+BUSY_S = 0.005  # the board's time to handle one frame
 
 
 class LcusSim:
-    def __init__(self, path: str | Path, channels: int = 8,
-                 on_change: Callable[[dict[int, bool]], None] | None = None) -> None:
+    def __init__(self, channels: int = 8, on_change: Callable[[dict[int, bool], float], None] | None = None,
+                 clock: Clock | None = None, busy_s: float = BUSY_S, port: int = 0) -> None:
         self.n = channels
+        self.clock = clock or Clock()
+        self.busy_s = busy_s
         self.state: dict[int, bool] = dict.fromkeys(range(1, channels + 1), False)
         self.on_change = on_change
         self.bad_frames = 0
-        self.frames: list[bytes] = []  # every valid frame received, for tests
+        self.dropped = 0  # frames lost because they came while the board was busy
+        self.stuck: set[int] = set()  # a test fault: relays welded on (they ignore OFF)
+        self.frames: list[bytes] = []  # every frame the board acted on, for tests
         self._buf = b""
-        self.pty = PtyDevice(path, self._on_bytes, name="relay")
+        self._busy_until = -1.0
+        self.link = DatagramDevice(self._on_bytes, port, name="relay")
+        self.port = self.link.port
+        self.endpoint = self.link.endpoint  # what the driver opens: udp://127.0.0.1:<port>
 
-    def _on_bytes(self, data: bytes) -> None:
+    def _on_bytes(self, data: bytes, t_arrived: float) -> None:
+        at = self.clock.at(t_arrived)
         self._buf += data
         while self._buf:
             if self._buf[0] == 0xFF:
                 self._buf = self._buf[1:]
                 text = "".join(f"CH{c}: {'ON ' if on else 'OFF'}\r\n" for c, on in self.state.items())
-                self.pty.write(text.encode())
+                self.link.write(text.encode())
                 continue
             if self._buf[0] != 0xA0:
                 self._buf = self._buf[1:]  # resynchronise on the next frame start
@@ -41,10 +57,27 @@ class LcusSim:
             if chk != (0xA0 + ch + op) & 0xFF or not 1 <= ch <= self.n or op not in (0, 1):
                 self.bad_frames += 1
                 continue
+            if at < self._busy_until:
+                self.dropped += 1
+                continue
+            self._busy_until = at + self.busy_s
             self.frames.append(bytes(frame))
-            self.state[ch] = bool(op)
-            if self.on_change:
-                self.on_change(dict(self.state))
+            self.state[ch] = bool(op) or ch in self.stuck
+            self._changed(at)
+
+    def _changed(self, at: float) -> None:
+        if self.on_change:
+            self.on_change(dict(self.state), at)
+
+    def unplug(self) -> None:
+        """The board vanishes (its link closes): every relay drops."""
+        self.link.close()
+        self.state = dict.fromkeys(self.state, False)
+        self._changed(self.clock.now())
+
+    def plug(self) -> None:
+        self._buf = b""
+        self.link = DatagramDevice(self._on_bytes, self.port, name="relay")
 
     def close(self) -> None:
-        self.pty.close()
+        self.link.close()

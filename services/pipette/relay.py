@@ -1,4 +1,18 @@
-"""Relay boards behind one interface: LCUS-1/2/4/8 (CH340 serial frames) and SainSmart FT245R (bit-bang)."""
+"""Relay boards behind one interface: SainSmart FT245R (bit-bang, the published bench's) and LCUS (CH340).
+
+Every board is driven all-off at start-up, shutdown and e-stop, whatever we believe its state is, and
+then read back where it can be: a relay that did not switch is a fault, never a silent success.
+
+- SainSmart 8-channel USB (FTDI FT245R, USB 0403:6001): no byte protocol; the chip in async bit-bang
+  mode sets all eight relays from one byte, and reads its pins back.
+- LCUS-1/2/4/8 (CH340, USB 1a86:7523) at 9600 8N1: a 4-byte frame per relay, `A0 <ch> <op> <sum>`;
+  the board handles one frame at a time, so frames are spaced (`frame_gap_s`); the `0xFF` query
+  answers `CHn: ON|OFF` lines. Opening checks that answer: an FT245R board (or nothing) on the port
+  fails loudly instead of leaving every command unheard. With the read-back, an all-off sends frames
+  only to the relays believed on and to those the board then reports on: an e-stop that finds one
+  actuator running needs one frame and one reply, not eight spaced frames.
+Facts, their sources and what is unverified on real boards: docs/devices.md.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +22,11 @@ from abc import ABC, abstractmethod
 
 import serial
 
+from ...shared.clock import Clock
 from ...shared.errors import BadInput, DeviceError
 from ...shared.serialport import open_serial
+
+MIN_ON_S = 0.05  # shortest timed switch the boards can hold: LCUS frames are 10 ms apart, jitter above that
 
 
 def lcus_frame(channel: int, on: bool) -> bytes:
@@ -20,11 +37,28 @@ def lcus_frame(channel: int, on: bool) -> bytes:
     return bytes([0xA0, channel, op, (0xA0 + channel + op) & 0xFF])
 
 
+def parse_lcus_status(text: str, channels: int) -> dict[int, bool]:
+    """`CH1: ON \\r\\nCH2: OFF\\r\\n...` to {channel: on}; lines it cannot read are skipped."""
+    out: dict[int, bool] = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if not line.startswith("CH") or ":" not in line:
+            continue
+        num, _, val = line[2:].partition(":")
+        if num.isdigit() and 1 <= int(num) <= channels and val.strip().upper() in ("ON", "OFF"):
+            out[int(num)] = val.strip().upper() == "ON"
+    return out
+
+
 class RelayBoard(ABC):
-    def __init__(self, channels: int) -> None:
+    frame_gap_s = 0.0  # the board's time between two commands (device seconds)
+
+    def __init__(self, channels: int, clock: Clock | None = None) -> None:
         self.channels = channels
         self.state: dict[int, bool] = dict.fromkeys(range(1, channels + 1), False)
         self.lock = threading.Lock()
+        self.clock = clock or Clock()
+        self.last_all_off_s: float | None = None  # how long the last all-off took, read-back included
 
     def _check(self, channel: int) -> None:
         if channel not in self.state:
@@ -37,11 +71,32 @@ class RelayBoard(ABC):
             self.state[channel] = on
 
     def all_off(self) -> None:
-        """Every channel OFF, whatever we believe its state is (safe on start, stop, e-stop)."""
+        """Every channel OFF, confirmed by the board's own read-back where it has one; DeviceError names any
+        relay still on. The channels believed on go first; the board's report then says which others need
+        a frame (all of them, without a read-back), and each one still on gets one retry."""
+        t0 = time.perf_counter()
         with self.lock:
-            self._all_off()
+            believed_on = [ch for ch, on in self.state.items() if on]
             for ch in self.state:
                 self.state[ch] = False
+            self._all_off(believed_on)
+            still: list[int] = []
+            for attempt in range(3):
+                read = self.read_back()
+                if read is None:  # no read-back: every channel, whatever we believe, and trust the frames
+                    if attempt == 0:
+                        self._all_off([ch for ch in self.state if ch not in believed_on])
+                    break
+                still = sorted(ch for ch in self.state if read.get(ch, True))  # unreported counts as on
+                if not still or attempt == 2:
+                    break
+                self._all_off(still)
+        self.last_all_off_s = time.perf_counter() - t0
+        if still:
+            for ch in still:
+                self.state[ch] = True
+            raise DeviceError(f"relay board: channel(s) {', '.join(map(str, still))} still ON after all-off",
+                              code="relay_stuck")
 
     @abstractmethod
     def open(self) -> None: ...
@@ -52,21 +107,43 @@ class RelayBoard(ABC):
     @abstractmethod
     def _write(self, channel: int, on: bool) -> None: ...
 
-    def _all_off(self) -> None:
-        for ch in self.state:
+    def _all_off(self, order: list[int]) -> None:
+        for ch in order:
             self._write(ch, False)
+
+    def read_back(self) -> dict[int, bool] | None:
+        """The relays as the board reports them; None when it cannot say."""
+        return None
+
+    def check(self) -> None:
+        """Is the board still there? DeviceError(code="link") if it is not (asked about once a second)."""
+        with self.lock:
+            if self.read_back() == {}:
+                raise DeviceError("the relay board does not answer its status query", code="link")
 
 
 class LcusBoard(RelayBoard):
-    def __init__(self, port: str, channels: int = 8, open_timeout: float = 10.0) -> None:
-        super().__init__(channels)
+    frame_gap_s = 0.01  # drivers for these boards space frames 10-100 ms: it handles one at a time
+
+    def __init__(self, port: str, channels: int = 8, open_timeout: float = 10.0, status_query: bool = True,
+                 frame_gap_s: float | None = None, clock: Clock | None = None) -> None:
+        super().__init__(channels, clock)
         self.port = port
         self.open_timeout = open_timeout
+        self.status_query = status_query
+        if frame_gap_s is not None:
+            self.frame_gap_s = frame_gap_s
         self._ser: serial.Serial | None = None
+        self._last_frame = -1e9  # device time of the last frame sent
 
     def open(self) -> None:
-        self._ser = open_serial(self.port, 9600, "relay board", timeout=0.2, open_timeout=self.open_timeout,
+        self._ser = open_serial(self.port, 9600, "relay board", timeout=0.05, open_timeout=self.open_timeout,
                                 write_timeout=1)
+        if self.status_query and not self.query():
+            self.close()
+            raise DeviceError(f"no LCUS relay board answers the status query on {self.port}: if this is the "
+                              "SainSmart FT245R board, set pipette.driver = 'ft245r'; if your LCUS board has no "
+                              "status query, set pipette.status_query = false", code="wrong_board")
 
     def close(self) -> None:
         if self._ser is not None:
@@ -76,38 +153,49 @@ class LcusBoard(RelayBoard):
     def _write(self, channel: int, on: bool) -> None:
         if self._ser is None:
             raise DeviceError("relay board is not open")
+        wait = self._last_frame + self.frame_gap_s - self.clock.now()
+        if wait > 0:  # the board is still handling the previous frame
+            self.clock.sleep(wait)
         try:
             self._ser.write(lcus_frame(channel, on))
             self._ser.flush()
-        except serial.SerialException as exc:
-            raise DeviceError(f"relay board link failed: {exc}") from exc
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceError(f"relay board link failed: {exc}", code="link") from exc
+        self._last_frame = self.clock.now()
+
+    def read_back(self) -> dict[int, bool] | None:
+        if not self.status_query:
+            return None
+        wait = self._last_frame + self.frame_gap_s - self.clock.now()
+        if wait > 0:  # a reply asked while the board still handles a frame could be stale
+            self.clock.sleep(wait)
+        return self._query()
 
     def query(self) -> dict[int, bool]:
-        """0xFF status query; the first reply can be stale, so it is asked twice."""
-        assert self._ser is not None
+        """0xFF status query: the board's own view of every channel (empty if nothing answered)."""
         with self.lock:
+            return self._query()
+
+    def _query(self) -> dict[int, bool]:
+        assert self._ser is not None
+        try:
+            self._ser.reset_input_buffer()
+            self._ser.write(b"\xff")
             text = ""
-            for _ in range(2):
-                self._ser.reset_input_buffer()
-                self._ser.write(b"\xff")
-                time.sleep(0.05)
-                text = self._ser.read(self._ser.in_waiting or 1).decode("ascii", "replace")
-                deadline = time.monotonic() + 0.5
-                while text.count("\n") < self.channels and time.monotonic() < deadline:
-                    text += self._ser.read(64).decode("ascii", "replace")
-        out = {}
-        for line in text.splitlines():
-            if line.startswith("CH") and ":" in line:
-                ch, val = line[2:].split(":", 1)
-                out[int(ch)] = val.strip().upper() == "ON"
-        return out
+            deadline = time.monotonic() + 0.5
+            while text.count("\n") < self.channels and time.monotonic() < deadline:
+                text += self._ser.read(self._ser.in_waiting or 1).decode("ascii", "replace")
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceError(f"relay board link failed: {exc}", code="link") from exc
+        return parse_lcus_status(text, self.channels)
 
 
 class Ft245rBoard(RelayBoard):
     """SainSmart FT245R boards: one byte sets every relay (async bit-bang through pyftdi)."""
 
-    def __init__(self, url: str, channels: int = 8, bit_map: dict[int, int] | None = None) -> None:
-        super().__init__(channels)
+    def __init__(self, url: str, channels: int = 8, bit_map: dict[int, int] | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__(channels, clock)
         self.url = url
         self.bit_map = bit_map or {ch: ch - 1 for ch in range(1, channels + 1)}
         self._gpio = None
@@ -117,8 +205,13 @@ class Ft245rBoard(RelayBoard):
             from pyftdi.gpio import GpioAsyncController  # optional extra: rainbot[ftdi]
         except ImportError as exc:
             raise DeviceError("the FT245R driver needs pyftdi: pip install 'rainbot[ftdi]'") from exc
-        self._gpio = GpioAsyncController()
-        self._gpio.configure(self.url, direction=0xFF, initial=0x00)  # energise nothing while initialising
+        gpio = GpioAsyncController()
+        try:
+            gpio.configure(self.url, direction=0xFF, initial=0x00)  # energise nothing while initialising
+        except Exception as exc:  # pyftdi raises its own USB errors: no such device, busy, no permission
+            raise DeviceError(f"no FTDI FT245R board at {self.url} ({exc}): if the board is a CH340 (LCUS) one, "
+                              "set pipette.driver = 'lcus' and pipette.port", code="wrong_board") from exc
+        self._gpio = gpio
 
     def close(self) -> None:
         if self._gpio is not None:
@@ -134,12 +227,23 @@ class Ft245rBoard(RelayBoard):
         new = dict(self.state, **{channel: on})  # type: ignore[arg-type]
         self._gpio.write(self.byte_for(new))
 
-    def _all_off(self) -> None:
-        if self._gpio is not None:
-            self._gpio.write(0x00)
+    def _all_off(self, order: list[int]) -> None:
+        if self._gpio is None:
+            raise DeviceError("FT245R board is not open")
+        self._gpio.write(0x00)  # one byte: every relay at once
+
+    def read_back(self) -> dict[int, bool] | None:
+        if self._gpio is None:
+            return None
+        try:
+            pins = self._gpio.read()
+        except Exception as exc:  # pyftdi's USB errors: the board is gone
+            raise DeviceError(f"FT245R board link failed: {exc}", code="link") from exc
+        return {ch: bool(pins >> bit & 1) for ch, bit in self.bit_map.items()}
 
 
-def make_board(cfg) -> RelayBoard:  # cfg: PipetteConfig
+def make_board(cfg, clock: Clock | None = None) -> RelayBoard:  # cfg: PipetteConfig
     if cfg.driver == "ft245r":
-        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.ft245r_bits())
-    return LcusBoard(cfg.port, cfg.board_channels)
+        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.ft245r_bits(), clock=clock)
+    return LcusBoard(cfg.port, cfg.board_channels, status_query=cfg.status_query, frame_gap_s=cfg.frame_gap_s,
+                     clock=clock)

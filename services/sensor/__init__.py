@@ -1,1 +1,6 @@
-"""rainbot sensor service."""
+"""rainbot sensor service: the colour sensors over the mixing vessel."""
+
+from ...shared.registry import ServiceInfo
+
+SERVICE = ServiceInfo("sensor", "rainbot.services.sensor.service:SensorService",
+                      "run the sensor service (AS7341 bridge or I2C, GY-33, TCS34725)")

@@ -1,7 +1,10 @@
 """AS7341 on I2C (smbus2 on a Pi): power-on, ATIME/ASTEP/gain, and the two SMUX passes for F1-F8.
 
 Six ADCs serve ten channels, so each reading is two integrations: F1-F4 + Clear + NIR, then F5-F8 +
-Clear + NIR, each after writing 20 routing bytes to the SMUX RAM (Adafruit's AS7341 driver's tables).
+Clear + NIR, each after writing 20 routing bytes to the SMUX RAM (Adafruit's AS7341 driver's tables),
+one register at a time as every reference driver does. The LED is driven only when CONFIG's LED_SEL
+gives the LED driver the LDR pin and the LED register's LED_ACT is set; both sit in the register bank
+reached with CFG0.REG_BANK. Facts and their sources: docs/devices.md.
 """
 
 from __future__ import annotations
@@ -16,10 +19,12 @@ from .reading import Reading
 
 ADDRESS = 0x39
 ENABLE, ATIME, WHOAMI, ASTATUS, CH0, STATUS2 = 0x80, 0x81, 0x92, 0x94, 0x95, 0xA3
-CFG0, CFG1, CFG6, ASTEP, LED = 0xA9, 0xAA, 0xAF, 0xCA, 0x74
+CFG0, CFG1, CFG6, ASTEP, CONFIG, LED = 0xA9, 0xAA, 0xAF, 0xCA, 0x70, 0x74
 PON, SP_EN, SMUXEN = 0x01, 0x02, 0x10
 AVALID = 0x40
 REG_BANK = 0x10  # CFG0: registers 0x60-0x74 are reached with this bit set
+LED_SEL = 0x08  # CONFIG: the LED driver takes the LDR pin
+LED_ACT = 0x80  # LED: the LED is on (bits 6:0: current = 4 + 2 n mA)
 SMUX_WRITE = 2 << 3  # CFG6 SMUX_CMD: write the configuration from RAM
 WHOAMI_ID = 0b001001
 
@@ -89,13 +94,17 @@ class As7341I2c(PolledSensor):
 
     def light(self, on: bool) -> None:
         self._w(CFG0, REG_BANK)
-        self._w(LED, (0x80 | (self.led_ma - 4) // 2) if on else 0)
-        self._w(CFG0, 0)
+        try:
+            self._w(CONFIG, self._r(CONFIG) | LED_SEL)
+            self._w(LED, (LED_ACT | (self.led_ma - 4) // 2) if on else 0)
+        finally:
+            self._w(CFG0, 0)
 
     def _pass(self, routing: bytes) -> list[int]:
         self._w(ENABLE, PON)  # SP_EN off while the SMUX is rewritten
         self._w(CFG6, SMUX_WRITE)
-        self.bus.write_i2c_block_data(self.address, 0x00, list(routing))
+        for reg, value in enumerate(routing):  # the RAM one register at a time, as the references write it
+            self._w(reg, value)
         self._w(ENABLE, PON | SMUXEN)
         self._wait("the SMUX write", lambda: not self._r(ENABLE) & SMUXEN)
         self._w(ENABLE, PON | SP_EN)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import serial
 
@@ -28,7 +29,7 @@ class Gy33(SensorDriver):
         self.integration_ms = integration_ms
         self.parser = p.FrameParser()
         self.seq = 0
-        self.last_lux: tuple[int, ...] | None = None
+        self.last_lux: tuple[int, int, list[str]] | None = None  # lux, colour temperature K, colour classes
         self.last_rgb: tuple[int, ...] | None = None
         self._ser: serial.Serial | None = None
         self._stop = threading.Event()
@@ -39,10 +40,21 @@ class Gy33(SensorDriver):
         self._ser = open_serial(self.port, self.baudrate, "GY-33", open_timeout=self.open_timeout)
         self._thread = threading.Thread(target=self._reader, name="gy33-reader", daemon=True)
         self._thread.start()
-        self.send(p.command(p.INTEGRATION[self.integration_ms]))
+        self.configure(p.command(p.STOP))  # it may still stream from its last power-up (the setting persists)
+        self.configure(p.command(p.INTEGRATION[self.integration_ms]))
         self.light(True)
 
+    def configure(self, cmd: bytes) -> None:
+        """One configuration command, then the ~100 ms the module needs before it takes the next."""
+        self.send(cmd)
+        time.sleep(p.CONFIG_GAP_S)
+
     def close(self) -> None:
+        if self._ser is not None:
+            try:
+                self.send(p.command(p.STOP))  # or it keeps streaming, now and after its next power-up
+            except DeviceError:
+                pass
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2)
@@ -60,17 +72,16 @@ class Gy33(SensorDriver):
             raise DeviceError(f"GY-33 link failed: {exc}") from exc
 
     def light(self, on: bool) -> None:
-        self.send(p.led(LED_ON_LEVEL if on else 10))
+        self.configure(p.led(LED_ON_LEVEL if on else 10))
 
     def stream(self, on: bool) -> None:
-        # The module has no 'stop': a query-once command ends continuous output.
-        self.send(p.command(p.CONTINUOUS_RAW if on else p.QUERY_RAW))
+        self.configure(p.command(p.CONTINUOUS_RAW if on else p.STOP))
 
     def set_integration(self, ms: float) -> None:
         if ms not in p.INTEGRATION:
             raise BadInput(f"integration_ms: {ms:g} is not one of {', '.join(f'{k:g}' for k in p.INTEGRATION)}",
                            field="integration_ms")
-        self.send(p.command(p.INTEGRATION[ms]))
+        self.configure(p.command(p.INTEGRATION[ms]))
         self.integration_ms = ms
 
     def _reader(self) -> None:
@@ -97,6 +108,7 @@ class Gy33(SensorDriver):
             self._emit(Reading("gy33", self.seq, p.CHANNELS, p.WAVELENGTHS, f.values(), self.integration_ms, 1.0,
                                p.full_scale(self.integration_ms)))
         elif f.kind == p.LUX:
-            self.last_lux = f.values()
+            lux, kelvin, field = f.values()
+            self.last_lux = (lux, kelvin, p.colours(field))
         elif f.kind == p.RGB:
             self.last_rgb = f.values()

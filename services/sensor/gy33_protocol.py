@@ -1,7 +1,12 @@
 """The GY-33 colour module's UART protocol (a TCS34725 behind an STM32), as in devices.md section 4.
 
 Module to host: `5A 5A <type> <len> <data...> <sum>`, sum = (every previous byte) & 0xFF.
-Host to module: `A5 <cmd> <(0xA5 + cmd) & 0xFF>`.
+Host to module: `<header> <cmd> <(header + cmd) & 0xFF>`, header 0xA5, or 0xAA for the I2C address
+commands. Continuous output is one command, `0x80 | bits` (bit 2 raw, bit 1 lux/CT/colour, bit 0
+processed RGB): `A5 84` streams raw frames and `A5 80` stops them; the module keeps that setting
+across power cycles, and it needs about 100 ms after each configuration command before the next.
+A query (`A5 51`...) sends one frame and leaves continuous output as it was. Sources, and what is
+unverified on a real module: docs/devices.md.
 """
 
 from __future__ import annotations
@@ -12,8 +17,15 @@ HEADER = b"\x5a\x5a"
 RAW, LUX, RGB, ADDRESS = 0x15, 0x25, 0x45, 0x55
 LENGTHS = {RAW: 8, LUX: 6, RGB: 3, ADDRESS: 1}
 
-CONTINUOUS_RGB, CONTINUOUS_RAW = 0x81, 0x84
+OUTPUT = 0x80  # | OUT_RAW / OUT_LUX / OUT_RGB; 0x80 alone stops continuous output
+OUT_RGB, OUT_LUX, OUT_RAW = 0x01, 0x02, 0x04
+CONTINUOUS_RGB, CONTINUOUS_RAW, STOP = OUTPUT | OUT_RGB, OUTPUT | OUT_RAW, OUTPUT
 QUERY_RAW, QUERY_LUX, QUERY_RGB = 0x51, 0x52, 0x54
+SAVE_LED = 0xCC
+ADDRESS_HEADER, QUERY_ADDRESS = 0xAA, 0xF5  # AA F5 asks for the I2C address; AA <0..0x7F> sets it
+CONFIG_GAP_S = 0.1  # the module's settling time after a configuration command
+# The 0x25 frame's colour field is a bit field (QuirkyCort/micropython-gy33's protocol notes).
+COLOUR_BITS = {0: "red", 1: "yellow", 2: "pink", 3: "white", 4: "black", 5: "green", 6: "navy", 7: "blue"}
 BAUD_9600, BAUD_115200 = 0xAE, 0xAF
 WHITE_BALANCE = 0xBB
 LED_BASE = 0x60  # + n, n = 0 (brightest) .. 10 (off)
@@ -23,10 +35,24 @@ WAVELENGTHS = (615, 525, 465)  # the TCS34725's R, G, B filter peaks, nm
 CHANNELS = ("r", "g", "b", "clear")
 
 
-def command(cmd: int) -> bytes:
+def command(cmd: int, header: int = 0xA5) -> bytes:
     if not 0 <= cmd <= 0xFF:
         raise ValueError(f"command byte must be 0..255, got {cmd}")
-    return bytes([0xA5, cmd, (0xA5 + cmd) & 0xFF])
+    if header not in (0xA5, ADDRESS_HEADER):
+        raise ValueError(f"command header must be 0xA5 or 0xAA, got 0x{header:02X}")
+    return bytes([header, cmd, (header + cmd) & 0xFF])
+
+
+def set_address(address: int) -> bytes:
+    """AA <address> <sum>: the module's 7-bit I2C address (used in its I2C mode)."""
+    if not 0 <= address <= 0x7F:
+        raise ValueError(f"I2C address must be 0..0x7F, got 0x{address:02X}")
+    return command(address, ADDRESS_HEADER)
+
+
+def colours(field: int) -> list[str]:
+    """The colour classes a 0x25 frame's colour field names (a bit field; more than one may be set)."""
+    return [name for bit, name in COLOUR_BITS.items() if field >> bit & 1]
 
 
 def led(level: int) -> bytes:

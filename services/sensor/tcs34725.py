@@ -17,7 +17,7 @@ ADDRESS = 0x29
 CMD, AUTO_INC = 0x80, 0x20
 ENABLE, ATIME, CONTROL, ID, STATUS, CDATA = 0x00, 0x01, 0x0F, 0x12, 0x13, 0x14
 PON, AEN, AIEN, AVALID = 0x01, 0x02, 0x10, 0x01
-IDS = (0x44, 0x4D)  # TCS34721/5, TCS34723/7
+IDS = (0x44, 0x4D, 0x10)  # TCS34721/5, TCS34723/7, and the 0x10 variant Adafruit's driver accepts
 GAINS = (1.0, 4.0, 16.0, 60.0)
 
 
@@ -59,7 +59,8 @@ class Tcs34725(PolledSensor):
         except OSError as exc:
             raise DeviceError(f"TCS34725: no answer at 0x{self.address:02X} ({exc})") from exc
         if chip not in IDS:
-            raise DeviceError(f"TCS34725: ID register reads 0x{chip:02X}, expected 0x44 or 0x4D")
+            raise DeviceError(f"TCS34725: ID register reads 0x{chip:02X}, expected one of "
+                              + ", ".join(f"0x{i:02X}" for i in IDS))
         self._w(ATIME, self.atime)
         self._w(CONTROL, self.gain_index)
         self._w(ENABLE, PON)
