@@ -1,18 +1,25 @@
-"""Gantry figures: Klipper pty throughput, e-stop arrival -> M112 written, state rate while moving.
+"""Gantry figures: pty throughput, the e-stop's path to the printer (terminal and Moonraker), the
+look-ahead bound and its cost in smoothness, the state rate while moving.
 
     .venv/bin/python benchmarks/gantry.py --lines 5000 --trials 100
 
-1. Lines per second through a real pty with the `ok` handshake (driver <-> Klipper simulator, one
+1. Lines per second through a real pty with the `ok` handshake (driver <-> simulated klippy, one
    process, M114 and G1 moves alternating).
-2. The gantry service (its own process) busy in a long move; the e-stop query's arrival to `M112`
-   written on the port is the ack's `halt_ms` (timed inside the service around `halt()`); the
-   caller's round trip is reported beside it. Each trial: home, start a long move, e-stop, reset.
-3. The rate of published gantry states during a long move (goal >= 20 Hz).
+2. For each driver (klippy's terminal, Moonraker's HTTP API) the gantry service, in its own process,
+   busy in a long move and e-stopped N times: the e-stop query's arrival to the halt handed to the
+   printer link (the ack's `halt_ms`: M112 written on the terminal; for Moonraker, handed to its e-stop
+   thread, which then POSTs), the caller's round trip, and for Moonraker the time until Moonraker
+   confirmed the stop (the gantry's state `estop.ms`).
+3. Bounded look-ahead: the most motion ever queued in the simulated printer over every move of this
+   run (the bench's `printer_max_queued_s`, against gantry.lookahead_s), and the smoothness cost of
+   sending moves in pieces: a long move's measured duration against its planned duration.
+4. The rate of published gantry states during a long move (goal >= 20 Hz).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 import threading
@@ -24,17 +31,23 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.services.bench.clock import Clock
-from rainbot.services.bench.klipper_sim import KlipperPty, KlipperSim
+from rainbot.services.bench.klipper_pty import KlipperPty
+from rainbot.services.bench.klipper_sim import KlipperSim
+from rainbot.services.bench.printer_cfg import write_bench_printer
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.services.gantry.klipper import KlipperDriver
+from rainbot.shared.errors import EStopped
+from rainbot.shared.kinematics import plan
 from rainbot.shared.lab import Lab
 
 from rainbot.up import free_port, port_open
 from tests.conftest import Procs, wait_for
 
+SCALE = 20.0
+
 
 def pty_throughput(n: int, tmp: Path) -> float:
-    sim = KlipperSim(clock=Clock(1000))
+    sim = KlipperSim(write_bench_printer(tmp / "cfg"), clock=Clock(1000), position=(0, 0, 505))
     pty = KlipperPty(sim, tmp / "printer-bench")
     d = KlipperDriver(str(tmp / "printer-bench"))
     d.open()
@@ -47,15 +60,17 @@ def pty_throughput(n: int, tmp: Path) -> float:
     finally:
         d.close()
         pty.close()
+        sim.close()
 
 
-def estop_and_state_rate(trials: int, tmp: Path) -> tuple[list[float], list[float], float]:
+def estop_trials(driver: str, trials: int, tmp: Path) -> dict:
     port = free_port()
-    cfg = sim_config(tmp / "run", router_port=port, time_scale=20.0, services=["gantry"])
-    path = tmp / "bench.toml"
+    cfg = sim_config(tmp / driver / "run", router_port=port, time_scale=SCALE, services=["gantry"],
+                     moonraker_port=free_port() if driver == "moonraker" else None)
+    path = tmp / driver / "bench.toml"
     cfg.save(path)
-    procs = Procs(tmp)
-    halt, rtt = [], []
+    procs = Procs(tmp / driver)
+    out: dict = {"halt": [], "rtt": [], "confirmed": []}
     try:
         procs.rainbot("router", "--config", str(path), name="router")
         wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
@@ -65,25 +80,31 @@ def estop_and_state_rate(trials: int, tmp: Path) -> tuple[list[float], list[floa
             procs.rainbot("gantry", "--config", str(path), name="gantry")
             wait_for(lambda: "gantry" in lab.alive(), 20, "gantry")
             lab.gantry.home()
-            rate = _state_rate(lab)
+            out["rate"] = _state_rate(lab)
+            out["smooth"] = _smoothness(lab, cfg)
             for i in range(trials):
-                lab.gantry.home()
-                far = 420.0 if i % 2 == 0 else 10.0
-                th = threading.Thread(target=_quiet, args=(lambda f=far: lab.gantry.move_to(f, f, 500, speed=20.0),))
+                lab.gantry.home()  # at (0, 0, 505): the move below takes 30 s of simulated time
+                th = threading.Thread(target=_quiet, args=(lambda: lab.gantry.move_to(420, 420, 500, speed=20.0),))
                 th.start()
                 wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
                 t0 = time.perf_counter()
                 res = lab.estop()
-                rtt.append((time.perf_counter() - t0) * 1000)
+                out["rtt"].append((time.perf_counter() - t0) * 1000)
                 ack = res.acks.get("gantry")
                 if ack is None or not ack.latched:
-                    raise SystemExit(f"trial {i}: no latched ack from the gantry ({res})")
-                halt.append(ack.halt_ms)
+                    raise SystemExit(f"{driver} trial {i}: no latched ack from the gantry ({res})")
+                out["halt"].append(ack.halt_ms)
                 th.join(10)
+                if driver == "moonraker":
+                    wait_for(lambda: ((st := lab.state("gantry")) is not None and (st.data["estop"] or {}).get("sent")),
+                             5, "Moonraker confirmed the stop")
+                    out["confirmed"].append(lab.state("gantry").data["estop"]["ms"])
                 lab.reset("gantry")
+            out["max_queued_s"] = lab.call("bench", "truth")["printer_max_queued_s"]
+            out["lookahead_s"] = cfg.gantry.lookahead_s
     finally:
         procs.stop_all()
-    return halt, rtt, rate
+    return out
 
 
 def _state_rate(lab: Lab) -> float:
@@ -93,19 +114,32 @@ def _state_rate(lab: Lab) -> float:
     lab.gantry.move_to(400, 400, 500, speed=10.0)  # ~57 s of simulated motion = ~2.8 s at x20
     if len(stamps) < 2:
         return 0.0
-    gaps = np.diff(stamps)
-    return float(1.0 / np.median(gaps))
+    return float(1.0 / np.median(np.diff(stamps)))
+
+
+def _smoothness(lab: Lab, cfg) -> tuple[float, float]:
+    """(measured / planned duration) of a long straight move sent in pieces (the call's overhead included),
+    its planned seconds, and how many pieces came too late to join the one before (each a stop and start)."""
+    lab.gantry.move_to(10, 10, 500, speed=50.0)
+    lim = cfg.gantry.limits
+    mv = plan((10, 10, 500), (420, 420, 500), 0.0, 50.0, lim.max_velocity, lim.max_accel, lim.max_z_velocity,
+              lim.max_z_accel)
+    late0 = lab.call("bench", "truth")["printer_late_pieces"]
+    t0 = time.perf_counter()
+    lab.gantry.move_to(420, 420, 500, speed=50.0, direct=True)
+    ratio = (time.perf_counter() - t0) * SCALE / mv.duration
+    return ratio, mv.duration, lab.call("bench", "truth")["printer_late_pieces"] - late0
 
 
 def _quiet(fn) -> None:
     try:
         fn()
-    except Exception:
+    except EStopped:
         pass
 
 
 def _pct(xs: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(xs), q))
+    return float(np.percentile(np.asarray(xs), q)) if xs else math.nan
 
 
 def main() -> int:
@@ -116,11 +150,22 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="rainbot-gantry-bench-"))
     lps = pty_throughput(a.lines, tmp)
     print(f"pty with ok handshake: {a.lines} lines, {lps:.0f} lines/s")
-    halt, rtt, rate = estop_and_state_rate(a.trials, tmp)
-    print(f"e-stop arrival -> M112 written, {len(halt)} trials: p50 {_pct(halt, 50):.3f} ms, "
-          f"p99 {_pct(halt, 99):.3f} ms, max {max(halt):.3f} ms (goal p99 <= 5 ms)")
-    print(f"caller's e-stop round trip: p50 {_pct(rtt, 50):.2f} ms, p99 {_pct(rtt, 99):.2f} ms")
-    print(f"gantry state while moving: median {rate:.1f} Hz (goal >= 20 Hz)")
+    for driver in ("klipper", "moonraker"):
+        r = estop_trials(driver, a.trials, tmp)
+        h = r["halt"]
+        print(f"[{driver}] e-stop arrival -> halt handed to the printer link, {len(h)} trials: p50 {_pct(h, 50):.3f} "
+              f"ms, p99 {_pct(h, 99):.3f} ms, max {max(h):.3f} ms (goal p99 <= 5 ms)")
+        rtt = r["rtt"]
+        print(f"[{driver}] caller's e-stop round trip: p50 {_pct(rtt, 50):.2f} ms, p99 {_pct(rtt, 99):.2f} ms")
+        if r["confirmed"]:
+            print(f"[{driver}] Moonraker confirmed the stop after: p50 {_pct(r['confirmed'], 50):.2f} ms, "
+                  f"p99 {_pct(r['confirmed'], 99):.2f} ms (off the ack's path)")
+        print(f"[{driver}] most motion ever queued in the printer: {r['max_queued_s']:.3f} s "
+              f"(gantry.lookahead_s {r['lookahead_s']:g} s)")
+        ratio, planned, late = r["smooth"]
+        print(f"[{driver}] a {planned:.1f} s straight move sent in pieces took x{ratio:.3f} its planned time "
+              f"(call overhead included); pieces too late to join: {late}")
+        print(f"[{driver}] gantry state while moving: median {r['rate']:.1f} Hz (goal >= 20 Hz)")
     return 0
 
 

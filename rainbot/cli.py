@@ -16,6 +16,7 @@ from .shared.errors import RainbotError
 
 COMMANDS = [
     "rainbot.tools",
+    "rainbot.guardian",
     "rainbot.up",
     "rainbot.services.bench.cli",
     "rainbot.services.gantry.cli",
@@ -36,16 +37,20 @@ def add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_service(sub: argparse._SubParsersAction, name: str, help: str, target: str) -> None:
-    """`rainbot-svc <name> [--config]`: run the Service class at `target` ("module:Class", imported lazily)."""
+def add_service(sub: argparse._SubParsersAction, name: str) -> None:
+    """`rainbot-svc <name> [--config]`: run the service its package declares (imported lazily)."""
+    from .shared.registry import service_info
+
+    info = service_info(name)
+    assert info is not None, f"rainbot.services.{name} declares no SERVICE"
 
     def run(args: argparse.Namespace) -> int:
         from .shared.config import load_config
 
-        module, _, cls = target.partition(":")
+        module, _, cls = info.target.partition(":")
         return getattr(importlib.import_module(module), cls)(load_config(args.config)).run()
 
-    p = sub.add_parser(name, help=help)
+    p = sub.add_parser(name, help=info.help)
     add_config(p)
     p.set_defaults(func=run)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 from pathlib import Path
 
@@ -21,31 +22,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, Campaign, CampaignSpec
-    from .shared.lab import Lab
-    from .up import Supervisor, bring_up, free_port
+    from .up import free_port, interrupt_on_signals, simulated_bench
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / "campaign.jsonl").unlink(missing_ok=True)  # a fresh campaign, not a resume
     cfg = sim_config(out / "run", router_port=free_port(), time_scale=args.time_scale, seed=args.seed)
-    cfg_path = out / "bench.toml"
-    cfg.save(cfg_path)
-    sup = Supervisor(cfg_path, log_dir=out / "logs")
+    shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
+    interrupt_on_signals()
     print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
-    try:
-        bring_up(cfg, cfg_path, sup, sim=True)
-        rrd = _start_recorder(cfg, sup, out)
+    with simulated_bench(cfg, out) as (sup, lab, _path):
+        rrd = _start_recorder(sup, lab, out)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
                             seed=args.seed, strategy=args.strategy)
-        with Lab.connect(cfg) as lab:
-            camp = Campaign(lab, spec, out, echo=lambda s: print(s, flush=True))
-            print(HEADER, flush=True)
-            camp.run()
-            csv_path, png = camp.write_results()
-    finally:
-        sup.stop_all()
+        camp = Campaign(lab, spec, out, echo=lambda s: print(s, flush=True))
+        print(HEADER, flush=True)
+        camp.run()
+        csv_path, png = camp.write_results()
     best = camp.best
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
@@ -59,17 +54,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _start_recorder(cfg, sup, out: Path) -> Path | None:
+def _start_recorder(sup, lab, out: Path) -> Path | None:
     """The recorder (the twin's .rrd), when rerun-sdk is installed; the demo runs without it otherwise."""
     import importlib.util
-
-    from .shared.lab import Lab
 
     if importlib.util.find_spec("rerun") is None:
         return None
     rrd = out / "bench.rrd"
     rrd.unlink(missing_ok=True)
     rrd.with_suffix(".jsonl").unlink(missing_ok=True)
-    with Lab.connect(cfg) as lab:
-        sup.start("recorder", ["recorder", "--out", str(rrd)], ready=lambda: "recorder" in lab.alive(), timeout=60)
+    sup.start("recorder", ["recorder", "--out", str(rrd)], ready=lambda: "recorder" in lab.alive(), timeout=60)
     return rrd

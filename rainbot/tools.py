@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.set_defaults(func=cmd_status)
 
-    p = sub.add_parser("estop", help="e-stop every service; non-zero exit if a live one did not confirm in 1 s")
+    p = sub.add_parser("estop", help="e-stop every service; exit 1 unless every actuator (declared or alive) "
+                       "confirmed it latched")
     add_config(p)
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
     p.set_defaults(func=cmd_estop)
@@ -69,10 +70,12 @@ def _summary(data: dict) -> str:
 
 def cmd_status(args: argparse.Namespace) -> int:
     from .shared.lab import Lab
+    from .shared.registry import service_info
 
     with Lab.connect(args.config) as lab:
         states = lab.status()
-        if not states:
+        down = [n for n in lab.config.services if n not in states]
+        if not states and not down:
             print(f"no live services on cell {lab.config.cell!r}")
             return 1
         for name, st in states.items():
@@ -80,9 +83,14 @@ def cmd_status(args: argparse.Namespace) -> int:
                 print(f"{name:10s} alive, state not answering")
                 continue
             flags = "ESTOPPED" if st.estopped else ("busy" if st.busy else "idle")
+            why = f" ({st.latched_why})" if st.estopped and st.latched_why else ""
             fault = f" FAULT: {st.fault}" if st.fault else ""
-            print(f"{name:10s} {flags:8s}{fault} {_summary(st.data)}")
-    return 0
+            print(f"{name:10s} {flags:8s}{why}{fault} {_summary(st.data)}")
+        for name in down:
+            info = service_info(name)
+            meaning = f": {info.when_down}" if info and info.when_down else ""
+            print(f"{name:10s} DOWN     declared in the bench config, not running{meaning}")
+    return 1 if down else 0
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -92,11 +100,21 @@ def cmd_estop(args: argparse.Namespace) -> int:
         res = lab.estop(timeout=args.timeout)
         for name in sorted(res.acks):
             ack = res.acks[name]
-            print(f"{name:10s} latched  ack in {res.latency_ms[name]:6.1f} ms (halt {ack.halt_ms:.2f} ms)")
-        for name in sorted(res.missing):
-            print(f"{name:10s} NO ACK within {args.timeout:g} s")
-        if not res.acks and not res.missing:
-            print("no live services answered")
+            timing = f"ack in {res.latency_ms[name]:6.1f} ms (halt {ack.halt_ms:.2f} ms)"
+            if ack.latched:
+                print(f"{name:10s} latched    {timing}")
+            elif name in res.actuators:
+                print(f"{name:10s} NOT LATCHED {timing}: it answered but did not latch")
+            else:
+                print(f"{name:10s} confirmed  {timing} (not an actuator: nothing to latch)")
+        for name in sorted(res.missing):  # alive but silent: whatever it drives, assume it still runs
+            print(f"{name:10s} NOT CONFIRMED: alive but no ack within {args.timeout:g} s")
+        for name, meaning in sorted(res.down.items()):
+            print(f"{name:10s} NOT CONFIRMED: {meaning}")
+        if not res.acks and not res.missing and not res.down:
+            print("no service answered, and the bench config declares no actuator")
+        if not res.ok:
+            print(f"E-STOP NOT CONFIRMED by: {', '.join(sorted(res.unconfirmed | res.missing))}")
     return 0 if res.ok else 1
 
 

@@ -1,8 +1,17 @@
-"""`rainbot-svc up`: a whole bench (router, simulated hardware, services) as supervised child processes."""
+"""`rainbot-svc up`: a whole bench (router, simulated hardware, services) as supervised child processes.
+
+The supervisor is the bench's guardian. The moment an actuator's process exits abnormally it stops
+that actuator's hardware directly (rainbot/guardian.py: M112 on the printer, every relay off) before
+anything restarts; a service that is alive but stops answering its state query is killed and handled
+the same way. Crashed children are restarted as systemd's `Restart=on-failure` would (back-off,
+and a start limit), the router included; a restarted actuator comes up latched (its latch file says
+why) and waits for `reset`. Every child is stopped by PID on SIGTERM, SIGINT and SIGHUP.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import socket
@@ -10,33 +19,58 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 from .shared.config import BenchConfig, load_config
 from .shared.errors import RainbotError
+
+if TYPE_CHECKING:
+    from .shared.lab import Lab
+
+BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0, 8.0)  # before the 1st, 2nd, ... restart
+START_LIMIT = (5, 60.0)  # at most this many restarts within this many seconds, then give up
+HEALTH_PERIOD_S = 1.0
+HUNG_AFTER = 3  # consecutive unanswered state queries that make a live service "hung"
 
 
 @dataclass
 class Child:
     name: str
+    argv: list[str]
     proc: subprocess.Popen
     log: IO | None = None
+    restart: bool = True
+    ready: Callable[[], bool] | None = None
+    restarts: list[float] = field(default_factory=list)
+    silent: int = 0  # consecutive health checks without an answer
+    gave_up: bool = False
+
+
+@dataclass
+class Event:
+    t: float
+    name: str
+    kind: str  # exited, halted, restarted, gave_up, hung
+    detail: str = ""
 
 
 @dataclass
 class Supervisor:
-    """Starts children in order, waits for each to be ready, and stops them all by PID."""
+    """Starts children in order, waits for each to be ready, watches them, and stops them all by PID."""
 
     config_path: Path
     log_dir: Path | None = None  # None: children write to our stderr
     children: list[Child] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
+    on_event: Callable[[Event], None] | None = None
+    start_limit: tuple[int, float] = START_LIMIT
+    _stopping: threading.Event = field(default_factory=threading.Event)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def start(self, name: str, args: list[str], ready: Callable[[], bool] | None = None,
-              timeout: float = 20.0) -> Child:
-        argv = [sys.executable, "-m", "rainbot", *args, "--config", str(self.config_path)]
+    def _spawn(self, name: str, argv: list[str]) -> tuple[subprocess.Popen, IO | None]:
         log = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -44,24 +78,102 @@ class Supervisor:
         env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(argv, stdout=log or sys.stderr, stderr=subprocess.STDOUT if log else None,
                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-        child = Child(name, proc, log)
-        self.children.append(child)
-        deadline = time.monotonic() + timeout
-        while ready is not None and not ready():
-            if proc.poll() is not None:
-                raise RainbotError(f"{name} exited with code {proc.returncode} while starting"
-                                   + (f" (log: {self.log_dir / (name + '.log')})" if self.log_dir else ""))
-            if time.monotonic() > deadline:
-                raise RainbotError(f"{name} was not ready within {timeout:g} s")
-            time.sleep(0.05)
+        return proc, log
+
+    def start(self, name: str, args: list[str], ready: Callable[[], bool] | None = None,
+              timeout: float = 20.0, restart: bool = True) -> Child:
+        argv = [sys.executable, "-m", "rainbot", *args, "--config", str(self.config_path)]
+        proc, log = self._spawn(name, argv)
+        child = Child(name, argv, proc, log, restart, ready)
+        with self._lock:
+            self.children.append(child)
+        self._wait_ready(child, timeout)
+        threading.Thread(target=self._watch, args=(child, proc), name=f"watch-{name}", daemon=True).start()
         return child
 
+    def _wait_ready(self, child: Child, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while child.ready is not None and not child.ready():
+            if child.proc.poll() is not None:
+                raise RainbotError(f"{child.name} exited with code {child.proc.returncode} while starting"
+                                   + (f" (log: {self.log_dir / (child.name + '.log')})" if self.log_dir else ""))
+            if time.monotonic() > deadline:
+                raise RainbotError(f"{child.name} was not ready within {timeout:g} s")
+            time.sleep(0.05)
+
+    def _note(self, name: str, kind: str, detail: str = "") -> None:
+        ev = Event(time.monotonic(), name, kind, detail)
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    # ----------------------------------------------------------------- the guardian
+    def _watch(self, child: Child, proc: subprocess.Popen) -> None:
+        code = proc.wait()  # returns the moment the child dies
+        if self._stopping.is_set() or child.proc is not proc:
+            return
+        self._note(child.name, "exited", f"code {code}")
+        if code != 0:
+            self._halt(child.name, f"it exited with code {code}")
+        if code == 0 or not child.restart:
+            return
+        now = time.monotonic()
+        limit, window = self.start_limit
+        child.restarts = [t for t in child.restarts if now - t < window]
+        if len(child.restarts) >= limit:
+            child.gave_up = True
+            self._note(child.name, "gave_up", f"{limit} restarts within {window:g} s")
+            return
+        if self._stopping.wait(BACKOFF_S[min(len(child.restarts), len(BACKOFF_S) - 1)]):
+            return
+        child.restarts.append(time.monotonic())
+        new, log = self._spawn(child.name, child.argv)
+        if child.log is not None:
+            child.log.close()
+        child.proc, child.log, child.silent = new, log, 0
+        self._note(child.name, "restarted", f"pid {new.pid}")
+        threading.Thread(target=self._watch, args=(child, new), name=f"watch-{child.name}", daemon=True).start()
+
+    def _halt(self, name: str, why: str) -> None:
+        from .shared.registry import is_actuator
+
+        if not is_actuator(name):
+            return
+        from .guardian import halt_service
+
+        res = halt_service(load_config(self.config_path), name, why)
+        self._note(name, "halted", f"{'ok' if res.ok else 'FAILED'} in {res.ms:.0f} ms: {res.detail}")
+
+    def watch_health(self, lab) -> threading.Thread:  # lab: Lab
+        """Kill (and so halt and restart) a service that is alive but no longer answers its state query."""
+
+        def loop() -> None:
+            while not self._stopping.wait(HEALTH_PERIOD_S):
+                alive = lab.alive()
+                for child in list(self.children):
+                    if child.name not in lab.config.services or child.proc.poll() is not None:
+                        continue
+                    answered = child.name in alive and lab.state(child.name, timeout=HEALTH_PERIOD_S) is not None
+                    child.silent = 0 if answered else child.silent + 1
+                    if child.silent >= HUNG_AFTER and child.name in alive:
+                        self._note(child.name, "hung", f"{child.silent} state queries unanswered: killed")
+                        child.silent = 0
+                        child.proc.kill()  # the watcher halts its hardware and restarts it
+
+        t = threading.Thread(target=loop, name="health", daemon=True)
+        t.start()
+        return t
+
+    # ----------------------------------------------------------------- shutdown
     def stop_all(self, grace: float = 8.0) -> None:
-        for child in reversed(self.children):
+        self._stopping.set()
+        with self._lock:
+            children = list(reversed(self.children))
+        for child in children:
             if child.proc.poll() is None:
                 child.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace
-        for child in reversed(self.children):
+        for child in children:
             try:
                 child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -112,10 +224,46 @@ def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool,
             sup.start(name, [name], ready=lambda n=name: n in lab.alive(), timeout=30)
 
 
+@contextlib.contextmanager
+def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
+                    **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
+    """A whole simulated bench for a job (the demo, calibration, a test): cfg saved to out_dir/bench.toml,
+    every process up and ready, logs in out_dir/logs; every process stopped by PID on the way out."""
+    from .shared.lab import Lab
+
+    path = out_dir / "bench.toml"
+    cfg.save(path)
+    sup = Supervisor(path, log_dir=out_dir / "logs", **supervisor_kw)
+    try:
+        bring_up(cfg, path, sup, sim=True)
+        with Lab.connect(cfg) as lab:
+            if watch:
+                sup.watch_health(lab)
+            yield sup, lab, path
+    finally:
+        sup.stop_all()
+
+
+def stop_on_signals(done: threading.Event) -> None:
+    """SIGTERM (systemd, a CI timeout), SIGINT (Ctrl-C) and SIGHUP (the terminal closed) all mean: stop."""
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda *_: done.set())
+
+
+def interrupt_on_signals() -> None:
+    """For a foreground job (the demo): SIGTERM and SIGHUP interrupt it as Ctrl-C does, so its cleanup runs."""
+    def interrupt(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, interrupt)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from .cli import add_config
 
-    p = sub.add_parser("up", help="start a whole bench (router + services) as child processes; Ctrl-C stops all")
+    p = sub.add_parser("up", help="start a whole bench (router + services) as supervised child processes; "
+                       "Ctrl-C stops all")
     add_config(p)
     p.add_argument("--sim", action="store_true", help="also start the simulated bench (no hardware needed)")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
@@ -136,22 +284,23 @@ def cmd_up(args: argparse.Namespace) -> int:
         cfg.save(config_path)
     else:
         raise RainbotError("give --config BENCH.toml, or --sim for a simulated bench")
-    sup = Supervisor(config_path)
+    sup = Supervisor(config_path, on_event=lambda ev: print(f"up: {ev.name} {ev.kind} {ev.detail}",
+                                                             file=sys.stderr, flush=True))
     done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
+    stop_on_signals(done)
     try:
         bring_up(cfg, config_path, sup, sim=args.sim, router=not args.no_router)
-        print(f"bench up (config {config_path}):", flush=True)
-        for c in sup.children:
-            print(f"  {c.name:8s} pid {c.proc.pid}", flush=True)
-        print("Ctrl-C stops every process.", flush=True)
-        while not done.wait(0.5):
-            dead = sup.dead()
-            if dead:
-                print(f"{dead[0].name} exited with code {dead[0].proc.returncode}; stopping the bench",
-                      file=sys.stderr)
-                return 1
+        from .shared.lab import Lab
+
+        with Lab.connect(cfg) as lab:
+            sup.watch_health(lab)
+            print(f"bench up (config {config_path}):", flush=True)
+            for c in sup.children:
+                print(f"  {c.name:8s} pid {c.proc.pid}", flush=True)
+            print(f"try: rainbot-svc status -c {config_path}", flush=True)
+            print("Ctrl-C stops every process.", flush=True)
+            while not done.wait(0.5):
+                pass
     finally:
         sup.stop_all()
     return 0

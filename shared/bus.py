@@ -41,6 +41,9 @@ def zenoh_config(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.C
     else:
         put("listen/endpoints", zc.listen)
         put("connect/endpoints", zc.connect)
+        # Back to a restarted router within half a second (zenoh's default backs off to 4 s).
+        put("connect/retry", {"period_init_ms": 100, "period_max_ms": zc.reconnect_max_ms,
+                              "period_increase_factor": 1.5})
     if zc.user is not None:
         put("transport/auth/usrpwd/user", zc.user)
         put("transport/auth/usrpwd/password", zc.password or "")

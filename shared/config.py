@@ -18,6 +18,7 @@ class ZenohConfig(Model):
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     multicast_scouting: bool = False
+    reconnect_max_ms: int = Field(500, ge=50, le=60000)  # the longest wait between attempts to reach the router
     user: str | None = None
     password: str | None = None
     # Passed through to transport/link/tls/<key> (e.g. root_ca_certificate, connect_certificate).
@@ -63,7 +64,14 @@ class GantryConfig(Model):
     limits: Limits = Limits()
     travel_speed: float = Field(150.0, gt=0)  # mm/s for X/Y travel
     z_speed: float = Field(15.0, gt=0)  # mm/s for Z
-    timeout_s: float = Field(120.0, gt=0)  # longest wait for one command (M400, G28)
+    min_speed: float = Field(0.1, gt=0)  # mm/s: slower moves are refused (a typo, not a plan)
+    # Bounded look-ahead: never more than this many seconds of motion queued in the printer, so a
+    # gantry service that dies leaves the carriage stopping within it (long moves go out in pieces).
+    lookahead_s: float = Field(1.0, gt=0.05, le=10)
+    max_move_s: float = Field(600.0, gt=0)  # a move planned to take longer is refused
+    home_timeout_s: float = Field(180.0, gt=0)  # G28 of all three axes at their homing speeds
+    restart_timeout_s: float = Field(60.0, gt=0)  # FIRMWARE_RESTART until Ready
+    timeout_margin_s: float = Field(5.0, gt=0)  # wall seconds added to every planned wait
 
 
 class CalibrationPoint(Model):
@@ -72,7 +80,8 @@ class CalibrationPoint(Model):
 
 
 class PipetteConfig(Model):
-    driver: Literal["lcus", "ft245r"] = "lcus"
+    # The published bench's SainSmart 8-channel board is an FTDI FT245R; LCUS (CH340) boards also work.
+    driver: Literal["lcus", "ft245r"] = "ft245r"
     port: str = "/dev/ttyUSB0"
     ftdi_url: str = "ftdi:///1"
     # Each actuator is on two relays (extend, retract), wired for polarity reversal.
@@ -83,12 +92,18 @@ class PipetteConfig(Model):
     )
     bit_map: dict[int, int] = Field(default_factory=dict)  # FT245R: channel -> bit (default n-1)
     board_channels: int = Field(8, ge=1, le=8)
+    frame_gap_s: float | None = Field(None, ge=0, le=1)  # LCUS: time between frames (default: the board's 10 ms)
+    status_query: bool = True  # LCUS: the board answers the 0xFF status query (checked at open, read after all-off)
     min_ul: float = Field(100.0, gt=0)
     max_ul: float = Field(1000.0, gt=0)
     stroke_mm: float = Field(30.0, gt=0)
     speed_mm_s: float = Field(15.0, gt=0)
     eject_stroke_mm: float = Field(50.0, gt=0)
     calibration: list[CalibrationPoint] = Field(default_factory=list)
+    # A press the pipette measured off by more than this (a descheduled process, a late relay frame) is
+    # released and pressed again before the tip enters the liquid; press_attempts in all, then an error.
+    press_tolerance_pct: float = Field(5.0, gt=0, le=50)
+    press_attempts: int = Field(3, ge=1, le=10)
     pump_ul_s: float = Field(4000.0, gt=0)  # drain and rinse pumps on the mixing vessel (spare channels)
 
     @field_validator("channels")
@@ -154,9 +169,13 @@ class SimConfig(Model):
     run_dir: str = "/tmp/rainbot-sim"
     seed: int = 0
     moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
+    relay_port: int | None = Field(None, ge=1, le=65535)  # the relay board's loopback UDP port (datagram_device)
     dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
     tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
+    # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
+    printer_cfg: str | None = None
+    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
 
 
 class BenchConfig(Model):
@@ -164,6 +183,7 @@ class BenchConfig(Model):
     time_scale: float = Field(1.0, gt=0, le=1000)  # simulated seconds per wall second (1 on real hardware)
     deck: str = "deck.toml"
     deck_state: str = "deck-state.json"  # used tips and contents, shared by every process (beside this file)
+    state_dir: str = "state"  # the actuators' e-stop latches (survive crashes), beside this file
     services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor"])
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
@@ -186,6 +206,7 @@ class BenchConfig(Model):
     def save(self, path: str | Path) -> None:
         """Write as TOML; relative paths then mean what they mean to every process loading this file."""
         data = self.model_dump(mode="json", exclude={"base_dir"}, exclude_none=True)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(tomli_w.dumps(data))
         self.base_dir = str(Path(path).resolve().parent)
 

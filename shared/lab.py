@@ -23,17 +23,28 @@ from .bus import open_session
 from .config import BenchConfig, load_config
 from .errors import CommandTimeout, NotAlive, RainbotError, error_for
 from .keys import Keys
+from .registry import is_actuator, service_info
 
 
 @dataclass
 class EStopResult:
+    """What an e-stop reached. It is only `ok` when every actuator confirmed it latched: those the bench
+    config declares (running or not) and any other that is alive."""
+
     acks: dict[str, m.EStopAck] = field(default_factory=dict)
     latency_ms: dict[str, float] = field(default_factory=dict)
-    missing: set[str] = field(default_factory=set)  # live services that did not confirm
+    missing: set[str] = field(default_factory=set)  # alive, but no confirmation came
+    down: dict[str, str] = field(default_factory=dict)  # declared actuators not running: what that means
+    actuators: set[str] = field(default_factory=set)  # every service this e-stop had to latch
+
+    @property
+    def unconfirmed(self) -> set[str]:
+        """Actuators without a latched ack (down, silent, or answering unlatched)."""
+        return {n for n in self.actuators if not (n in self.acks and self.acks[n].latched)}
 
     @property
     def ok(self) -> bool:
-        return not self.missing
+        return not self.unconfirmed and not self.missing
 
 
 class Lab:
@@ -150,11 +161,25 @@ class Lab:
         for reply in replies:
             if reply.ok is None:
                 continue
-            ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck)
+            try:
+                ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck)
+            except RainbotError:
+                continue  # not an ack: whoever sent it, it confirms nothing
             res.acks[ack.service] = ack
             res.latency_ms[ack.service] = (time.perf_counter() - t0) * 1000
-        res.missing = self.alive() - set(res.acks)
+        alive = self.alive()
+        res.missing = alive - set(res.acks)
+        declared = {n for n in self.config.services if is_actuator(n)}
+        res.actuators = declared | {n for n, a in res.acks.items() if a.latched} | {n for n in alive if is_actuator(n)}
+        for n in sorted(declared - alive - set(res.acks)):
+            info = service_info(n)
+            res.down[n] = info.when_down if info and info.when_down else f"{n} not running"
         return res
+
+    def declared_down(self) -> list[str]:
+        """Services the bench config declares that are not running."""
+        alive = self.alive()
+        return [n for n in self.config.services if n not in alive]
 
     def reset(self, service: str, timeout: float = 60.0) -> dict[str, Any]:
         return self.call(service, "reset", timeout=timeout)

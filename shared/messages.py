@@ -81,6 +81,7 @@ class State(Message):
     seq: int
     actuator: bool
     estopped: bool
+    latched_why: str | None = None  # why it is latched (an e-stop, an unclean end, the guardian)
     busy: bool
     fault: str | None = None
     data: dict[str, Any] = Field(default_factory=dict)

@@ -13,6 +13,7 @@ hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data`. The
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import signal
@@ -28,9 +29,11 @@ import zenoh
 
 from . import messages as m
 from .bus import open_session
+from .clock import Clock
 from .config import BenchConfig
 from .errors import BadInput, EStopped, RainbotError
 from .keys import Keys
+from .latch import LatchFile
 
 SWITCH_INTERVAL_S = 0.0002
 
@@ -91,9 +94,12 @@ class Service:
 
     def __init__(self, config: BenchConfig) -> None:
         self.config = config
+        self.clock = Clock.of(config)
         self.keys = Keys(config.cell)
         self.session: zenoh.Session | None = None
         self.fault: str | None = None
+        self.latch_file = LatchFile.of(config, self.name) if self.actuator else None
+        self.latched_why: str | None = None
         self._latched = threading.Event()
         self._abort = threading.Event()
         self._stop = threading.Event()
@@ -105,6 +111,7 @@ class Service:
         self._immediate = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{self.name}-cmd")
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
+        self._reconnecting = False
         self.commands: dict[str, CommandSpec] = {}
         for klass in reversed(type(self).__mro__):
             for attr in vars(klass).values():
@@ -134,6 +141,15 @@ class Service:
 
     def state_hz(self) -> float:
         return self.min_state_hz
+
+    def check_link(self) -> None:
+        """Ask the device something cheap (run about once a second while idle); raise DeviceError(code="link")
+        when it is gone. Default: nothing to check."""
+
+    def reopen(self) -> None:
+        """Open the device links again after a loss (raise while the device is still away)."""
+        self.close()
+        self.open()
 
     # ----------------------------------------------------------------- helpers for commands
     @property
@@ -166,6 +182,7 @@ class Service:
             seq=seq,
             actuator=self.actuator,
             estopped=self.estopped,
+            latched_why=self.latched_why if self.estopped else None,
             busy=self.busy,
             fault=self.fault,
             data=self.state_data(),
@@ -182,6 +199,12 @@ class Service:
         # A thread waiting for the GIL waits up to the switch interval (5 ms by default): too coarse for
         # timed relays and the e-stop path, and x40 simulated time multiplies it.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
+        if self.latch_file is not None:  # latched before, or not shut down cleanly: start latched, say why
+            latch = self.latch_file.starting()
+            if latch.latched:
+                self._latched.set()
+                self.latched_why = latch.reason
+                log.warning("%s: starts latched: %s", self.name, latch.reason)
         self.open()
         self.make_safe()
         self.session = open_session(self.config.zenoh)
@@ -189,11 +212,15 @@ class Service:
         self._declared.append(s.declare_queryable(f"{self.keys.root}/{self.name}/cmd/*", self._on_command))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
-        for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state")):
+        for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state"), (self._monitor, "monitor")):
             t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
             t.start()
             self._threads.append(t)
         self.publish_state()
+        # The collector's full passes over everything start-up made take tens of ms with the GIL held: long
+        # enough to skew a timed relay or a relay frame's arrival. Frozen objects are never scanned again.
+        gc.collect()
+        gc.freeze()
         # Alive last: a peer that sees the token can immediately query state, commands and e-stop.
         self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
         log.info("%s: up on %s", self.name, self.keys.root)
@@ -234,6 +261,8 @@ class Service:
             log.warning("%s: final make_safe failed", self.name)
         finally:
             self.close()
+            if self.latch_file is not None:
+                self.latch_file.stopped_cleanly()
 
     def run(self) -> int:
         """Run until SIGTERM/SIGINT; returns the process exit code (0 on a clean stop)."""
@@ -272,6 +301,10 @@ class Service:
             pass
         ack = m.EStopAck(service=self.name, op=op, latched=self.estopped, halt_ms=halt_ms)
         query.reply(self.keys.estop(self.name), m.encode(ack), encoding=m.MSGPACK)
+        if self.actuator:
+            self.latched_why = f"e-stop (op {op})"
+            if self.latch_file is not None:  # after the ack: the fsync must not delay it
+                self.latch_file.latch(self.latched_why)
         self._state_dirty.set()
         self.emit("estop", {"halt_ms": halt_ms}, op=op)
 
@@ -325,6 +358,8 @@ class Service:
         try:
             result = job.spec.fn(self, job.args, ctx) or {}
         except RainbotError as exc:
+            if exc.code == "link":
+                self.link_lost(exc)
             self._reply_error(job.query, job.cmd.op, exc, job.encoding)
         except Exception as exc:  # a bug or a device fault must reach the caller, not kill the worker
             log.exception("%s: %s failed", self.name, job.spec.verb)
@@ -369,6 +404,60 @@ class Service:
                 self._put_state()
                 last = time.monotonic()
 
+    # ----------------------------------------------------------------- a device link lost, and back
+    def link_lost(self, exc: RainbotError) -> None:
+        """The device vanished (unplugged, its host restarted): latch, say so, reconnect in the background.
+        Whatever it was doing is unknown: once back it is made safe, and motion needs a reset."""
+        with self._pub_lock:
+            if self._reconnecting:
+                return
+            self._reconnecting = True
+        self.fault = f"device link lost ({exc.message}): reconnecting"
+        if self.actuator:
+            self._latched.set()
+            self._abort.set()
+            self.latched_why = "the device link was lost"
+            if self.latch_file is not None:
+                self.latch_file.latch(self.latched_why)
+        self.emit("fault", {"kind": "link_lost", "message": exc.message})
+        self.publish_state()
+        threading.Thread(target=self._reconnect, name=f"{self.name}-reconnect", daemon=True).start()
+
+    def _reconnect(self) -> None:
+        while not self._stop.wait(0.5):
+            try:
+                self.reopen()
+                self.make_safe_after_loss()
+            except RainbotError as exc:
+                self.fault = f"device link lost ({exc.message}): reconnecting"
+                continue
+            except Exception as exc:  # a driver bug: keep trying, keep saying so
+                self.fault = f"device link lost ({type(exc).__name__}: {exc}): reconnecting"
+                continue
+            self.fault = "the device link was lost and is back: its actuators were made safe; reset before motion"
+            self.emit("fault", {"kind": "link_back"})
+            self.publish_state()
+            break
+        with self._pub_lock:
+            self._reconnecting = False
+
+    def make_safe_after_loss(self) -> None:
+        """Once a lost link is back (default: make_safe)."""
+        self.make_safe()
+
+    def _monitor(self) -> None:
+        """About once a second while idle, ask the device something: a link that is gone is noticed."""
+        while not self._stop.wait(1.0):
+            if self.busy or self._reconnecting:
+                continue
+            try:
+                self.check_link()
+            except RainbotError as exc:
+                if exc.code == "link":
+                    self.link_lost(exc)
+            except Exception:
+                log.exception("%s: link check failed", self.name)
+
     # ----------------------------------------------------------------- built-in commands
     @command("reset", motion=False)
     def _reset(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
@@ -380,6 +469,9 @@ class Service:
         self.fault = None
         self._abort.clear()
         self._latched.clear()
+        self.latched_why = None
+        if self.latch_file is not None:
+            self.latch_file.clear()
         self.publish_state()
         ctx.emit("reset")
         return {"estopped": False}

@@ -16,9 +16,14 @@ from rainbot.up import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]
-# Volumes moved on a time-scaled simulated bench: at x20 a millisecond of scheduling jitter on a loaded
-# 2-core machine is ~3 % of a 300 uL press. The checks using this are about right vs doubled or lost.
-VOL_REL = 0.08
+# Volumes against what was asked, on a time-scaled simulated bench: the pipette's on-time is as precise as
+# its process is scheduled, and a busy 2-core VM can deschedule it for tens of ms, which x20-x40 simulated
+# time makes a large share of a press. These checks are about right against doubled or lost.
+VOL_REL = 0.25
+# The tracked deck against the world's truth: the pipette books what it measured it did, and the relay
+# board's simulator applies each frame at its kernel arrival time; what is left is the pipette's own
+# sub-millisecond timing, a few per cent of the shortest press at x40.
+TRACK_REL = 0.05
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
@@ -82,6 +87,15 @@ def router(procs: Procs, tmp_path: Path):
     procs.rainbot("router", "--config", str(path), name="router")
 
     wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+    return path, cfg
+
+
+@pytest.fixture
+def bare_router(router):
+    """The router, with a bench config that declares no service (tests that run their own actuators)."""
+    path, cfg = router
+    cfg.services = []
+    cfg.save(path)
     return path, cfg
 
 

@@ -20,8 +20,8 @@ def start_actuators(procs, path, names):
     return out
 
 
-def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, router, lab):
-    path, _ = router
+def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, bare_router, lab):
+    path, _ = bare_router
     names = ["act1", "act2", "act3"]
     start_actuators(procs, path, names)
     wait_for(lambda: set(names) <= lab.alive(), 15, "three actuators alive")
@@ -64,8 +64,8 @@ def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, rout
         lab.call("act1", "set", level=4)
 
 
-def test_estop_exit_code_reflects_a_missing_ack(procs, router, lab):
-    path, _ = router
+def test_estop_exit_code_reflects_a_missing_ack(procs, bare_router, lab):
+    path, _ = bare_router
     p = start_actuators(procs, path, ["act1", "act2"])
     wait_for(lambda: {"act1", "act2"} <= lab.alive(), 15, "actuators alive")
     p["act2"].send_signal(signal.SIGSTOP)  # alive by liveliness, but cannot answer
@@ -73,14 +73,14 @@ def test_estop_exit_code_reflects_a_missing_ack(procs, router, lab):
         out = subprocess.run([sys.executable, "-m", "rainbot", "estop", "--config", str(path)],
                              capture_output=True, text=True, timeout=30)
         assert out.returncode == 1
-        assert "act2" in out.stdout and "NO ACK" in out.stdout
+        assert "act2       NOT CONFIRMED: alive but no ack" in out.stdout
         assert "act1" in out.stdout and "latched" in out.stdout
     finally:
         p["act2"].send_signal(signal.SIGCONT)
 
 
-def test_sigkill_removes_service_from_status_within_2s(procs, router, lab):
-    path, _ = router
+def test_sigkill_removes_service_from_status_within_2s(procs, bare_router, lab):
+    path, _ = bare_router
     p = start_actuators(procs, path, ["act1"])
     wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
     out = subprocess.run([sys.executable, "-m", "rainbot", "status", "--config", str(path)],
@@ -93,8 +93,8 @@ def test_sigkill_removes_service_from_status_within_2s(procs, router, lab):
     assert "act1" not in out.stdout
 
 
-def test_sigterm_drives_safe_and_exits_zero(procs, router, lab):
-    path, _ = router
+def test_sigterm_drives_safe_and_exits_zero(procs, bare_router, lab):
+    path, _ = bare_router
     p = start_actuators(procs, path, ["act1"])
     wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
     assert lab.state("act1").data["safe_calls"] == 1  # driven safe on start
@@ -103,8 +103,8 @@ def test_sigterm_drives_safe_and_exits_zero(procs, router, lab):
     wait_for(lambda: "act1" not in lab.alive(), 3, "act1 undeclared")
 
 
-def test_bad_inputs_get_named_errors_and_change_nothing(procs, router, lab):
-    path, _ = router
+def test_bad_inputs_get_named_errors_and_change_nothing(procs, bare_router, lab):
+    path, _ = bare_router
     start_actuators(procs, path, ["act1"])
     wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
     cases = [

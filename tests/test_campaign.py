@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from .conftest import VOL_REL, wait_for
+from .conftest import TRACK_REL, VOL_REL, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -41,6 +41,7 @@ def _pending(lab):
     return None if st is None else st.data["pending"]
 
 
+@pytest.mark.slow
 def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, tmp_path):
     path = _fast(router)
     start_bench(procs, path, lab, services=ALL)
@@ -81,6 +82,7 @@ def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, 
     assert _ceid(path, "approve").returncode == 2  # the campaign is gone: a clear error, not a hang
 
 
+@pytest.mark.slow
 def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, lab, tmp_path):
     path = _fast(router)
     start_bench(procs, path, lab, services=ALL)
@@ -114,6 +116,7 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
 
 
 
+@pytest.mark.slow
 def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage_sensor(procs, router, lab,
                                                                                          tmp_path):
     import tomli_w
@@ -141,8 +144,11 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
     vols = lab.call("bench", "truth")["volumes"]
     assert sum(vols["plate:A1"].values()) == pytest.approx(1300, rel=VOL_REL) and set(vols["plate:A1"]) == {"water"}
     target = vols["plate:A2"]
-    # x40 simulated time: a millisecond of relay jitter is 5 % of a 400 uL press
     assert target["red"] == pytest.approx(400, rel=VOL_REL) and target["blue"] == pytest.approx(400, rel=VOL_REL)
+    tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
+    for well in ("plate:A1", "plate:A2"):  # the tracked deck is the world's truth
+        for liquid, ul in vols[well].items():
+            assert tracked[well][liquid] == pytest.approx(ul, rel=TRACK_REL), (well, liquid)
     obs = [r for r in log if r["kind"] == "observation"]
     assert all(0 < r["value"] < 1 for r in obs)
     blank_like = [v for v in next(r for r in log if r["kind"] == "target")["spectrum"]]

@@ -8,7 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow
 def test_demo_short_campaign(tmp_path):
     out = tmp_path / "demo"
     r = subprocess.run([sys.executable, "-m", "rainbot", "demo", "--budget", "4", "--out", str(out)],

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from rainbot.services.bench.relay_sim import LcusSim
-from rainbot.services.pipette.relay import LcusBoard, lcus_frame
-from rainbot.shared.errors import BadInput, EStopped, Refused
+from rainbot.services.pipette.relay import LcusBoard, lcus_frame, parse_lcus_status
+from rainbot.shared.errors import BadInput, DeviceError, EStopped, Refused
 
 from .conftest import VOL_REL, wait_for
 
@@ -16,22 +18,85 @@ def test_lcus_frames_byte_exact_and_status_query(tmp_path):
     assert lcus_frame(2, True) == bytes.fromhex("A00201A3")
     with pytest.raises(BadInput):
         lcus_frame(9, True)
-    sim = LcusSim(tmp_path / "relay", 4)
-    board = LcusBoard(str(tmp_path / "relay"), 4)
-    board.open()
+    assert parse_lcus_status("CH1: ON \r\nCH2: OFF\r\nCH9: ON\r\njunk\r\nCH3: MAYBE\r\n", 4) == {1: True, 2: False}
+    sim = LcusSim(4)
+    board = LcusBoard(sim.endpoint, 4)
+    board.open()  # it answers the status query: the right kind of board
     try:
         board.set(2, True)
         board.set(4, True)
         wait_for(lambda: sim.state == {1: False, 2: True, 3: False, 4: True}, 2, "relays set")
         assert board.query() == {1: False, 2: True, 3: False, 4: True}
+        sim.state[3] = True  # the board has a relay on that we believe off (say, after our restart)
         board.all_off()
-        wait_for(lambda: not any(sim.state.values()), 2, "all off")
-        assert sim.frames[-4:] == [lcus_frame(c, False) for c in (1, 2, 3, 4)]
+        assert not any(sim.state.values()) and sim.dropped == 0
+        # The relays believed on first, then those the board's own read-back still shows on; frames spaced.
+        assert sim.frames[-3:] == [lcus_frame(c, False) for c in (2, 4, 3)]
+        assert board.last_all_off_s >= 3 * board.frame_gap_s
         with pytest.raises(BadInput):
             board.set(5, True)
     finally:
         board.close()
         sim.close()
+
+
+def test_lcus_board_drops_a_frame_sent_while_busy_and_all_off_catches_it(tmp_path):
+    """The board handles one frame at a time: frames back to back (as our all-off once sent them) lose
+    all but the first, leaving relays on after an e-stop. The driver spaces them, reads back, retries."""
+    from rainbot.shared.serialport import open_serial
+
+    sim = LcusSim(8)
+    raw = open_serial(sim.endpoint, 9600, "relay board", timeout=0.2)
+    try:
+        raw.write(lcus_frame(1, True) + lcus_frame(2, True) + lcus_frame(3, True))
+        wait_for(lambda: sim.frames, 2, "a frame")
+        time.sleep(0.05)
+        assert sim.state[1] and not sim.state[2] and not sim.state[3] and sim.dropped == 2
+    finally:
+        raw.close()
+    for gap, lost in ((0.0, True), (None, False)):  # a driver that does not space frames, then ours
+        time.sleep(0.02)  # the board may still be busy with the last frame of the loop before
+        board = LcusBoard(sim.endpoint, 8, frame_gap_s=gap)
+        board.open()
+        try:
+            for ch in range(1, 9):
+                board.set(ch, True)
+                time.sleep(0.01)
+            assert all(sim.state.values())
+            dropped = sim.dropped
+            if lost:  # frames lost: the read-back finds the relays still on and says so, by channel
+                with pytest.raises(DeviceError, match=r"channel\(s\) .* still ON after all-off"):
+                    board.all_off()
+                assert any(sim.state.values()) and sim.dropped > dropped
+            else:
+                board.all_off()
+                assert not any(sim.state.values()) and sim.dropped == dropped
+        finally:
+            board.close()
+    board = LcusBoard(sim.endpoint, 8)
+    board.open()
+    try:
+        sim.stuck = {6}  # a relay welded on: reported as a fault, never a silent success
+        board.set(6, True)
+        with pytest.raises(DeviceError, match=r"channel\(s\) 6 still ON after all-off"):
+            board.all_off()
+    finally:
+        board.close()
+        sim.close()
+
+
+def test_the_wrong_relay_driver_fails_loudly_at_open(tmp_path):
+    from rainbot.services.bench.pty import PtyDevice
+    from rainbot.services.pipette.relay import Ft245rBoard
+
+    silent = PtyDevice(tmp_path / "ttyUSB0", lambda data: None)  # a port where no LCUS board answers
+    try:
+        with pytest.raises(DeviceError, match=r"no LCUS relay board answers .* pipette.driver = 'ft245r'"):
+            LcusBoard(str(tmp_path / "ttyUSB0"), 8).open()
+    finally:
+        silent.close()
+    with pytest.raises(DeviceError, match=r"no FTDI FT245R board at ftdi:///1 .* pipette.driver = 'lcus'"):
+        Ft245rBoard("ftdi:///1", 8).open()  # nothing FTDI on this machine: as with a CH340 board plugged in
 
 
 def test_ft245r_bit_map_from_config_and_its_validation():
@@ -77,7 +142,9 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     assert moved == pytest.approx(300, rel=VOL_REL), truth
     assert truth0["volumes"]["red"]["red"] - truth["volumes"]["red"]["red"] == pytest.approx(moved, rel=1e-6)
     assert truth["tip"] is None and truth["used_tips"] == [res["tip"]]
-    assert lab.deck.well("mix").contents == {"red": 300}
+    # The tracked deck books what the pipette measured it did: the world truth, within 3 % at x20 time.
+    assert set(lab.deck.well("mix").contents) == {"red"}
+    assert lab.deck.well("mix").contents["red"] == pytest.approx(moved, rel=0.03)
     st = lab.state("pipette")
     # The measured on-time is reported; in simulated ms at x20, 200 ms is 10 ms of wall time on a loaded machine.
     assert st.data["tip"] is False and st.data["last_actuation"]["error_ms"] == pytest.approx(0, abs=200)
@@ -116,8 +183,9 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     after = lab.state("pipette").data
     assert after["actuations"] == before["actuations"] + 2  # only the press and the release
     assert not any(after["relays"].values())
-    assert after["tip_volume_ul"] == pytest.approx(200) and after["tip_liquid"] == "red"
-    assert lab.call("bench", "truth")["tip"]["liquid"]["red"] == pytest.approx(200, rel=VOL_REL)
+    held = lab.call("bench", "truth")["tip"]["liquid"]["red"]
+    assert held == pytest.approx(200, rel=VOL_REL) and after["tip_liquid"] == "red"
+    assert after["tip_volume_ul"] == pytest.approx(held, rel=0.03)  # what it measured it drew is what is in the tip
 
 
 def test_estop_during_actuation_drops_every_channel_and_latches(procs, router, lab):

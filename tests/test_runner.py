@@ -13,7 +13,7 @@ import pytest
 from rainbot.services.bench.simconfig import example_deck, sim_config
 from rainbot.shared.model import read_toml
 
-from .conftest import VOL_REL, wait_for
+from .conftest import TRACK_REL, VOL_REL, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -173,13 +173,13 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     assert "resuming 'test': 1 of 3 steps done, step 2 interrupted" in out.stdout
     vols = lab.call("bench", "truth")["volumes"]
     for k in (1, 2, 3):
-        assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=VOL_REL), vols
+        assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=VOL_REL), (vols, _records(log), out.stdout)
     done = [r["step"] for r in _records(log) if r["kind"] == "done"]
     assert sorted(done) == [1, 2, 3] and len(done) == 3
     state = json.loads((tmp_path / "deck-state.json").read_text())
     assert set(state["used"]) == set(lab.call("bench", "truth")["used_tips"])  # tracking = the world's racks
     for k in (1, 2, 3):
-        assert state["contents"][f"plate:B{k}"]["blue"] == pytest.approx(vols[f"plate:B{k}"]["blue"], rel=VOL_REL)
+        assert state["contents"][f"plate:B{k}"]["blue"] == pytest.approx(vols[f"plate:B{k}"]["blue"], rel=TRACK_REL)
     assert state["contents"]["blue"]["blue"] == pytest.approx(vols["blue"]["blue"], rel=0.01)
 
 

@@ -1,1 +1,6 @@
-"""rainbot bench service."""
+"""rainbot bench: the simulated hardware (one world, each device on its real wire protocol)."""
+
+from ...shared.registry import ServiceInfo
+
+SERVICE = ServiceInfo("bench", "rainbot.services.bench.service:BenchService",
+                      "run the simulated bench (printer, relay board, sensors)")

@@ -8,5 +8,4 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     from ...cli import add_service
 
-    add_service(sub, "bench", "run the simulated bench (printer, relay board, sensors on ptys)",
-                "rainbot.services.bench.service:BenchService")
+    add_service(sub, "bench")

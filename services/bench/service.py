@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import threading
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -13,7 +13,9 @@ from ...shared.deck import DeckState, load_deck
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
 from .clock import Clock
-from .klipper_sim import KlipperPty, KlipperSim
+from .klipper_pty import KlipperPty
+from .klipper_sim import KlipperSim
+from .printer_cfg import write_bench_printer
 from .relay_sim import LcusSim
 from .world import World
 
@@ -32,6 +34,8 @@ class Inject(m.Args):
     as7341_gain_index: int | None = Field(None, ge=0, le=10, description="the bridge's gain (10 = 512x saturates)")
     sensors_silent: bool | None = Field(None, description="every simulated sensor stops sending")
     corrupt_lines: int | None = Field(None, ge=0, le=1000, description="next N sensor lines/frames corrupted")
+    unplug: Literal["klipper", "relay"] | None = Field(None, description="this device's link vanishes ...")
+    unplug_s: float = Field(2.0, gt=0, le=600, description="... and comes back after this many (wall) seconds")
 
 
 class BenchService(Service):
@@ -57,10 +61,14 @@ class BenchService(Service):
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         DeckState(self.config.path(self.config.deck_state)).clear()  # a fresh simulated bench: full racks and tubes
-        self.printer = KlipperSim(self.config.gantry.limits, self.clock)
+        sc = self.config.sim
+        cfg_path = self.config.path(sc.printer_cfg) if sc.printer_cfg else write_bench_printer(self.run_dir)
+        self.printer = KlipperSim(cfg_path, self.clock, position=sc.power_on_position)
         self.world.position = self.printer.position
+        self.world.position_at = self.printer.toolhead.position_at
         self.printer.on_line = self.world.tick
-        self.devices.append(KlipperPty(self.printer, self.run_dir / "klipper"))
+        self.terminal = KlipperPty(self.printer, self.run_dir / "klipper")
+        self.devices.append(self.terminal)
         self.ports["klipper"] = str(self.run_dir / "klipper")
         if self.config.sim.moonraker_port is not None:
             from .moonraker_sim import MoonrakerSim
@@ -68,9 +76,9 @@ class BenchService(Service):
             self.moonraker = MoonrakerSim(self.printer, self.config.sim.moonraker_port, self.config.gantry.api_key)
             self.devices.append(self.moonraker)
             self.ports["moonraker"] = self.moonraker.url
-        self.relay = LcusSim(self.run_dir / "relay", self.config.pipette.board_channels, self._on_relays)
+        self.relay = LcusSim(self.config.pipette.board_channels, self._on_relays, self.clock, port=sc.relay_port or 0)
         self.devices.append(self.relay)
-        self.ports["relay"] = str(self.run_dir / "relay")
+        self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
         threading.Thread(target=self._tick, name="bench-world", daemon=True).start()
         for name, path in self.ports.items():
@@ -84,14 +92,14 @@ class BenchService(Service):
             self.devices.append(dev)
             self.ports[name] = str(dev.pty.path)
 
-    def _on_relays(self, state: dict[int, bool]) -> None:
+    def _on_relays(self, state: dict[int, bool], at: float) -> None:
         ch = self.config.pipette.channels
         on = lambda role: state.get(ch.get(role, -1), False)  # noqa: E731
-        self.world.set_plunger(on("plunger"), on("plunger_up"))
-        self.world.set_ejector(on("eject"), on("eject_up"))
+        self.world.set_plunger(on("plunger"), on("plunger_up"), at)
+        self.world.set_ejector(on("eject"), on("eject_up"), at)
         if "stirrer" in ch:
             self.world.set_stirrer(on("stirrer"))
-        self.world.set_pumps(on("drain"), on("rinse"))
+        self.world.set_pumps(on("drain"), on("rinse"), at)
 
     def _tick(self) -> None:
         while not self._ticker_stop.wait(0.01):
@@ -101,6 +109,7 @@ class BenchService(Service):
         self._ticker_stop.set()
         for d in reversed(self.devices):
             d.close()
+        self.printer.close()
 
     def state_data(self) -> dict[str, Any]:
         return {"ports": self.ports, "sim_time": self.clock.now(), "time_scale": self.clock.scale}
@@ -108,7 +117,10 @@ class BenchService(Service):
     @command("truth", motion=False)
     def truth(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """The world's true state: every vessel's contents, the tip, the printer's live position."""
-        return self.world.truth()
+        th = self.printer.toolhead
+        return {**self.world.truth(), "printer_state": self.printer.state, "printer_queued_s": th.queued_s(),
+                "printer_max_queued_s": self.printer.max_queued_s, "printer_late_pieces": th.late_pieces,
+                "relay_frames_lost": self.relay.dropped}
 
     @command("weigh", Weigh, motion=False)
     def weigh(self, args: Weigh, ctx: Context) -> dict[str, Any]:
@@ -132,5 +144,10 @@ class BenchService(Service):
                 dev.corrupt = args.corrupt_lines
         if args.as7341_gain_index is not None and "as7341" in self.sensors:
             self.sensors["as7341"].gain_index = args.as7341_gain_index
+        if args.unplug == "klipper":
+            self.terminal.unplug(args.unplug_s)  # the printer keeps running what it has queued
+        elif args.unplug == "relay":
+            self.relay.unplug()  # its relays drop with its power
+            threading.Timer(args.unplug_s, self.relay.plug).start()
         return {"tip_blockage": self.world.tip_blockage,
                 "sensors": {n: {"silent": d.silent, "corrupt": d.corrupt} for n, d in self.sensors.items()}}

@@ -14,8 +14,11 @@ def example_deck() -> Path:
 
 def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: float = 20.0, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
-               services: list[str] | None = None) -> BenchConfig:
+               services: list[str] | None = None, relay_port: int | None = None) -> BenchConfig:
+    from ...up import free_port
+
     run = Path(run_dir).resolve()
+    relay_port = relay_port or free_port()
     ep = f"tcp/127.0.0.1:{router_port}"
     gantry = {"port": str(run / "klipper")}
     if moonraker_port is not None:
@@ -28,10 +31,11 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: floa
         "zenoh": {"mode": "client", "connect": [ep]},
         "router": {"listen": [ep]},
         "gantry": gantry,
-        "pipette": {"port": str(run / "relay")},
+        # An LCUS board, over a loopback datagram link (its frames' kernel arrival times: datagram_device.py).
+        "pipette": {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"},
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
-        "sim": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port},
+        "sim": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port, "relay_port": relay_port},
         "base_dir": str(run),
     })
 
@@ -39,6 +43,6 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: floa
 def sim_ports(cfg: BenchConfig) -> list[str]:
     """The pty paths the bench creates, so a supervisor can wait for them."""
     run = cfg.path(cfg.sim.run_dir)
-    names = ["klipper", "relay"] + [n for n, port in (("as7341", cfg.sensor.as7341_port),
-                                                       ("gy33", cfg.sensor.gy33_port)) if port]
+    names = ["klipper"] + [n for n, port in (("as7341", cfg.sensor.as7341_port), ("gy33", cfg.sensor.gy33_port))
+                           if port]
     return [str(run / n) for n in names]

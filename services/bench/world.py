@@ -74,6 +74,8 @@ class World:
         self.blockage_rng = np.random.default_rng([seed, 7])
         self.lock = threading.RLock()
         self.position: Callable[[], tuple[float, float, float]] = lambda: (0.0, 0.0, 505.0)
+        # Where the tip was at a given moment: a relay frame read late must act where the tip was then.
+        self.position_at: Callable[[float], tuple[float, float, float]] = lambda t: self.position()
         self.plunger = Actuator(stroke_mm, speed_mm_s)
         self.ejector = Actuator(eject_stroke_mm, speed_mm_s)
         self.full_ul = full_ul
@@ -87,15 +89,18 @@ class World:
         self.log: list[dict] = []  # what physically happened, for tests and the twin
 
     # ----------------------------------------------------------------- geometry
-    def well_under_tip(self) -> Well | None:
-        x, y, _ = self.position()
+    def _where(self, at: float | None) -> tuple[float, float, float]:
+        return self.position() if at is None else self.position_at(at)
+
+    def well_under_tip(self, at: float | None = None) -> Well | None:
+        x, y, _ = self._where(at)
         return self.deck.well_at(x, y)
 
-    def submerged_in(self) -> Well | None:
-        w = self.well_under_tip()
+    def submerged_in(self, at: float | None = None) -> Well | None:
+        w = self.well_under_tip(at)
         if w is None or w.labware in {lw.name for lw in self.deck.of_kind("tiprack")}:
             return None
-        z = self.position()[2]
+        z = self._where(at)[2]
         return w if z < w.level_z() - 0.2 else None
 
     # ----------------------------------------------------------------- tips
@@ -115,23 +120,25 @@ class World:
                 self.log.append({"t": self.clock.now(), "kind": "tip_attached", "tip": w.ref})
 
     # ----------------------------------------------------------------- relays drive actuators
-    def set_plunger(self, extend: bool, retract: bool) -> None:
+    # The relay board says when each change happened (`at`, device time): the travel between two changes
+    # is the time between their frames, not between when this process got to read them.
+    def set_plunger(self, extend: bool, retract: bool, at: float | None = None) -> None:
         with self.lock:
-            moved = self.plunger.advance(self.clock.now())
-            self._plunger_moved(moved)
+            moved = self.plunger.advance(self.clock.now() if at is None else at)
+            self._plunger_moved(moved, at)
             self.plunger.extend, self.plunger.retract = extend, retract
 
-    def set_ejector(self, extend: bool, retract: bool) -> None:
+    def set_ejector(self, extend: bool, retract: bool, at: float | None = None) -> None:
         with self.lock:
-            self.ejector.advance(self.clock.now())
+            self.ejector.advance(self.clock.now() if at is None else at)
             if self.ejector.pos_mm >= self.ejector.stroke_mm - 1e-6 and self.tip is not None:
-                self._drop_tip()
+                self._drop_tip(at)
             self.ejector.extend, self.ejector.retract = extend, retract
 
-    def set_pumps(self, drain: bool, rinse: bool) -> None:
+    def set_pumps(self, drain: bool, rinse: bool, at: float | None = None) -> None:
         """Drain (to waste) and rinse (water in) pumps on the sensor's vessel."""
         with self.lock:
-            now = self.clock.now()
+            now = self.clock.now() if at is None else at
             vessel = self.deck.sensor_vessel()
             if vessel is not None:
                 dt = now - self._pump_t
@@ -149,7 +156,7 @@ class World:
             self._settle_all()
             self.stirring = on
 
-    def _plunger_moved(self, moved_mm: float) -> None:
+    def _plunger_moved(self, moved_mm: float, at: float | None = None) -> None:
         if moved_mm == 0:
             return
         nominal = abs(moved_mm) / self.plunger.stroke_mm * self.full_ul
@@ -158,7 +165,7 @@ class World:
         if tip is None:
             return  # the bare cone moves air
         if moved_mm < 0:  # retracting: draw up
-            well = self.submerged_in()
+            well = self.submerged_in(at)
             if well is None:
                 tip.air_ul += vol
                 self.log.append({"t": self.clock.now(), "kind": "aspirate_air", "ul": vol})
@@ -183,17 +190,17 @@ class World:
             tip.air_ul = max(0.0, tip.air_ul - (vol - out))
             if not parts:
                 return
-            well = self.well_under_tip()
+            well = self.well_under_tip(at)
             if well is None:
                 self.log.append({"t": self.clock.now(), "kind": "spill", "ul": out})
                 return
             self.add(well, parts)
             self.log.append({"t": self.clock.now(), "kind": "dispense", "into": well.ref, "ul": out})
 
-    def _drop_tip(self) -> None:
+    def _drop_tip(self, at: float | None = None) -> None:
         tip = self.tip
         assert tip is not None
-        well = self.well_under_tip()
+        well = self.well_under_tip(at)
         if well is not None and tip.liquid:
             well.add(tip.liquid)
         self.log.append({"t": self.clock.now(), "kind": "tip_ejected", "into": well.ref if well else None})

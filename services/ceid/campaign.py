@@ -161,9 +161,9 @@ class Campaign:
             elif r["kind"] == "observation":
                 prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
         self.lab.gantry.home()
-        held = clear_cone(self.lab)  # a stopped campaign may have left a tip on the cone
-        if held is not None:
-            self.echo(f"a tip was left on the cone: cleared into the waste ({held:g} uL)")
+        cleared = clear_cone(self.lab)  # a stopped campaign may have left a tip on the cone (booked to waste)
+        if cleared is not None:
+            self.echo(f"a tip was left on the cone: cleared into the waste ({cleared.ul:g} uL)")
         if not any(r["kind"] == "references" for r in records):
             self.references()
         if target is None:

@@ -106,8 +106,7 @@ def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "w
 def simulate(out_dir: Path, volumes: list[float], replicates: int, time_scale: float, seed: int,
              speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
     """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
-    from ...shared.lab import Lab
-    from ...up import Supervisor, bring_up, free_port
+    from ...up import free_port, simulated_bench
     from ..bench.simconfig import sim_config
 
     cfg = sim_config(out_dir / "run", router_port=free_port(), time_scale=time_scale, seed=seed,
@@ -116,16 +115,9 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, time_scale: f
     if calibration:
         cfg.pipette.calibration = list(calibration)
     need = sum(volumes) * replicates
-    cfg_path = out_dir / "bench.toml"
-    cfg.save(cfg_path)
-    sup = Supervisor(cfg_path, log_dir=out_dir / "logs")
-    try:
-        bring_up(cfg, cfg_path, sup, sim=True)
-        with Lab.connect(cfg) as lab:
-            water = lab.deck.well("water")
-            if water.volume_ul < need + 2000:
-                raise BadInput(f"--volumes/--replicates: {need:.0f} uL is more water than the deck holds "
-                               f"({water.volume_ul:.0f} uL)", field="replicates")
-            return weigh_dispenses(lab, volumes, replicates)
-    finally:
-        sup.stop_all()
+    with simulated_bench(cfg, out_dir) as (_sup, lab, _path):
+        water = lab.deck.well("water")
+        if water.volume_ul < need + 2000:
+            raise BadInput(f"--volumes/--replicates: {need:.0f} uL is more water than the deck holds "
+                           f"({water.volume_ul:.0f} uL)", field="replicates")
+        return weigh_dispenses(lab, volumes, replicates)

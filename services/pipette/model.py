@@ -32,5 +32,6 @@ class PlungerModel:
     def seconds_for(self, volume_ul: float) -> float:
         return volume_ul / self.full_ul * self.cfg.full_stroke_s * self.factor(volume_ul)
 
-    def mm_for(self, volume_ul: float) -> float:
-        return volume_ul / self.full_ul * self.cfg.stroke_mm
+    def ul_for_mm(self, plunger_mm: float) -> float:
+        """The volume a plunger travel displaces (the inverse of a press)."""
+        return plunger_mm / self.cfg.stroke_mm * self.full_ul

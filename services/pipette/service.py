@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import time
+import threading
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationInfo, field_validator
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, DeviceError, Refused
 from ...shared.service import Context, Service, command
 from .model import PlungerModel
-from .relay import RelayBoard, make_board
+from .relay import MIN_ON_S, RelayBoard, make_board
 
 END_STOP_MARGIN_S = 0.15  # drive a little past full travel so the actuator sits on its end stop
 
@@ -42,6 +42,13 @@ class Switch(m.Args):
     mode: Literal["on", "off", "seconds"] = "on"
     seconds: float = Field(0.0, ge=0, le=3600)
 
+    @field_validator("seconds")
+    @classmethod
+    def _timed(cls, v: float, info: ValidationInfo) -> float:
+        if info.data.get("mode") == "seconds" and v < MIN_ON_S:
+            raise ValueError(f"a timed switch lasts at least {MIN_ON_S:g} s (the relay board times it)")
+        return v
+
 
 class PipetteService(Service):
     name = "pipette"
@@ -49,7 +56,7 @@ class PipetteService(Service):
     def __init__(self, config: BenchConfig, board: RelayBoard | None = None) -> None:
         super().__init__(config)
         self.cfg = config.pipette
-        self.board = board or make_board(self.cfg)
+        self.board = board or make_board(self.cfg, self.clock)
         self.model = PlungerModel(self.cfg)
         self.tip = False
         self.tip_id = ""
@@ -59,6 +66,7 @@ class PipetteService(Service):
         self.tip_liquid = ""
         self.last_actuation: dict[str, Any] | None = None
         self.actuations = 0
+        self.all_off: dict[str, Any] | None = None  # the last e-stop's all-off: confirmed by read-back, and when
 
     # ----------------------------------------------------------------- hooks
     def open(self) -> None:
@@ -74,6 +82,9 @@ class PipetteService(Service):
     def close(self) -> None:
         self.board.close()
 
+    def check_link(self) -> None:
+        self.board.check()
+
     def state_data(self) -> dict[str, Any]:
         return {
             "tip": self.tip,
@@ -84,6 +95,7 @@ class PipetteService(Service):
             "relays": {str(k): v for k, v in self.board.state.items()},
             "last_actuation": self.last_actuation,
             "actuations": self.actuations,
+            "all_off": self.all_off,
         }
 
     # ----------------------------------------------------------------- timed actuation
@@ -96,24 +108,21 @@ class PipetteService(Service):
     def actuate(self, role: str, seconds: float, ctx: Context) -> float:
         """Energise one channel for `seconds` (device time); returns the measured on-time."""
         ch = self._channel(role)
-        wall = seconds / self.config.time_scale
+        clock = self.clock
         try:
+            # Each switching moment is taken as the middle of its write: a process descheduled on either
+            # side of a write must not bias the measured on-time.
+            before = clock.now()
             self.board.set(ch, True)
-            t0 = time.perf_counter()
-            deadline = t0 + wall
-            # Sleep most of it, then spin: on-time precise to well under a millisecond.
-            while True:
-                left = deadline - time.perf_counter()
-                if left <= 0 or self._abort.is_set():
-                    break
-                if left > 0.003:
-                    self._abort.wait(left - 0.002)
+            t0 = clock.now()
+            t_on = (before + t0) / 2
+            clock.precise_until(t_on + seconds, self._abort)  # sleeps most of it, spins the end: sub-ms on-time
+            before = clock.now()
             self.board.set(ch, False)
-            t1 = time.perf_counter()
+            actual = (before + clock.now()) / 2 - t_on
         except DeviceError:
             self._link_failed()
             raise
-        actual = (t1 - t0) * self.config.time_scale
         self.actuations += 1
         self.last_actuation = {"role": role, "channel": ch, "requested_s": seconds, "actual_s": actual,
                                "error_ms": (actual - seconds) * 1000}
@@ -148,23 +157,38 @@ class PipetteService(Service):
             raise Refused(f"the tip already holds {self.tip_ul:g} uL of {self.tip_liquid or 'liquid'}", code="tip_full")
         if self.plunger_mm > 0.01:
             raise Refused("the plunger is not released: release before pressing again", code="plunger_down")
-        actual = self.actuate("plunger", self.model.seconds_for(args.volume_ul), ctx)
-        self.plunger_mm = min(self.cfg.stroke_mm, actual * self.cfg.speed_mm_s / self.model.factor(args.volume_ul))
-        self.pressed_ul = args.volume_ul
-        ctx.emit("press", volume_ul=args.volume_ul, on_time_s=actual)
-        return self.state_data()
+        tol = self.cfg.press_tolerance_pct / 100 * args.volume_ul
+        for attempt in range(1, self.cfg.press_attempts + 1):
+            actual = self.actuate("plunger", self.model.seconds_for(args.volume_ul), ctx)
+            self.plunger_mm = min(self.cfg.stroke_mm,
+                                  actual * self.cfg.speed_mm_s / self.model.factor(args.volume_ul))
+            # What the tip will draw is what the plunger travelled (the measured on-time), not what was asked.
+            self.pressed_ul = self.model.ul_for_mm(self.plunger_mm)
+            ctx.emit("press", volume_ul=args.volume_ul, pressed_ul=self.pressed_ul, on_time_s=actual,
+                     attempt=attempt)
+            if abs(self.pressed_ul - args.volume_ul) <= tol:
+                return self.state_data()
+            self._retract_plunger(ctx)  # still above the liquid: undo it and press again
+        raise DeviceError(f"press: {self.cfg.press_attempts} presses of {args.volume_ul:g} uL each measured more "
+                          f"than {self.cfg.press_tolerance_pct:g} % off (last {self.last_actuation['actual_s']:.3f} s "
+                          f"for {self.model.seconds_for(args.volume_ul):.3f} s); the plunger is released",
+                          code="press_timing")
+
+    def _retract_plunger(self, ctx: Context) -> None:
+        self.actuate("plunger_up", self.plunger_mm / self.cfg.speed_mm_s + END_STOP_MARGIN_S, ctx)
+        self.plunger_mm = 0.0
+        self.pressed_ul = 0.0
 
     @command("release", Release)
     def release(self, args: Release, ctx: Context) -> dict[str, Any]:
         """Retract the plunger fully: draws the pressed volume when the tip is submerged."""
         if self.plunger_mm <= 0.01:
             return self.state_data()
-        self.actuate("plunger_up", self.plunger_mm / self.cfg.speed_mm_s + END_STOP_MARGIN_S, ctx)
-        self.plunger_mm = 0.0
-        if self.pressed_ul > 0 and args.source:
-            self.tip_ul, self.tip_liquid = self.pressed_ul, args.source
-            ctx.emit("aspirate", volume_ul=self.pressed_ul, source=args.source)
-        self.pressed_ul = 0.0
+        drawn = self.pressed_ul
+        self._retract_plunger(ctx)
+        if drawn > 0 and args.source:
+            self.tip_ul, self.tip_liquid = drawn, args.source
+            ctx.emit("aspirate", volume_ul=drawn, source=args.source)
         return self.state_data()
 
     @command("dispense", OptVolume)
@@ -177,10 +201,12 @@ class PipetteService(Service):
         if args.volume_ul is not None and args.volume_ul > self.tip_ul + 1e-9:
             raise Refused(f"cannot dispense {args.volume_ul:g} uL: the tip holds {self.tip_ul:g} uL",
                           code="tip_short")
-        vol = self.tip_ul if args.volume_ul is None else args.volume_ul
-        secs = (self.cfg.full_stroke_s + END_STOP_MARGIN_S) if args.volume_ul is None else self.model.seconds_for(vol)
+        full = args.volume_ul is None
+        secs = (self.cfg.full_stroke_s + END_STOP_MARGIN_S) if full else self.model.seconds_for(args.volume_ul)
         actual = self.actuate("plunger", secs, ctx)
-        self.plunger_mm = min(self.cfg.stroke_mm, actual * self.cfg.speed_mm_s)
+        factor = 1.0 if full else self.model.factor(args.volume_ul)
+        self.plunger_mm = min(self.cfg.stroke_mm, actual * self.cfg.speed_mm_s / factor)
+        vol = self.tip_ul if full else min(self.tip_ul, self.model.ul_for_mm(self.plunger_mm))  # as measured
         self.tip_ul = max(0.0, self.tip_ul - vol)
         liquid = self.tip_liquid
         if self.tip_ul <= 1e-9:
@@ -217,7 +243,21 @@ class PipetteService(Service):
         return self.state_data()
 
     def halt(self) -> None:
-        self.board.all_off()  # from the e-stop thread: every channel off now
+        """Every channel off, on a thread of its own: the ack does not wait for the spaced frames and the
+        read-back; the channels believed on go first, and the result (or a stuck relay) lands in state."""
+        self.all_off = None
+        threading.Thread(target=self._all_off_confirmed, name="pipette-all-off", daemon=True).start()
+
+    def _all_off_confirmed(self) -> None:
+        t0 = self.clock.now()
+        try:
+            self.board.all_off()
+            self.all_off = {"confirmed": self.board.read_back() is not None, "ms": (self.clock.now() - t0) * 1000,
+                            "error": None}
+        except DeviceError as exc:
+            self.fault = str(exc)
+            self.all_off = {"confirmed": False, "ms": (self.clock.now() - t0) * 1000, "error": exc.message}
+        self.publish_state()
 
     def reset_device(self) -> None:
         self.board.all_off()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from ...shared.deck import Deck, Well
@@ -86,15 +87,15 @@ def transfer(lab: Any, source: str, destination: str, volume_ul: float,
     for v in parts:
         p.press(v)
         g.to_well(src.labware, src.name, "bottom", offset=aspirate_z(src, v) - src.z_bottom)
-        p.release(source=src.ref)
-        note("aspirated", ul=v)
+        got = p.release(source=src.ref)["tip_volume_ul"]  # as the pipette measured its press
+        note("aspirated", ul=got)
         lab.sleep(SETTLE_S)
         g.to_well(src.labware, src.name, "above")
         g.to_well(dst.labware, dst.name, "top", offset=-2.0)
         p.dispense()
-        for k, q in book_part(src, dst, v).items():  # the tracked deck follows what was commanded
+        for k, q in book_part(src, dst, got).items():  # the tracked deck follows what the pipette did
             moved[k] = moved.get(k, 0.0) + q
-        note("dispensed", ul=v)
+        note("dispensed", ul=got)
         g.to_well(dst.labware, dst.name, "above")
         p.release()  # in air, at safe height
     discard_tip(lab)
@@ -117,9 +118,17 @@ def discard_tip(lab: Any, held_ul: float = 0.0, pressed: bool = False, tip: bool
     g.to_well(waste.labware, waste.name, "above")
 
 
-def clear_cone(lab: Any) -> float | None:
-    """After a stop: a tip left on the cone (or a pressed plunger) goes to the waste. Returns the uL
-    discarded, or None when the cone was already clear."""
+@dataclass(frozen=True)
+class Cleared:
+    """What clearing the cone discarded: uL, and the source it had been drawn from ("" if none)."""
+
+    ul: float
+    source: str
+
+
+def clear_cone(lab: Any) -> Cleared | None:
+    """After a stop: a tip left on the cone (or a pressed plunger) goes to the waste, and what it held is
+    booked there on the tracked deck (out of the source it was drawn from). None: the cone was clear."""
     st = lab.state("pipette")
     data = st.data if st is not None else {}
     tip, pressed = bool(data.get("tip")), data.get("plunger_mm", 0) > 0.01
@@ -127,4 +136,8 @@ def clear_cone(lab: Any) -> float | None:
         return None
     held = float(data.get("tip_volume_ul", 0.0))
     discard_tip(lab, held, pressed, tip)
-    return held
+    source = str(data.get("tip_liquid") or "")
+    if held > 0 and source:
+        deck = lab.deck
+        book_part(deck.well(source), deck.waste(), held)
+    return Cleared(held, source)

@@ -10,6 +10,7 @@ from typing import Any
 
 from ...shared.deck import Well
 from ...shared.errors import Refused
+from .relay import MIN_ON_S
 
 DRAIN_S = 2.0  # drain pump on-time: empties the vessel to its residual
 DRAIN_RESIDUAL_UL = 10.0  # what the drain cannot reach
@@ -28,6 +29,14 @@ def book_drain(well: Well) -> None:
     """The tracked deck after a drain: the residual keeps the mixture's proportions."""
     if well.volume_ul > DRAIN_RESIDUAL_UL:
         well.take(well.volume_ul - DRAIN_RESIDUAL_UL)
+
+
+def check_pumpable(volume_ul: float, pump_ul_s: float) -> None:
+    """A fill must run the pump long enough for the relay board to time it."""
+    if volume_ul / pump_ul_s < MIN_ON_S:
+        raise Refused(f"a fill of {volume_ul:g} uL runs the pump {volume_ul / pump_ul_s * 1000:.0f} ms; "
+                      f"the shortest it can time is {MIN_ON_S * 1000:.0f} ms ({MIN_ON_S * pump_ul_s:g} uL)",
+                      code="too_small")
 
 
 def check_fill(well: Well, volume_ul: float) -> None:
@@ -50,9 +59,11 @@ def drain(lab: Any, vessel: str) -> None:
 def fill(lab: Any, vessel: str, volume_ul: float) -> None:
     """Pump water in, then stir it through."""
     well = pumped_vessel(lab.deck, vessel)
+    rate = lab.config.pipette.pump_ul_s
+    check_pumpable(volume_ul, rate)
     check_fill(well, volume_ul)
-    lab.pipette.switch("rinse", "seconds", volume_ul / lab.config.pipette.pump_ul_s)
-    book_fill(well, volume_ul)
+    ran = lab.pipette.switch("rinse", "seconds", volume_ul / rate)["last_actuation"]["actual_s"]
+    book_fill(well, min(well.capacity_ul - well.volume_ul, ran * rate))  # what the pump ran, not what was asked
     lab.pipette.stir("seconds", RINSE_STIR_S)
 
 

@@ -14,7 +14,7 @@ from ...shared.config import BenchConfig
 from ...shared.deck import Deck, Well
 from ...shared.errors import RainbotError, Refused
 from ..pipette.transfer import SETTLE_S, book_part, check_transfer
-from ..pipette.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, pumped_vessel
+from ..pipette.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, pumped_vessel
 from . import protocol as p
 
 BLANK_DYE_TRACE = 0.001  # a rinse leaves traces; a thousandth of the volume is optically nothing
@@ -64,11 +64,13 @@ def book(step: p.Step, deck: Deck, cfg: BenchConfig, vessel: str) -> str:
         well = pumped_vessel(deck, vessel)
         book_drain(well)
         if step.rinse_ul > 0:
+            check_pumpable(step.rinse_ul, pc.pump_ul_s)
             book_fill(well, step.rinse_ul)
             book_drain(well)
         return f"drain {well.ref}" + (f", rinse {step.rinse_ul:g} uL" if step.rinse_ul else "")
     if isinstance(step, p.Fill):
         well = pumped_vessel(deck, vessel)
+        check_pumpable(step.volume_ul, pc.pump_ul_s)
         book_fill(well, step.volume_ul)
         return f"{step.volume_ul:g} uL water into {well.ref}"
     if isinstance(step, p.Blank):

@@ -208,12 +208,17 @@ class Runner(Service):
             elif r.get("stage") == "dispensed":
                 book_part(src, dst, r["ul"])
                 moved, open_ul = moved + r["ul"], 0.0
-            elif r.get("kind") == "recovered" and open_ul:
-                # Aspirated but no dispense logged: liquid found in the tip was discarded; none found means
-                # it reached the destination before the stop.
-                reached = r.get("discarded_ul", 0) <= 0
-                book_part(src, dst if reached else None, open_ul)
-                moved, open_ul = moved + (open_ul if reached else 0.0), 0.0
+            elif r.get("kind") == "recovered":
+                # After a stop the tip went to the waste with what it held (drawn from this step's source,
+                # even when the stop came before the aspiration was logged). An aspiration logged but no
+                # liquid found means it reached the destination before the stop.
+                discarded = r.get("discarded_ul", 0)
+                if discarded > 0:
+                    book_part(deck.well(r.get("source") or src.ref), deck.waste(), discarded)
+                elif open_ul:
+                    book_part(src, dst, open_ul)
+                    moved += open_ul
+                open_ul = 0.0
         return step.volume_ul - moved
 
     def _recover(self, step: int) -> None:
@@ -223,10 +228,11 @@ class Runner(Service):
             raise EStopped(f"still e-stopped: {', '.join(stopped)} (rainbot-svc reset <service>)")
         self._estopped.clear()
         self.lab.gantry.home()
-        held = clear_cone(self.lab)
-        if held is not None:
-            self.echo(f"  recovery: tip cleared into the waste ({held:g} uL discarded)")
-        self.log.append({"kind": "recovered", "step": step, "discarded_ul": held or 0.0, "ts": m.utcnow()})
+        cleared = clear_cone(self.lab)
+        if cleared is not None:
+            self.echo(f"  recovery: tip cleared into the waste ({cleared.ul:g} uL discarded)")
+        self.log.append({"kind": "recovered", "step": step, "discarded_ul": cleared.ul if cleared else 0.0,
+                         "source": cleared.source if cleared else "", "ts": m.utcnow()})
 
     def _run_step(self, i: int, step: p.Step) -> None:
         lab, vessel = self.lab, self.proto.vessel

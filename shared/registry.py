@@ -1,0 +1,37 @@
+"""What every service is, declared by its own package (`services/<name>/__init__.py` sets SERVICE).
+
+The bus tools use it to know which services a bench config declares are actuators (their silence at
+an e-stop is a failure, with what it means for the hardware), where each service's class is, and how
+to halt its hardware directly when the service itself is dead (the guardian's path). Importing a
+package's `__init__` is cheap: the service and its drivers load only when run.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ServiceInfo:
+    name: str
+    target: str  # "module:Class" of the service
+    help: str
+    actuator: bool = False
+    halt: str | None = None  # "module:function(config)": stop the device directly, the service aside
+    when_down: str = ""  # what it means for the hardware when this service does not answer an e-stop
+
+
+def service_info(name: str) -> ServiceInfo | None:
+    """The service a bench config names, or None for a name no package declares."""
+    try:
+        pkg = importlib.import_module(f"rainbot.services.{name}")
+    except ImportError:
+        return None
+    info = getattr(pkg, "SERVICE", None)
+    return info if isinstance(info, ServiceInfo) else None
+
+
+def is_actuator(name: str) -> bool:
+    info = service_info(name)
+    return bool(info and info.actuator)
