@@ -10,6 +10,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 
 from .shared.errors import RainbotError
@@ -55,15 +56,22 @@ def add_service(sub: argparse._SubParsersAction, name: str) -> None:
     p.set_defaults(func=run)
 
 
-def operator_call(config: str | None, service: str, verb: str, absent: str, **args: object) -> int:
-    """An operator's verb on a live run or campaign (`state`: its current state); prints the answer."""
+def operator_call(config: str | None, service: str, verb: str, absent: str, wait: float = 0.0,
+                  **args: object) -> int:
+    """An operator's verb on a live run or campaign (`state`: its current state); prints the state it led to.
+    `wait`: seconds to wait for the run or campaign to be live first. A refusal raises (exit 2, with why)."""
+    import time
+
     from .shared.config import load_config
     from .shared.errors import NotAlive
     from .shared.lab import Lab
 
     with Lab.connect(load_config(config)) as lab:
-        if service not in lab.alive():
-            raise NotAlive(absent)
+        deadline = time.monotonic() + max(0.0, wait)
+        while service not in lab.alive():
+            if time.monotonic() >= deadline:
+                raise NotAlive(absent + (f" (waited {wait:g} s)" if wait else ""))
+            time.sleep(0.2)
         if verb == "state":
             st = lab.state(service)
             out = st.data if st is not None else {}
@@ -85,8 +93,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def interrupt_on_signals() -> None:
+    """SIGTERM (systemd, a CI timeout, `kill`) and SIGHUP (the terminal closed) interrupt a command as Ctrl-C
+    does, so whatever it started is stopped on the way out. Long-running commands install their own."""
+    def interrupt(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RERUN_ANALYTICS", "0")
+    interrupt_on_signals()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -101,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `rainbot-svc status | head`: the reader left; nothing to say to it
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

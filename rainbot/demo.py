@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, Campaign, CampaignSpec
-    from .up import free_port, interrupt_on_signals, simulated_bench
+    from .up import free_port, simulated_bench
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
@@ -30,7 +30,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     (out / "campaign.jsonl").unlink(missing_ok=True)  # a fresh campaign, not a resume
     cfg = sim_config(out / "run", router_port=free_port(), time_scale=args.time_scale, seed=args.seed)
     shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
-    interrupt_on_signals()
     print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
     with simulated_bench(cfg, out) as (sup, lab, _path):
         rrd = _start_recorder(sup, lab, out)

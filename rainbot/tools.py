@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import signal
 import threading
+import time
 
 from .shared.config import load_config
 
@@ -17,8 +18,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable); default from config")
     p.set_defaults(func=cmd_router)
 
-    p = sub.add_parser("status", help="every live service with its state, one line each")
+    p = sub.add_parser("status", help="every live service with its state, one line each; exit 1 if a declared "
+                       "service is down")
     add_config(p)
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="first wait up to SECONDS for every declared service to answer (a bench starting up)")
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("estop", help="e-stop every service; exit 1 unless every actuator (declared or alive) "
@@ -27,9 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
     p.set_defaults(func=cmd_estop)
 
-    p = sub.add_parser("reset", help="clear a service's e-stop latch (the gantry comes back unhomed)")
+    p = sub.add_parser("reset", help="clear e-stop latches, saying what each reset did (the gantry comes back "
+                       "unhomed)")
     add_config(p)
-    p.add_argument("service")
+    p.add_argument("services", nargs="+", metavar="SERVICE",
+                   help="gantry, pipette, sensor, bench, run, ceid (any live service), or all: every latched one")
     p.set_defaults(func=cmd_reset)
 
     p = sub.add_parser("deck", help="the deck as it is now (tips left, volumes); refill-tips or reset it")
@@ -68,12 +74,32 @@ def _summary(data: dict) -> str:
     return " ".join(parts)
 
 
-def cmd_status(args: argparse.Namespace) -> int:
+def _connect_within(config: str | None, seconds: float):
+    """Lab.connect, retried while the router is not up yet (a bench starting) for up to `seconds`."""
+    from .shared.errors import NotAlive
     from .shared.lab import Lab
+
+    deadline = time.monotonic() + max(0.0, seconds)
+    while True:
+        try:
+            return Lab.connect(config)
+        except NotAlive:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.5)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
     from .shared.registry import service_info
 
-    with Lab.connect(args.config) as lab:
-        states = lab.status()
+    deadline = time.monotonic() + max(0.0, args.wait)
+    with _connect_within(args.config, args.wait) as lab:
+        while True:
+            states = lab.status()
+            down = [n for n in lab.config.services if states.get(n) is None]
+            if not down or time.monotonic() >= deadline:
+                break
+            time.sleep(0.2)
         down = [n for n in lab.config.services if n not in states]
         if not states and not down:
             print(f"no live services on cell {lab.config.cell!r}")
@@ -119,12 +145,38 @@ def cmd_estop(args: argparse.Namespace) -> int:
 
 
 def cmd_reset(args: argparse.Namespace) -> int:
+    from .shared.errors import BadInput, RainbotError
+    from .shared.keys import check_name
     from .shared.lab import Lab
 
     with Lab.connect(args.config) as lab:
-        lab.reset(args.service)
-        print(f"{args.service}: reset (latch cleared)")
-    return 0
+        states = lab.status()
+        if "all" in args.services:
+            names = sorted(n for n, st in states.items() if st is not None and st.estopped)
+            if not names:
+                print("nothing is latched: nothing to reset")
+                return 0
+        else:
+            names = list(dict.fromkeys(args.services))
+            for n in names:
+                try:
+                    check_name("service", n)
+                except ValueError as exc:
+                    raise BadInput(f"SERVICE: {exc}", field="service") from exc
+        failed = 0
+        for name in names:
+            if name not in states:
+                print(f"{name:10s} NOT RESET: not running (live: {', '.join(sorted(states)) or 'none'})")
+                failed += 1
+                continue
+            try:
+                did = lab.reset(name).get("did", "latch cleared")
+            except RainbotError as exc:
+                print(f"{name:10s} NOT RESET: {exc}")
+                failed += 1
+            else:
+                print(f"{name:10s} reset: {did}")
+    return 1 if failed else 0
 
 
 def cmd_deck(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -241,22 +242,29 @@ def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
                 sup.watch_health(lab)
             yield sup, lab, path
     finally:
-        sup.stop_all()
+        with signals_held():
+            sup.stop_all()
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """While the children are being stopped, a second Ctrl-C or SIGTERM must not cut that short."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in sigs}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def stop_on_signals(done: threading.Event) -> None:
     """SIGTERM (systemd, a CI timeout), SIGINT (Ctrl-C) and SIGHUP (the terminal closed) all mean: stop."""
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda *_: done.set())
-
-
-def interrupt_on_signals() -> None:
-    """For a foreground job (the demo): SIGTERM and SIGHUP interrupt it as Ctrl-C does, so its cleanup runs."""
-    def interrupt(*_: object) -> None:
-        raise KeyboardInterrupt
-
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, interrupt)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -267,7 +275,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--sim", action="store_true", help="also start the simulated bench (no hardware needed)")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
-    p.add_argument("--run-dir", default=None, help="with --sim and no --config: where the bench puts its ptys")
+    p.add_argument("--port", type=int, default=7447,
+                   help="with --sim and no --config: the loopback router's port (default 7447, the default config's)")
+    p.add_argument("--run-dir", default=None,
+                   help="with --sim and no --config: the simulated bench's folder (its bench.toml, ptys, deck state "
+                        "and logs); default $TMPDIR/rainbot-sim, i.e. /tmp/rainbot-sim")
     p.set_defaults(func=cmd_up)
 
 
@@ -278,8 +290,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     elif args.sim:
         from .services.bench.simconfig import sim_config
 
-        run_dir = Path(args.run_dir or f"/tmp/rainbot-sim-{os.getpid()}")
-        cfg = sim_config(run_dir)
+        run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cfg = sim_config(run_dir, router_port=args.port)
         config_path = run_dir / "bench.toml"
         cfg.save(config_path)
     else:
@@ -297,10 +310,12 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"bench up (config {config_path}):", flush=True)
             for c in sup.children:
                 print(f"  {c.name:8s} pid {c.proc.pid}", flush=True)
-            print(f"try: rainbot-svc status -c {config_path}", flush=True)
+            print(f"try: rainbot-svc status -c {config_path}   (or export RAINBOT_CONFIG={config_path})",
+                  flush=True)
             print("Ctrl-C stops every process.", flush=True)
             while not done.wait(0.5):
                 pass
     finally:
-        sup.stop_all()
+        with signals_held():
+            sup.stop_all()
     return 0

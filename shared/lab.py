@@ -132,7 +132,7 @@ class Lab:
     def state(self, service: str, timeout: float = 1.0) -> m.State | None:
         for reply in self.session.get(self.keys.state(service), timeout=timeout):
             if reply.ok is not None:
-                return m.decode(reply.ok.payload.to_bytes(), m.State)
+                return m.decode(reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
         return None
 
     def status(self) -> dict[str, m.State | None]:
@@ -140,7 +140,7 @@ class Lab:
         states: dict[str, m.State | None] = dict.fromkeys(sorted(self.alive()))
         for reply in self.session.get(f"{self.keys.root}/*/state", timeout=1.0, target=zenoh.QueryTarget.ALL):
             if reply.ok is not None:
-                st = m.decode(reply.ok.payload.to_bytes(), m.State)
+                st = m.decode(reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
                 if st.service in states:
                     states[st.service] = st
         return states
@@ -162,7 +162,7 @@ class Lab:
             if reply.ok is None:
                 continue
             try:
-                ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck)
+                ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck, reply.ok.encoding)
             except RainbotError:
                 continue  # not an ack: whoever sent it, it confirms nothing
             res.acks[ack.service] = ack

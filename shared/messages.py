@@ -1,4 +1,4 @@
-"""Typed message schemas and their codec (msgpack maps; JSON accepted when the sample says so).
+"""Typed message schemas and their codec (msgpack maps; JSON read and answered for any client that speaks it).
 
 Every message carries the schema version `v` and a UTC time stamp `ts`; commands and everything
 that answers them carry the operation id `op`. Field lists: docs/keys.md.
@@ -111,19 +111,32 @@ def encode(msg: BaseModel, encoding: str = MSGPACK) -> bytes:
     return msgpack.packb(data, use_bin_type=True)
 
 
-def raw_decode(payload: bytes, encoding: str | None = None) -> Any:
-    """Bytes to a plain value: JSON when the encoding says so, msgpack otherwise."""
-    enc = (encoding or "").split(";")[0].strip()
+def payload_encoding(payload: bytes, declared: object = None) -> str:
+    """JSON when the sender declared it, or when the payload is JSON text whatever it declared (tools such
+    as zenoh-cli declare nothing): a msgpack map starts with 0x8_, 0xde or 0xdf, never with `{`."""
+    if str(declared or "").split(";")[0].strip() in (JSON, "text/json"):
+        return JSON
+    return JSON if payload.lstrip()[:1] == b"{" else MSGPACK
+
+
+def raw_decode(payload: bytes, encoding: object = None) -> Any:
+    """Bytes to a plain value, in the encoding `payload_encoding` finds."""
+    enc = payload_encoding(payload, encoding)
     try:
-        if enc in (JSON, "text/json"):
+        if enc == JSON:
             return json.loads(payload.decode("utf-8"))
         return msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # every codec failure is a bad input, never a crash
-        kind = "JSON" if enc in (JSON, "text/json") else "msgpack"
+        kind = "JSON" if enc == JSON else "msgpack"
         raise BadInput(f"payload: not valid {kind} ({exc.__class__.__name__}: {exc})", field="payload") from exc
 
 
-def decode(payload: bytes, model: type[M], encoding: str | None = None) -> M:
+def zenoh_cli_decoder(_key: object, payload: bytes) -> str:
+    """zenoh-cli's `--decoder rainbot` (an entry point): any rainbot payload, msgpack or JSON, as one JSON line."""
+    return json.dumps(raw_decode(payload))
+
+
+def decode(payload: bytes, model: type[M], encoding: object = None) -> M:
     data = raw_decode(payload, encoding)
     if not isinstance(data, dict):
         raise BadInput(f"payload: must be a map, got {type(data).__name__}", field="payload")

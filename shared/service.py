@@ -130,8 +130,9 @@ class Service:
         """E-stop: stop at once. Called from a Zenoh thread; must not block. Default: make_safe."""
         self.make_safe()
 
-    def reset_device(self) -> None:
-        """Bring the device back after an e-stop (the latch is cleared after this returns)."""
+    def reset_device(self) -> str:
+        """Bring the device back after an e-stop (the latch is cleared after this returns); says what it did."""
+        return "latch cleared"
 
     def close(self) -> None:
         """Close the device links."""
@@ -210,6 +211,7 @@ class Service:
         self.session = open_session(self.config.zenoh)
         s = self.session
         self._declared.append(s.declare_queryable(f"{self.keys.root}/{self.name}/cmd/*", self._on_command))
+        self._declared.append(s.declare_subscriber(f"{self.keys.root}/{self.name}/cmd/*", self._on_command_put))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
         for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state"), (self._monitor, "monitor")):
@@ -293,14 +295,14 @@ class Service:
             self.fault = f"halt failed: {exc}"
             log.exception("%s: halt failed", self.name)
         halt_ms = (time.perf_counter() - t0) * 1000
-        op = "estop"
+        op, enc = "estop", _enc(query)
         try:
             if query.payload is not None and len(query.payload.to_bytes()):
-                op = m.decode(query.payload.to_bytes(), m.Command, _enc(query)).op
+                op = m.decode(query.payload.to_bytes(), m.Command, enc).op
         except RainbotError:
-            pass
+            pass  # a stop is a stop, whatever came with it
         ack = m.EStopAck(service=self.name, op=op, latched=self.estopped, halt_ms=halt_ms)
-        query.reply(self.keys.estop(self.name), m.encode(ack), encoding=m.MSGPACK)
+        query.reply(self.keys.estop(self.name), m.encode(ack, enc), encoding=enc)
         if self.actuator:
             self.latched_why = f"e-stop (op {op})"
             if self.latch_file is not None:  # after the ack: the fsync must not delay it
@@ -309,7 +311,15 @@ class Service:
         self.emit("estop", {"halt_ms": halt_ms}, op=op)
 
     def _on_state_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.state(self.name), m.encode(self.state()), encoding=m.MSGPACK)
+        enc = _enc(query)
+        query.reply(self.keys.state(self.name), m.encode(self.state(), enc), encoding=enc)
+
+    def _on_command_put(self, sample: zenoh.Sample) -> None:
+        """A put on a command key does nothing; say so, where the sender can watch, instead of ignoring it."""
+        verb = str(sample.key_expr).rsplit("/", 1)[-1]
+        self.emit("not_a_query", {"key": str(sample.key_expr),
+                                  "message": f"commands are queries: send {verb!r} as a get (zenoh get), "
+                                             "not a put; nothing was done"})
 
     def _on_command(self, query: zenoh.Query) -> None:
         enc = _enc(query)
@@ -465,7 +475,7 @@ class Service:
         deadline = time.monotonic() + 10
         while self.busy and time.monotonic() < deadline:  # let the aborted command unwind
             time.sleep(0.01)
-        self.reset_device()
+        did = self.reset_device()
         self.fault = None
         self._abort.clear()
         self._latched.clear()
@@ -473,8 +483,8 @@ class Service:
         if self.latch_file is not None:
             self.latch_file.clear()
         self.publish_state()
-        ctx.emit("reset")
-        return {"estopped": False}
+        ctx.emit("reset", did=did)
+        return {"estopped": False, "did": did}
 
     @command("describe", motion=False)
     def _describe(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
@@ -489,5 +499,6 @@ class Service:
 
 
 def _enc(query: zenoh.Query) -> str:
-    enc = str(query.encoding) if query.encoding is not None else ""
-    return m.JSON if enc.split(";")[0] in (m.JSON, "text/json") else m.MSGPACK
+    """The query's encoding, in which it is answered."""
+    raw = query.payload.to_bytes() if query.payload is not None else b""
+    return m.payload_encoding(raw, query.encoding)

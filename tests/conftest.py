@@ -42,16 +42,16 @@ class Procs:
         self.tmp = tmp
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, argv: list[str], name: str) -> subprocess.Popen:
+    def start(self, argv: list[str], name: str, **env_extra: str) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "ab")  # noqa: SIM115
-        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0", **env_extra)
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                              cwd=REPO)
         self.procs.append(p)
         return p
 
-    def rainbot(self, *args: str, name: str) -> subprocess.Popen:
-        return self.start([sys.executable, "-m", "rainbot", *args], name)
+    def rainbot(self, *args: str, name: str, **env_extra: str) -> subprocess.Popen:
+        return self.start([sys.executable, "-m", "rainbot", *args], name, **env_extra)
 
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text(errors="replace")

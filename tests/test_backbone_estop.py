@@ -123,3 +123,48 @@ def test_bad_inputs_get_named_errors_and_change_nothing(procs, bare_router, lab)
     with pytest.raises(BadInput, match=r"args.seconds: Input should be a (valid|finite) number"):
         lab.call("act1", "spin", seconds=float("nan"))
     assert lab.call("act1", "set", level=2)["level"] == 2  # still serving
+
+
+def _get(lab, key: str, payload: bytes | None, encoding: str | None = None) -> list:
+    """A raw query as a generic tool sends it: the payload's bytes, with or without a declared encoding."""
+    import zenoh
+
+    kw = {"payload": payload} if payload is not None else {}
+    if encoding is not None:
+        kw["encoding"] = encoding
+    return list(lab.session.get(key, timeout=5.0, target=zenoh.QueryTarget.ALL, **kw))
+
+
+def test_json_is_read_and_answered_in_json_whatever_the_declared_encoding(procs, bare_router, lab):
+    import json
+
+    import msgpack
+
+    path, _ = bare_router
+    start_actuators(procs, path, ["act1"])
+    wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
+    root = lab.keys.root
+    for enc in (None, "text/plain", "application/json"):  # zenoh-cli declares nothing
+        [r] = _get(lab, f"{root}/act1/cmd/set", b' {"op": "j1", "args": {"level": 3}}', enc)
+        assert json.loads(r.ok.payload.to_bytes())["result"]["level"] == 3 and "json" in str(r.ok.encoding)
+        [r] = _get(lab, f"{root}/act1/cmd/set", b'{"args": {"level": 30}}', enc)  # refused, in JSON, naming the field
+        assert json.loads(r.err.payload.to_bytes())["field"] == "args.level"
+        [r] = _get(lab, f"{root}/act1/state", b"{}", enc)
+        assert json.loads(r.ok.payload.to_bytes())["data"]["level"] == 3
+    [r] = _get(lab, f"{root}/act1/state", None)  # no payload: msgpack, as our own clients expect
+    assert msgpack.unpackb(r.ok.payload.to_bytes())["service"] == "act1"
+    [r] = _get(lab, f"{root}/act1/cmd/set", msgpack.packb({"args": {"level": 4}}))
+    assert msgpack.unpackb(r.ok.payload.to_bytes())["result"]["level"] == 4
+    [r] = _get(lab, f"{root}/act1/cmd/set", b"{not json")  # JSON-looking but broken: refused as JSON, no crash
+    assert "not valid JSON" in json.loads(r.err.payload.to_bytes())["message"]
+    [ack] = _get(lab, f"{root}/estop/act1", b'{"op": "stop-1"}')
+    assert json.loads(ack.ok.payload.to_bytes()) | {"op": "stop-1", "latched": True} == json.loads(
+        ack.ok.payload.to_bytes())
+    lab.reset("act1")
+
+    events: list = []
+    lab.subscribe(lab.keys.event("act1"), lambda _k, ev: events.append(ev))
+    lab.session.put(f"{root}/act1/cmd/set", b'{"args": {"level": 9}}')  # a put: commands are queries
+    wait_for(lambda: any(e["kind"] == "not_a_query" for e in events), 5, "the not_a_query event")
+    assert "commands are queries" in next(e for e in events if e["kind"] == "not_a_query")["data"]["message"]
+    assert lab.state("act1").data["level"] == 4  # nothing was done

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 import statistics
 import subprocess
 import sys
@@ -15,9 +16,9 @@ from rainbot.shared.config import load_config
 READINGS = {200.0: [199.1, 199.6, 200.3, 198.9], 500.0: [497.2, 498.8, 498.1], 1000.0: [995.0, 997.5]}
 
 
-def _calibrate(*args: str, cwd=None) -> subprocess.CompletedProcess:
+def _calibrate(*args: str, cwd=None, env=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rainbot", "calibrate", "gravimetric", *args], capture_output=True,
-                          text=True, timeout=300, stdin=subprocess.DEVNULL, cwd=cwd)
+                          text=True, timeout=300, stdin=subprocess.DEVNULL, cwd=cwd, env=env)
 
 
 def _write(path, rows, header="volume_ul,mass_mg"):
@@ -92,10 +93,13 @@ def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_pat
     sim_config(tmp_path / "run").save(bench)
     # x5: a press lasts as long as the pipette's process is scheduled, and a busy VM can deschedule it for
     # tens of ms; the balance weighs what was delivered, so the time scale sets how much that shows.
+    tmp = tmp_path / "tmp"  # the temporary folder the simulated bench uses, removed at the end
+    tmp.mkdir()
     out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3", "--time-scale", "5",
                      "--speed-error", "-0.05", "--out", str(tmp_path / "stats.csv"), "--config", str(bench),
-                     "--write-config")
+                     "--write-config", env=dict(os.environ, TMPDIR=str(tmp)))
     assert out.returncode == 0, out.stdout + out.stderr
+    assert list(tmp.iterdir()) == []
     stats = {float(r["nominal_ul"]): r for r in csv.DictReader((tmp_path / "stats.csv").read_text().splitlines())}
     for v in (500.0, 1000.0):
         assert int(stats[v]["n"]) == 3

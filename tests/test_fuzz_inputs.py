@@ -180,6 +180,7 @@ class FakeKlippy:
         pass
 
 
+@pytest.mark.slow  # each example waits out the driver's sync and line timeouts
 @FAST
 @given(st.binary(max_size=120))
 def test_whatever_klippy_answers_the_driver_returns_or_raises_a_device_error(answer):

@@ -127,6 +127,7 @@ def test_klipper_driver_over_pty_m400_and_mid_sequence_error(tmp_path):
         assert "G1 X5" not in pty.received  # the sequence stopped at the error
 
 
+@pytest.mark.slow
 def test_link_stays_in_step_through_a_slow_restart_and_a_timeout(tmp_path):
     """The scenario seen with real klippy paused 3 s after a restart: the old driver's fixed 2 s STATUS
     timeout left a late ok in the buffer, G28 'completed' in 0 ms, M114 found no position, and every
@@ -158,6 +159,7 @@ def test_link_stays_in_step_through_a_slow_restart_and_a_timeout(tmp_path):
         assert d.resyncs >= 3
 
 
+@pytest.mark.slow
 def test_sim_holds_a_g1_ok_while_a_second_of_motion_is_queued_and_a_pending_m400_ends_plain_at_m112(tmp_path):
     sim = bench_printer(tmp_path, 1.0, position=TOP)
     with pty_link(sim, tmp_path / "printer") as (d, _pty):

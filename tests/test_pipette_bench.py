@@ -165,7 +165,7 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     # Bad input and refusals switch no relay: the actuation count and every channel stay as they were.
     before = lab.state("pipette").data
     g.to_well("red", "A1", "bottom", offset=10)
-    lab.pipette.press(200)
+    attempts = lab.pipette.press(200)["attempts"]  # a press measured off is retracted and pressed again
     lab.pipette.release(source="red")
     g.to_well("red", "A1", "above")
     with pytest.raises(Refused, match="dispense first or force"):
@@ -181,7 +181,7 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     with pytest.raises(BadInput, match=r"args\.volume_ul"):
         lab.call("pipette", "press", volume_ul=float("nan"))
     after = lab.state("pipette").data
-    assert after["actuations"] == before["actuations"] + 2  # only the press and the release
+    assert after["actuations"] == before["actuations"] + 2 * attempts  # only the presses, retractions, release
     assert not any(after["relays"].values())
     held = lab.call("bench", "truth")["tip"]["liquid"]["red"]
     assert held == pytest.approx(200, rel=VOL_REL) and after["tip_liquid"] == "red"

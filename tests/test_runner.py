@@ -4,6 +4,7 @@ a SIGKILLed run resumed without repeating a transfer, and the RYB proof of conce
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -29,9 +30,13 @@ def _toml(steps: list[dict], name: str = "test") -> str:
     return "\n".join(out)
 
 
-def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rainbot", "run", *args], capture_output=True, text=True,
+def _svc(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", *args], capture_output=True, text=True,
                           timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return _svc("run", *args, timeout=timeout)
 
 
 def _records(path) -> list[dict]:
@@ -91,7 +96,10 @@ def test_dry_run_reports_each_problem_with_its_step_and_nothing_runs(tmp_path):
     assert "step 7 (transfer): [source_low] mix holds" in text  # the sensor vessel is empty: it would run dry
     assert "step 10 (transfer)" not in text  # the fourth and last tip
     assert "step 11 (transfer): [out_of_tips] out of tips" in text
-    assert "nothing runs" in text and "estimated duration" in text
+    assert "nothing runs" in text
+    bench_min, wall_min = re.search(r"estimated duration ([\d.]+) min of bench time .*this bench runs at x20: "
+                                    r"([\d.]+) min of wall time", text).groups()
+    assert float(wall_min) == pytest.approx(float(bench_min) / 20, abs=0.06)
     assert "plate:A1" in text  # volumes per vessel after the steps
 
     ok = tmp_path / "ok.toml"
@@ -107,10 +115,10 @@ def _start_run(procs, path, proto, log, *extra):
 
 
 def _ctl(path, verb) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rainbot", "run-ctl", verb, "-c", str(path)], capture_output=True,
-                          text=True, timeout=30, stdin=subprocess.DEVNULL)
+    return _svc("run-ctl", verb, "-c", str(path), timeout=30)
 
 
+@pytest.mark.slow
 def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_path):
     path, _ = router
     start_bench(procs, path, lab, services=ALL)
@@ -135,11 +143,15 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
     lab.estop()
     wait_for(lambda: lab.state("run").data["state"] == "waiting", 20, "waiting after the e-stop")
     assert "e-stop" in lab.state("run").data["message"]
-    assert _ctl(path, "resume").returncode == 0  # refused: still e-stopped
-    wait_for(lambda: "still e-stopped" in (lab.state("run").data["error"] or ""), 20, "resume refused")
-    for s in ("gantry", "pipette"):
-        lab.reset(s)
-    assert _ctl(path, "resume").returncode == 0
+    refused = _ctl(path, "resume")  # the devices are still latched: refused, with the reason, and nothing changes
+    assert refused.returncode == 2 and "gantry, pipette still latched" in refused.stderr, refused.stderr
+    assert lab.state("run").data["state"] == "waiting"
+    reset = _svc("reset", "all", "-c", str(path))
+    assert reset.returncode == 0, reset.stderr
+    assert "gantry     reset: printer restarted (FIRMWARE_RESTART); not homed" in reset.stdout, reset.stdout
+    assert "pipette    reset: every relay off" in reset.stdout and "sensor" not in reset.stdout  # only the latched
+    resumed = _ctl(path, "resume")
+    assert resumed.returncode == 0 and "state=resuming" in resumed.stdout, resumed.stdout  # the state it led to
     wait_for(lambda: lab.state("run").data["message"] == "check the plate", 120, "the pause step")
     assert lab.state("run").data["waiting_for_operator"]
     _ctl(path, "resume")
@@ -154,6 +166,7 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
         assert vols[f"plate:A{k}"]["red"] == pytest.approx(300, rel=VOL_REL), vols  # step 3 not doubled nor lost
 
 
+@pytest.mark.slow
 def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, tmp_path):
     path, _ = router
     start_bench(procs, path, lab, services=("gantry", "pipette"))
@@ -183,6 +196,7 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     assert state["contents"]["blue"]["blue"] == pytest.approx(vols["blue"]["blue"], rel=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.4, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router

@@ -11,6 +11,7 @@ from .conftest import wait_for
 from .test_pipette_bench import start_bench
 
 
+@pytest.mark.slow
 def test_measure_blank_dark_saturation_silence_and_bad_frames(procs, router, lab):
     path, cfg = router
     start_bench(procs, path, lab, services=("sensor",))

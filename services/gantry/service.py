@@ -105,10 +105,11 @@ class GantryService(Service):
         self.pos = frozen
         self.homed.clear()
 
-    def reset_device(self) -> None:
+    def reset_device(self) -> str:
         self.driver.firmware_restart(timeout=self.cfg.restart_timeout_s)
         self.homed.clear()
         self._check_setup()  # a restart reloads printer.cfg: someone may have fixed (or broken) it
+        return "printer restarted (FIRMWARE_RESTART); not homed: home before any move"
 
     def close(self) -> None:
         self.driver.close()

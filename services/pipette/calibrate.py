@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import tempfile
 from pathlib import Path
 
@@ -31,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replicates", type=int, default=10, help="with --simulate: dispenses per volume")
     p.add_argument("--time-scale", type=float, default=10.0, help="with --simulate: simulated seconds per second")
     p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
+    p.add_argument("--keep", metavar="DIR", help="with --simulate: keep the simulated bench's files (readings.csv, "
+                   "config, logs) in DIR; by default they go in a temporary folder removed at the end")
     p.add_argument("--speed-error", type=float, default=0.0,
                    help="with --simulate: the simulated plunger's speed error (fraction, e.g. -0.02)")
     p.set_defaults(func=cmd_gravimetric)
@@ -55,12 +58,17 @@ def cmd_gravimetric(args: argparse.Namespace) -> int:
         if args.replicates < 2:
             raise BadInput(f"--replicates: at least 2 are needed for a sample SD, got {args.replicates}",
                            field="replicates")
-        out_dir = Path(tempfile.mkdtemp(prefix="rainbot-gravimetric-"))
-        readings = simulate(out_dir, volumes, args.replicates, args.time_scale, args.seed, args.speed_error,
-                            calibration=cfg.pipette.calibration if cfg else None)
-        path = out_dir / "readings.csv"
-        g.write_readings(readings, path)
-        print(f"simulated bench: {len(readings)} dispenses weighed; readings in {path}")
+        with contextlib.ExitStack() as stack:
+            if args.keep:
+                out_dir = Path(args.keep)
+                out_dir.mkdir(parents=True, exist_ok=True)
+            else:
+                out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rainbot-gravimetric-")))
+            readings = simulate(out_dir, volumes, args.replicates, args.time_scale, args.seed, args.speed_error,
+                                calibration=cfg.pipette.calibration if cfg else None)
+            g.write_readings(readings, out_dir / "readings.csv")
+            where = f"readings in {out_dir / 'readings.csv'}" if args.keep else "(--keep DIR keeps the readings)"
+            print(f"simulated bench: {len(readings)} dispenses weighed {where}")
     else:
         readings = g.read_readings(args.readings)
     prior = cfg.pipette.calibration if cfg else []

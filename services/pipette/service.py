@@ -167,7 +167,7 @@ class PipetteService(Service):
             ctx.emit("press", volume_ul=args.volume_ul, pressed_ul=self.pressed_ul, on_time_s=actual,
                      attempt=attempt)
             if abs(self.pressed_ul - args.volume_ul) <= tol:
-                return self.state_data()
+                return {**self.state_data(), "attempts": attempt}
             self._retract_plunger(ctx)  # still above the liquid: undo it and press again
         raise DeviceError(f"press: {self.cfg.press_attempts} presses of {args.volume_ul:g} uL each measured more "
                           f"than {self.cfg.press_tolerance_pct:g} % off (last {self.last_actuation['actual_s']:.3f} s "
@@ -259,5 +259,6 @@ class PipetteService(Service):
             self.all_off = {"confirmed": False, "ms": (self.clock.now() - t0) * 1000, "error": exc.message}
         self.publish_state()
 
-    def reset_device(self) -> None:
-        self.board.all_off()
+    def reset_device(self) -> str:
+        self.board.all_off()  # raises, naming the relay, if the board's read-back says one is still on
+        return "every relay off; the tip and plunger as they were: check them before the next transfer"

@@ -169,11 +169,14 @@ def dry_run(proto: p.Protocol, deck: Deck, cfg: BenchConfig) -> DryRun:
     return out
 
 
-def describe(dry: DryRun, vessel: str) -> str:
+def describe(dry: DryRun, vessel: str, time_scale: float = 1.0) -> str:
     lines = [f"{'step':>4}  {'kind':13} {'est s':>7}  {'tips':>4}  what / {vessel} after"]
     for r in dry.rows:
         lines.append(f"{r.step:>4}  {r.kind:13} {r.seconds:7.0f}  {r.tips_used:>4}  {r.what}")
         lines.append(f"{'':34}{vessel}: {_fmt(r.vessel) or 'empty'}")
     tips = dry.rows[-1].tips_used if dry.rows else 0
-    lines.append(f"estimated duration {dry.seconds / 60:.1f} min; tips used {tips}")
+    when = f"estimated duration {dry.seconds / 60:.1f} min of bench time (a real bench's wall clock)"
+    if time_scale != 1.0:
+        when += f"; this bench runs at x{time_scale:g}: {dry.seconds / time_scale / 60:.1f} min of wall time"
+    lines.append(f"{when}; tips used {tips}")
     return "\n".join(lines)

@@ -63,6 +63,7 @@ class Runner(Service):
         return {"protocol": self.proto.name, "state": self.run_state, "step": self.step, "steps": n, "kind": kind,
                 "progress": round((self.step - 1 if self.run_state != "done" else n) / n, 4),
                 "paused": self.run_state == "paused", "waiting_for_operator": self.run_state == "waiting",
+                "pause_requested": self._pause_req.is_set(), "abort_requested": self._abort_req.is_set(),
                 "message": self.message, "error": self.error, "log": str(self.log.path)}
 
     def halt(self) -> None:
@@ -81,15 +82,28 @@ class Runner(Service):
         """Continue a paused run, or one waiting for the operator."""
         if self.run_state not in ("paused", "waiting") and not self._pause_req.is_set():
             raise Refused(f"nothing to resume: the run is {self.run_state}", code="not_paused")
+        latched = sorted(n for n, st in self.lab.status().items() if st is not None and st.actuator and st.estopped)
+        if latched:
+            raise Refused(f"{', '.join(latched)} still latched by the e-stop: reset first (rainbot-svc reset all), "
+                          "then resume", code="latched")
+        before = self.run_state
         self._pause_req.clear()
         self._go.set()
+        deadline = time.monotonic() + 2.0  # the run loop wakes within 0.2 s: answer with the state it took
+        while self.run_state == before and before in ("paused", "waiting") and time.monotonic() < deadline:
+            time.sleep(0.02)
         return self.state_data()
 
     @command("abort", NoArgs, motion=False)
     def abort(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Stop at the next step boundary (or now, if paused or waiting); the log stays resumable."""
+        if self.run_state in ("done", "aborted"):
+            raise Refused(f"the run is {self.run_state}", code="finished")
         self._abort_req.set()
         self._go.set()
+        deadline = time.monotonic() + 2.0  # paused or waiting, it ends now: answer with the state it took
+        while self.run_state in ("paused", "waiting") and time.monotonic() < deadline:
+            time.sleep(0.02)
         return self.state_data()
 
     def _set(self, state: str, message: str = "", error: str | None = None) -> None:
@@ -105,7 +119,10 @@ class Runner(Service):
         while not self._go.wait(0.2):
             if self._stop.is_set():  # the process is stopping (SIGTERM): the log stays resumable
                 return False
-        return not self._abort_req.is_set()
+        if self._abort_req.is_set():
+            return False
+        self._set("resuming", f"resumed: {message}")
+        return True
 
     # ----------------------------------------------------------------- the run
     def execute(self, resume: bool) -> int:
