@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
-from rainbot.shared.lab import Lab
 
 from rainbot.up import free_port
 from tests.conftest import Procs, wait_for

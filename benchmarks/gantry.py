@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainbot.lab import Lab
 from rainbot.services.bench.clock import Clock
 from rainbot.services.bench.klipper_pty import KlipperPty
 from rainbot.services.bench.klipper_sim import KlipperSim
@@ -38,7 +39,6 @@ from rainbot.services.bench.simconfig import sim_config
 from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.shared.errors import EStopped
 from rainbot.shared.kinematics import plan
-from rainbot.shared.lab import Lab
 
 from rainbot.up import free_port, port_open
 from tests.conftest import Procs, wait_for
@@ -63,9 +63,9 @@ def pty_throughput(n: int, tmp: Path) -> float:
         sim.close()
 
 
-def estop_trials(driver: str, trials: int, tmp: Path) -> dict:
+def estop_trials(driver: str, trials: int, tmp: Path, scale: float = SCALE) -> dict:
     port = free_port()
-    cfg = sim_config(tmp / driver / "run", router_port=port, time_scale=SCALE, services=["gantry"],
+    cfg = sim_config(tmp / driver / "run", router_port=port, time_scale=scale, services=["gantry"],
                      moonraker_port=free_port() if driver == "moonraker" else None)
     path = tmp / driver / "bench.toml"
     cfg.save(path)
@@ -127,7 +127,7 @@ def _smoothness(lab: Lab, cfg) -> tuple[float, float]:
     late0 = lab.call("bench", "truth")["printer_late_pieces"]
     t0 = time.perf_counter()
     lab.gantry.move_to(420, 420, 500, speed=50.0, direct=True)
-    ratio = (time.perf_counter() - t0) * SCALE / mv.duration
+    ratio = (time.perf_counter() - t0) * cfg.time_scale / mv.duration
     return ratio, mv.duration, lab.call("bench", "truth")["printer_late_pieces"] - late0
 
 
@@ -146,12 +146,15 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--lines", type=int, default=5000)
     ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--scale", type=float, default=SCALE,
+                    help="simulated seconds per wall second: at x20 a millisecond of scheduling delay is 20 ms of "
+                         "motion, so the look-ahead figure is closest to a real printer's at a low scale")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="rainbot-gantry-bench-"))
     lps = pty_throughput(a.lines, tmp)
     print(f"pty with ok handshake: {a.lines} lines, {lps:.0f} lines/s")
     for driver in ("klipper", "moonraker"):
-        r = estop_trials(driver, a.trials, tmp)
+        r = estop_trials(driver, a.trials, tmp, a.scale)
         h = r["halt"]
         print(f"[{driver}] e-stop arrival -> halt handed to the printer link, {len(h)} trials: p50 {_pct(h, 50):.3f} "
               f"ms, p99 {_pct(h, 99):.3f} ms, max {max(h):.3f} ms (goal p99 <= 5 ms)")

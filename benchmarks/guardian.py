@@ -24,8 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
+from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
-from rainbot.shared.lab import Lab
 
 from rainbot.up import Supervisor, free_port, simulated_bench
 

@@ -62,9 +62,9 @@ def operator_call(config: str | None, service: str, verb: str, absent: str, wait
     `wait`: seconds to wait for the run or campaign to be live first. A refusal raises (exit 2, with why)."""
     import time
 
+    from .lab import Lab
     from .shared.config import load_config
     from .shared.errors import NotAlive
-    from .shared.lab import Lab
 
     with Lab.connect(load_config(config)) as lab:
         deadline = time.monotonic() + max(0.0, wait)

@@ -20,14 +20,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .lab.engine import run_plan
     from .services.bench.simconfig import sim_config
-    from .services.ceid.campaign import HEADER, Campaign, CampaignSpec
+    from .services.ceid.campaign import HEADER, CampaignPlan, CampaignSpec
     from .up import free_port, simulated_bench
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "campaign.jsonl").unlink(missing_ok=True)  # a fresh campaign, not a resume
+    log = out / "campaign.jsonl"
+    log.unlink(missing_ok=True)  # a fresh campaign, not a resume
     cfg = sim_config(out / "run", router_port=free_port(), time_scale=args.time_scale, seed=args.seed)
     shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
     print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
@@ -36,14 +38,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
                             seed=args.seed, strategy=args.strategy)
-        camp = Campaign(lab, spec, out, echo=lambda s: print(s, flush=True))
+        camp = CampaignPlan(lab, spec, out)
         print(HEADER, flush=True)
-        camp.run()
+        # Unattended: a failure stops the campaign (its log resumable) instead of waiting for an operator.
+        run_plan(cfg, lab, camp, log, resume=False, subscribers=(_print_said,), wait_on_failure=False)
         csv_path, png = camp.write_results()
     best = camp.best
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
-    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {camp.log.path}")
+    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {log}")
     if rrd is not None:
         print(f"       twin recording {rrd} (open it: rerun {rrd}); raw bus messages {rrd.with_suffix('.jsonl')}")
     else:
@@ -51,6 +54,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"       services' logs {out / 'logs'}")
     print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
     return 0
+
+
+def _print_said(doc: dict) -> None:
+    """The campaign's own lines (the trial table), without the engine's progress bar."""
+    if doc["kind"] == "say":
+        print(doc["text"], flush=True)
 
 
 def _start_recorder(sup, lab, out: Path) -> Path | None:

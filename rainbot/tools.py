@@ -76,8 +76,8 @@ def _summary(data: dict) -> str:
 
 def _connect_within(config: str | None, seconds: float):
     """Lab.connect, retried while the router is not up yet (a bench starting) for up to `seconds`."""
+    from .lab import Lab
     from .shared.errors import NotAlive
-    from .shared.lab import Lab
 
     deadline = time.monotonic() + max(0.0, seconds)
     while True:
@@ -120,7 +120,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
-    from .shared.lab import Lab
+    from .lab import Lab
 
     with Lab.connect(args.config) as lab:
         res = lab.estop(timeout=args.timeout)
@@ -145,9 +145,9 @@ def cmd_estop(args: argparse.Namespace) -> int:
 
 
 def cmd_reset(args: argparse.Namespace) -> int:
+    from .lab import Lab
     from .shared.errors import BadInput, RainbotError
     from .shared.keys import check_name
-    from .shared.lab import Lab
 
     with Lab.connect(args.config) as lab:
         states = lab.status()

@@ -29,7 +29,7 @@ from .shared.config import BenchConfig, load_config
 from .shared.errors import RainbotError
 
 if TYPE_CHECKING:
-    from .shared.lab import Lab
+    from .lab import Lab
 
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0, 8.0)  # before the 1st, 2nd, ... restart
 START_LIMIT = (5, 60.0)  # at most this many restarts within this many seconds, then give up
@@ -211,7 +211,7 @@ def port_open(endpoint: str) -> Callable[[], bool]:
 
 def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool, router: bool = True) -> None:
     """Router, then the simulated bench (if sim), then each configured service, each waited for."""
-    from .shared.lab import Lab
+    from .lab import Lab
 
     if router:
         sup.start("router", ["router"], ready=port_open(cfg.router.listen[0]))
@@ -230,7 +230,7 @@ def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
                     **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
     """A whole simulated bench for a job (the demo, calibration, a test): cfg saved to out_dir/bench.toml,
     every process up and ready, logs in out_dir/logs; every process stopped by PID on the way out."""
-    from .shared.lab import Lab
+    from .lab import Lab
 
     path = out_dir / "bench.toml"
     cfg.save(path)
@@ -303,7 +303,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     stop_on_signals(done)
     try:
         bring_up(cfg, config_path, sup, sim=args.sim, router=not args.no_router)
-        from .shared.lab import Lab
+        from .lab import Lab
 
         with Lab.connect(cfg) as lab:
             sup.watch_health(lab)

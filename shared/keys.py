@@ -38,6 +38,10 @@ class Keys:
     def cmd(self, service: str, verb: str) -> str:
         return f"{self.root}/{check_name('service', service)}/cmd/{check_name('verb', verb)}"
 
+    def commands(self, service: str) -> str:
+        """Every command key of one service (its queryable, and the subscriber that answers puts)."""
+        return f"{self.root}/{check_name('service', service)}/cmd/*"
+
     def estop(self, service: str) -> str:
         return f"{self.root}/estop/{check_name('service', service)}"
 

@@ -101,6 +101,42 @@ class EStopAck(Message):
     halt_ms: float
 
 
+# Streams (puts), one schema per key: docs/keys.md.
+class GcodeLine(Message):
+    """`<cell>/gantry/gcode`: every G-code line sent to the printer and every response line."""
+
+    dir: Literal["tx", "rx"]
+    line: str
+
+
+class SensorReading(Message):
+    """`<cell>/sensor/reading`: one raw reading, at the sensor's own rate."""
+
+    sensor: str
+    seq: int
+    channels: list[str]
+    counts: list[int]
+    saturated: list[str]  # the channels at full scale
+
+
+class Observation(Message):
+    """`<cell>/ceid/observation`: one measured experiment of a campaign."""
+
+    trial: int
+    candidate: list[int]
+    value: float
+    best: float
+    spectrum: list[float]
+
+
+class Proposal(Message):
+    """`<cell>/ceid/proposal`: a batch a campaign proposes (approve mode: republished after each edit)."""
+
+    trial: int  # the first trial number the batch would take
+    batch: list[list[int]]
+    status: Literal["pending", "approved", "rejected", "auto"]
+
+
 M = TypeVar("M", bound=BaseModel)
 
 

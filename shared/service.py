@@ -103,7 +103,9 @@ class Service:
         self._latched = threading.Event()
         self._abort = threading.Event()
         self._stop = threading.Event()
-        self._state_dirty = threading.Event()
+        self._state_dirty = threading.Event()  # wakes the state loop: a publish is asked for, or the rate changed
+        self._publish_asked = False  # set by callbacks that must not block on a put (the e-stop's)
+        self._last_put = 0.0
         self._busy_verb: str | None = None
         self._seq = 0
         self._pub_lock = threading.Lock()
@@ -171,8 +173,14 @@ class Service:
             raise EStopped(f"{self.name}: stopped by e-stop")
 
     def publish_state(self) -> None:
-        self._state_dirty.set()
+        """Publish now (once), and let the state loop pick up a changed rate (moving: faster)."""
         self._put_state()
+        self._state_dirty.set()
+
+    def ask_publish(self) -> None:
+        """Publish soon, from the state loop (for callbacks that must not wait on the bus)."""
+        self._publish_asked = True
+        self._state_dirty.set()
 
     def state(self) -> m.State:
         with self._pub_lock:
@@ -210,8 +218,8 @@ class Service:
         self.make_safe()
         self.session = open_session(self.config.zenoh)
         s = self.session
-        self._declared.append(s.declare_queryable(f"{self.keys.root}/{self.name}/cmd/*", self._on_command))
-        self._declared.append(s.declare_subscriber(f"{self.keys.root}/{self.name}/cmd/*", self._on_command_put))
+        self._declared.append(s.declare_queryable(self.keys.commands(self.name), self._on_command))
+        self._declared.append(s.declare_subscriber(self.keys.commands(self.name), self._on_command_put))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
         for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state"), (self._monitor, "monitor")):
@@ -307,7 +315,7 @@ class Service:
             self.latched_why = f"e-stop (op {op})"
             if self.latch_file is not None:  # after the ack: the fsync must not delay it
                 self.latch_file.latch(self.latched_why)
-        self._state_dirty.set()
+        self.ask_publish()
         self.emit("estop", {"halt_ms": halt_ms}, op=op)
 
     def _on_state_query(self, query: zenoh.Query) -> None:
@@ -396,6 +404,7 @@ class Service:
     def _put_state(self) -> None:
         if self.session is None:
             return
+        self._last_put = time.monotonic()
         try:
             self.session.put(self.keys.state(self.name), m.encode(self.state()), encoding=m.MSGPACK)
         except Exception:
@@ -403,16 +412,17 @@ class Service:
                 log.exception("%s: state publish failed", self.name)
 
     def _state_loop(self) -> None:
-        last = 0.0
+        """At least min_state_hz (state_hz while moving), and whatever ask_publish asks; a state that
+        publish_state has just put is not put again."""
         while not self._stop.is_set():
             period = 1.0 / max(self.min_state_hz, self.state_hz())
-            dirty = self._state_dirty.wait(timeout=max(0.0, period - (time.monotonic() - last)))
+            self._state_dirty.wait(timeout=max(0.0, period - (time.monotonic() - self._last_put)))
             if self._stop.is_set():
                 return
             self._state_dirty.clear()
-            if dirty or time.monotonic() - last >= period:
+            if self._publish_asked or time.monotonic() - self._last_put >= period:
+                self._publish_asked = False
                 self._put_state()
-                last = time.monotonic()
 
     # ----------------------------------------------------------------- a device link lost, and back
     def link_lost(self, exc: RainbotError) -> None:

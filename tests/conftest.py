@@ -101,7 +101,7 @@ def bare_router(router):
 
 @pytest.fixture
 def lab(router):
-    from rainbot.shared.lab import Lab
+    from rainbot.lab import Lab
 
     path, _cfg = router
     with Lab.connect(path) as lab:

@@ -107,7 +107,8 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
     assert f"resumed with {len(before)} observations" in res.stdout
     after = [tuple(o["candidate"]) for o in observations()]
     assert after[:len(before)] == before and len(after) == 6 and len(set(after)) == 6
-    assert sum(1 for x in log.read_text().splitlines() if '"target"' in x) == 1  # the target was not re-made
+    records = [json.loads(x) for x in log.read_text().splitlines()]
+    assert sum(1 for r in records if r["kind"] == "target") == 1  # the target was not re-made
     with (out / "trajectory.csv").open() as fh:
         assert [int(r["trial"]) for r in csv.DictReader(fh)] == [1, 2, 3, 4, 5, 6]
     # The resumed process knew which tips the killed one had used: the tracking matches the world's racks.

@@ -66,6 +66,20 @@ def test_bad_tells_are_refused_and_change_nothing():
     assert len(opt.history) == 1
 
 
+def test_a_candidate_is_reported_against_the_constraint_it_breaks():
+    from rainbot.services.ceid.space import SpaceSpec
+
+    spec = SpaceSpec.model_validate({
+        "variables": [{"name": "a", "low": 0, "high": 5}, {"name": "b", "low": 0, "high": 5}],
+        "constraints": [{"coefficients": {"a": 1}, "op": "<=", "rhs": 3},
+                        {"coefficients": {"a": 1, "b": 1}, "op": "<=", "rhs": 4}]})
+    space = Space.from_spec(spec)
+    with pytest.raises(BadInput, match=r"violates constraints\[1\]: 1\*a \+ 1\*b = 6, must be <= 4"):
+        space.check((3, 3))  # a <= 3 holds: constraint 0 is not the one broken
+    with pytest.raises(BadInput, match=r"violates constraints\[0\]: 1\*a = 4"):
+        space.check((4, 0))
+
+
 def test_ceid_finds_optimum_with_physics_surrogate():
     """On an exactly Beer-Lambert world, the physics surrogate pins the optimum quickly."""
     sp = Space.load()
@@ -118,3 +132,15 @@ def test_pool_spaces_use_the_proportion_model_only_when_declared_a_mixture(tmp_p
     zero.write_text("a,b\n0,0\n1,1\n")
     with pytest.raises(BadInput, match="a mixture needs some liquid"):
         Space.pool(zero, mixture=True)
+
+
+def test_a_campaign_file_names_exactly_one_target(tmp_path):
+    from rainbot.services.ceid.campaign import load_campaign
+
+    for body in ("budget = 8\n", "target_formulation = [4, 3, 4, 2]\ntarget_spectrum = [0.1, 0.2]\n"):
+        f = tmp_path / "c.toml"
+        f.write_text(body)
+        with pytest.raises(BadInput, match="exactly one of target_formulation or target_spectrum"):
+            load_campaign(f)
+    f.write_text("target_formulation = [4, 3, 4, 2]\n")
+    assert load_campaign(f).target_formulation == [4, 3, 4, 2]

@@ -83,13 +83,14 @@ def test_any_stop_signal_to_up_stops_every_process_it_started(up_sim, sig):
 
 
 @pytest.mark.slow
-def test_sigterm_to_the_demo_stops_every_process_it_started(procs, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=["TERM", "INT", "HUP"])
+def test_any_stop_signal_to_the_demo_stops_every_process_it_started(procs, tmp_path, sig):
     demo = procs.rainbot("demo", "--out", str(tmp_path / "demo"), "--budget", "8", name="demo")
     wait_for(lambda: "  up: " in procs.log("demo") or demo.poll() is not None, 120, "the demo's bench up")
     assert demo.poll() is None, procs.log("demo")
     time.sleep(1.0)  # into the campaign
     pids = {m[1]: int(m[2]) for m in re.finditer(r"(\w+) \(pid (\d+)\)", procs.log("demo"))}
     assert {"router", "bench", "gantry", "pipette", "sensor"} <= set(pids)
-    demo.send_signal(signal.SIGTERM)
-    assert demo.wait(30) == 130  # interrupted, as Ctrl-C would
+    demo.send_signal(sig)
+    assert demo.wait(30) == 130  # interrupted, as Ctrl-C is
     assert [n for n, pid in pids.items() if _alive(pid)] == []

@@ -20,11 +20,13 @@ def test_demo_short_campaign(tmp_path):
     assert "best formulation" in r.stdout
     rows = list(csv.DictReader((out / "trajectory.csv").open()))
     assert len(rows) == 4
-    assert [float(x["best_so_far"]) for x in rows] == sorted((float(x["best_so_far"]) for x in rows), reverse=True)
+    values = [float(x["value"]) for x in rows]
+    assert [float(x["best_so_far"]) for x in rows] == [min(values[: i + 1]) for i in range(len(values))]
     assert (out / "best_so_far.png").stat().st_size > 1000
     log = (out / "campaign.jsonl").read_text().splitlines()
     assert sum('"observation"' in line for line in log) == 4
-    assert '"references"' in log[0] and '"target"' in log[1]
+    records = [json.loads(line) for line in log]
+    assert [r["kind"] for r in records[:5]] == ["start", "references", "done", "target", "done"]
     # The twin's recording: a Rerun file the rerun tool reads, with the campaign's values in it.
     rrd = out / "bench.rrd"
     assert "twin recording" in r.stdout and rrd.stat().st_size > 10_000

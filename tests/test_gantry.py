@@ -258,14 +258,15 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
     assert lab.call("bench", "truth")["position"] == pytest.approx([0, 0, 505])
     pos = lab.gantry.to_well("plate", "B3", "top")
     assert pos == pytest.approx([176.0, 313.0, 29.0])
+    wait_for(lambda: any(g.startswith("G1") for g in gcode[sent:]), 2, "a valid move seen on the bus")  # control
 
 
 @pytest.mark.parametrize("link", ["klipper", "moonraker"])
 def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
     """The stock printer.cfg (Z homes down with its probe, no override, no rainbot.cfg): the gantry says why
     (over Moonraker it can read the whole config and names each problem) and never homes."""
+    from rainbot.lab import Lab
     from rainbot.services.bench.simconfig import sim_config
-    from rainbot.shared.lab import Lab
 
     from rainbot.up import free_port, port_open
 

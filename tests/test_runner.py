@@ -139,7 +139,7 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
     assert _ctl(path, "resume").returncode == 0
 
     # An e-stop mid-transfer: the run waits for the operator; reset, resume: the transfer completes once.
-    wait_for(lambda: any(r.get("stage") == "aspirated" and r["step"] == 3 for r in _records(log)), 60, "step 3")
+    wait_for(lambda: any(r.get("stage") == "aspirated" and r["unit"] == "step 3" for r in _records(log)), 60, "step 3")
     lab.estop()
     wait_for(lambda: lab.state("run").data["state"] == "waiting", 20, "waiting after the e-stop")
     assert "e-stop" in lab.state("run").data["message"]
@@ -160,7 +160,7 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
     assert run.wait(timeout=60) == 3
     recs = _records(log)
     assert recs[-1]["kind"] == "finished" and recs[-1]["state"] == "aborted"
-    assert {r["step"] for r in recs if r["kind"] == "done"} == {1, 2, 3, 4, 5}
+    assert {r["unit"] for r in recs if r["kind"] == "done"} == {f"step {k}" for k in (1, 2, 3, 4, 5)}
     vols = lab.call("bench", "truth")["volumes"]
     for k in (1, 2, 3, 4):
         assert vols[f"plate:A{k}"]["red"] == pytest.approx(300, rel=VOL_REL), vols  # step 3 not doubled nor lost
@@ -176,18 +176,18 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     log = tmp_path / "run.jsonl"
     run = _start_run(procs, path, proto, log)
     # Killed between the two dispenses of step 2: half of it is in plate:B2 already.
-    wait_for(lambda: sum(1 for r in _records(log) if r.get("stage") == "dispensed" and r["step"] == 2) == 1, 120,
+    wait_for(lambda: sum(1 for r in _records(log) if r.get("stage") == "dispensed" and r["unit"] == "step 2") == 1, 120,
              "step 2 half done")
     run.send_signal(signal.SIGKILL)
     run.wait(timeout=10)
     wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
     out = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "resuming 'test': 1 of 3 steps done, step 2 interrupted" in out.stdout
+    assert "resuming 'test': 1 of 3 done, step 2 interrupted" in out.stdout
     vols = lab.call("bench", "truth")["volumes"]
     for k in (1, 2, 3):
         assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=VOL_REL), (vols, _records(log), out.stdout)
-    done = [r["step"] for r in _records(log) if r["kind"] == "done"]
+    done = [int(r["unit"].split()[1]) for r in _records(log) if r["kind"] == "done"]
     assert sorted(done) == [1, 2, 3] and len(done) == 3
     state = json.loads((tmp_path / "deck-state.json").read_text())
     assert set(state["used"]) == set(lab.call("bench", "truth")["used_tips"])  # tracking = the world's racks

@@ -4,6 +4,7 @@ simulated bench's truth)."""
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -208,7 +209,8 @@ def _kill_and_recover(sup, lab, path, name: str, latched: bool) -> None:
     assert lab.state(name).estopped is latched
     refused = _cli(path, "run-ctl", "resume")  # not while it is latched
     if latched:
-        assert refused.returncode != 0 or _run_state(lab).get("state") == "waiting"
+        assert refused.returncode == 2 and f"{name} still latched" in refused.stderr, refused.stderr
+        assert _run_state(lab).get("state") == "waiting"
         lab.reset(name)
         wait_for(lambda: _run_state(lab).get("state") == "waiting", 30, "still waiting")
         assert _cli(path, "run-ctl", "resume").returncode == 0
@@ -233,7 +235,7 @@ def test_a_protocol_run_survives_each_service_killed_mid_run_and_the_deck_stays_
     run = procs.rainbot("run", str(proto), "-c", str(path), "--log", str(log), name="run")
     records = lambda: [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []  # noqa: E731
     # The gantry, in the middle of the first transfer's moves.
-    wait_for(lambda: any(r.get("stage") == "tip" and r["step"] == 3 for r in records()), 60, "transfer started")
+    wait_for(lambda: any(r.get("stage") == "tip" and r["unit"] == "step 3" for r in records()), 60, "transfer started")
     wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 30, "gantry moving")
     _kill_and_recover(sup, lab, path, "gantry", latched=True)
     # The pipette, while it stirs.
@@ -245,7 +247,7 @@ def test_a_protocol_run_survives_each_service_killed_mid_run_and_the_deck_stays_
     time.sleep(0.3)
     _kill_and_recover(sup, lab, path, "sensor", latched=False)
     assert run.wait(timeout=240) == 0, (tmp_path / "run.log").read_text()[-3000:]
-    done = sorted(r["step"] for r in records() if r["kind"] == "done")
+    done = sorted(int(r["unit"].split()[1]) for r in records() if r["kind"] == "done")
     assert done == [1, 2, 3, 4, 5, 6]
     assert sum(1 for r in records() if r["kind"] == "result" and r["name"] == "m") == 1  # measured once
     truth = lab.call("bench", "truth")["volumes"]
@@ -258,12 +260,14 @@ def test_a_protocol_run_survives_each_service_killed_mid_run_and_the_deck_stays_
 
 
 @pytest.mark.slow
-def test_a_campaign_survives_a_killed_pipette_without_losing_or_repeating_an_experiment(supervised, tmp_path):
+def test_a_campaign_pauses_survives_a_killed_pipette_aborts_and_resumes_from_its_log(supervised, tmp_path):
+    """The same engine as a protocol run: run-ctl pause and resume, a failure that waits for the operator,
+    abort, and --resume LOG, with no experiment lost or repeated and the deck's tracking true."""
     import json
 
     sup, lab, path = supervised
     camp = tmp_path / "campaign.toml"
-    spec = {"target_formulation": [4, 3, 4, 2], "budget": 4, "batch": 2, "n_init": 2, "seed": 3, "readings": 3,
+    spec = {"target_formulation": [4, 3, 4, 2], "budget": 5, "batch": 2, "n_init": 2, "seed": 3, "readings": 3,
             "stir_s": 5.0, "rinse_ul": 1000.0}
     camp.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + "\n")
     out = tmp_path / "out"
@@ -275,22 +279,28 @@ def test_a_campaign_survives_a_killed_pipette_without_losing_or_repeating_an_exp
                            stdin=subprocess.DEVNULL)
     try:
         wait_for(lambda: len(obs()) >= 1, 240, "one observation")
+        assert _cli(path, "run-ctl", "pause").returncode == 0
+        wait_for(lambda: _run_state(lab).get("state") == "paused", 120, "paused at the next experiment")
+        n = len(obs())
+        time.sleep(1.0)
+        assert len(obs()) == n  # nothing runs while paused
+        resumed = _cli(path, "run-ctl", "resume")
+        assert resumed.returncode == 0 and re.search(r"state=(resuming|running)", resumed.stdout), resumed.stdout
         wait_for(lambda: lab.call("bench", "truth")["tip"] is not None, 60, "a transfer under way")
-        next(c for c in sup.children if c.name == "pipette").proc.kill()
-        output = run.communicate(timeout=120)[0]
+        _kill_and_recover(sup, lab, path, "pipette", latched=True)  # it waits for the operator, as a run does
+        assert _cli(path, "run-ctl", "abort").returncode == 0
+        output = run.communicate(timeout=240)[0]
     finally:
         run.kill()
-    assert run.returncode != 0 and "--resume" in output  # it stopped, and says how to go on
-    wait_for(lambda: "pipette" in lab.alive() and (st := lab.state("pipette")) is not None and st.estopped, 30,
-             "restarted latched")
-    lab.reset("pipette")
+    assert run.returncode == 3 and "--resume" in output, output  # aborted, and says how to go on
     before = [tuple(o["candidate"]) for o in obs()]
+    assert len(before) < 5
     res = subprocess.run([*args, "--resume", str(log)], capture_output=True, text=True, timeout=400,
                          stdin=subprocess.DEVNULL)
     assert res.returncode == 0, res.stdout + res.stderr
     after = obs()
     assert [tuple(o["candidate"]) for o in after][:len(before)] == before
-    assert [o["trial"] for o in after] == [1, 2, 3, 4] and len({tuple(o["candidate"]) for o in after}) == 4
+    assert [o["trial"] for o in after] == [1, 2, 3, 4, 5] and len({tuple(o["candidate"]) for o in after}) == 5
     truth = lab.call("bench", "truth")["volumes"]
     tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
     for well, contents in truth.items():  # the liquid the stop left in the tip was booked to the waste

@@ -13,8 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...shared.deck import Deck, Well
-from ..pipette.vessel import DRAIN_RESIDUAL_UL
 from .clock import Clock
+
+# The simulated vessel's physics: what its drain pump's intake cannot reach. The lab layer books the same
+# figure (lab/vessel.py) as a measured property of the real vessel; the simulator does not import it.
+DRAIN_DEAD_UL = 10.0
 
 DISPENSE_CV = 0.0025  # per-actuation volume error (published gravimetric CV 0.18-0.30 %)
 
@@ -144,7 +147,7 @@ class World:
                 dt = now - self._pump_t
                 if self._drain and dt > 0:
                     self._settle(vessel)
-                    vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_RESIDUAL_UL, self.pump_ul_s * dt)))
+                    vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_DEAD_UL, self.pump_ul_s * dt)))
                     self._disturb(vessel)
                 if self._rinse and dt > 0:
                     room = vessel.capacity_ul - vessel.volume_ul

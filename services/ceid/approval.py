@@ -24,12 +24,6 @@ class Edit(m.Args):
     candidate: list[int]
 
 
-class Proposal(m.Message):
-    trial: int  # the first trial number the batch would take
-    batch: list[list[int]]
-    status: str  # pending | approved | rejected | auto
-
-
 class Approval(Service):
     name = "ceid"
     actuator = False
@@ -49,7 +43,7 @@ class Approval(Service):
 
     def publish(self, status: str) -> None:
         if self.session is not None and self.pending is not None:
-            msg = Proposal(trial=self.trial, batch=[list(c) for c in self.pending], status=status)
+            msg = m.Proposal(trial=self.trial, batch=[list(c) for c in self.pending], status=status)
             self.session.put(self.keys.proposal(), m.encode(msg), encoding=m.MSGPACK)
         self.publish_state()
 

@@ -1,26 +1,28 @@
-"""A CEID campaign over the bus: prepare each formulation in the mixing vessel, measure, learn, repeat.
+"""A CEID campaign as an adaptive plan for the procedure engine (`lab/engine.py`): references, the target,
+then one unit per experiment (prepare the formulation, measure it, tell the optimiser), the next batch
+asked of the optimiser as the last one ends.
 
-Every observation is appended (and flushed to disk) to the campaign log before the next experiment
-starts, so `--resume LOG` continues without repeating one.
+Every observation is in the run log before the next experiment starts; the engine gives a campaign the
+same pause, resume, abort, waiting for the operator after a failure, and `--resume LOG` as a protocol run.
 """
 
 from __future__ import annotations
 
 import csv
+import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
+from ...lab import vessel
+from ...lab.engine import Document, Engine, Unit
 from ...shared import messages as m
 from ...shared.deck import Well
 from ...shared.errors import BadInput, Refused
-from ...shared.jsonlog import JsonLog
 from ...shared.model import Model, read_toml, validate
-from ..pipette import vessel
-from ..pipette.transfer import clear_cone
-from .approval import Proposal
 from .objectives import spectral_distance
 from .optimiser import WAVELENGTHS, Observation, Optimiser
 from .space import Space
@@ -53,6 +55,12 @@ class CampaignSpec(Model):
     readings: int = Field(5, ge=1, le=100)
     sensor: Literal["as7341", "gy33", "tcs34725"] | None = None  # default: the bench's default sensor
 
+    @model_validator(mode="after")
+    def _one_target(self) -> CampaignSpec:
+        if (self.target_formulation is None) == (self.target_spectrum is None):
+            raise ValueError("give exactly one of target_formulation or target_spectrum")
+        return self
+
 
 def load_campaign(path: str | Path) -> CampaignSpec:
     return validate(CampaignSpec, read_toml(path), str(path))
@@ -67,19 +75,19 @@ class Trial:
     spectrum: list[float]
 
 
-class Campaign:
-    def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, log_path: str | Path | None = None,
-                 echo: Any = print, gate: Any = None) -> None:
+class CampaignPlan:
+    def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, gate: Any = None) -> None:
         self.lab = lab
         self.spec = spec
+        self.name = "CEID campaign"
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.log = JsonLog(log_path or self.out / "campaign.jsonl")
         self.space = Space.load(spec.space)
-        self.echo = echo
         self.trials: list[Trial] = []
         self.gate = gate  # an Approval service in approve mode (started by the caller, given the optimiser)
         self.opt: Optimiser | None = None
+        self.engine: Engine | None = None
+        self.target: list[float] | None = spec.target_spectrum
         self._used_wells: set[str] = set()
         self.wavelengths: list[float] = list(WAVELENGTHS)  # replaced by the sensor's, once it has measured
         if spec.prepare == "wells":
@@ -89,7 +97,70 @@ class Campaign:
                                "no carriage_sensor)", field="prepare")
             deck.well(spec.plate)  # names the plate or raises
 
+    # ----------------------------------------------------------------- the plan protocol
+    def bind(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def header(self) -> Document:
+        return {"campaign": self.spec.model_dump(mode="json")}
+
+    def check_log(self, start: Document) -> None:
+        if "campaign" not in start:
+            raise BadInput("the run log is not a campaign's (a protocol run wrote it)", field="resume")
+
+    def size(self) -> int:
+        return self.spec.budget + 2  # references, target, experiments
+
+    def resume(self, records: list[Document]) -> None:
+        """The optimiser, the target and the trials so far, from the log."""
+        prior: list[Observation] = []
+        self._used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
+        for r in records:
+            if r["kind"] in ("references", "target") and "wavelengths" in r:
+                self.wavelengths = r["wavelengths"]
+            if r["kind"] == "target":
+                self.target = r["spectrum"]
+            elif r["kind"] == "observation":
+                prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
+        opt = self.optimiser()
+        opt.resume(prior)
+        for r in records:
+            if r["kind"] == "decision" and r["action"] == "rejected":
+                opt.exclude([tuple(c) for c in r["batch"]])
+        best = float("inf")
+        for i, o in enumerate(prior, start=1):
+            best = min(best, o.value)
+            self.trials.append(Trial(i, o.candidate, o.value, best, list(o.spectrum or ())))
+        if prior:
+            self._say(f"resumed with {len(prior)} observations")
+
+    def recovered(self, records: list[Document]) -> None:
+        """Nothing to rebuild: an experiment that failed is prepared afresh (a rinsed vessel, a new well)."""
+
+    def units(self) -> Iterator[Unit]:
+        yield Unit("references", "references", self.references)
+        yield Unit("target", "target", self._prepare_target)
+        opt = self.optimiser()
+        opt.wavelengths = list(self.wavelengths)
+        assert self.target is not None
+        opt.set_target(self.target)
+        while len(opt.history) < self.spec.budget:
+            batch = self._decide(opt, min(self.spec.batch, self.spec.budget - len(opt.history)))
+            if not batch:
+                return
+            for cand in batch:
+                trial = len(opt.history) + 1
+                yield Unit(f"trial {trial}", "experiment", functools.partial(self._experiment, trial, cand))
+
     # ----------------------------------------------------------------- bench steps
+    def _say(self, text: str) -> None:
+        if self.engine is not None:
+            self.engine.say(text)
+
+    def _record(self, doc: Document) -> None:
+        assert self.engine is not None
+        self.engine.record(doc)
+
     def _rinse(self) -> None:
         vessel.rinse(self.lab, self.spec.vessel, self.spec.rinse_ul)
 
@@ -115,7 +186,7 @@ class Campaign:
     def _measure(self, where: str, mixed: bool) -> list[float]:
         if self.spec.prepare == "wells":
             if mixed:
-                self.lab.sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out
+                self.engine.sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out (abortable)
             self._sensor_over(self.lab.deck.well(where))
         elif mixed:
             self.lab.pipette.stir("seconds", self.spec.stir_s)
@@ -130,7 +201,7 @@ class Campaign:
                 self.lab.transfer(liquid, where, units * self.spec.unit_ul)
         return self._measure(where, mixed=True), where
 
-    def references(self) -> str:
+    def references(self) -> None:
         """Dark and blank (clear water where formulations are made) before the first experiment."""
         if self.spec.prepare == "wells":
             where = self._next_well().ref
@@ -143,66 +214,31 @@ class Campaign:
         self.lab.sensor.dark(n=self.spec.readings, sensor=self.spec.sensor)
         blank = self.lab.sensor.blank(n=self.spec.readings, sensor=self.spec.sensor)
         self.wavelengths = list(blank["wavelengths"])
-        self.log.append({"kind": "references", "where": where, "wavelengths": self.wavelengths, "ts": m.utcnow()})
-        return where
+        self._record({"kind": "references", "where": where, "wavelengths": self.wavelengths})
 
-    # ----------------------------------------------------------------- the loop
-    def run(self) -> list[Trial]:
-        spec = self.spec
-        records = self.log.read()
-        target = spec.target_spectrum
-        prior: list[Observation] = []
-        self._used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
-        for r in records:
-            if r["kind"] in ("references", "target") and "wavelengths" in r:
-                self.wavelengths = r["wavelengths"]
-            if r["kind"] == "target":
-                target = r["spectrum"]
-            elif r["kind"] == "observation":
-                prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
-        self.lab.gantry.home()
-        cleared = clear_cone(self.lab)  # a stopped campaign may have left a tip on the cone (booked to waste)
-        if cleared is not None:
-            self.echo(f"a tip was left on the cone: cleared into the waste ({cleared.ul:g} uL)")
-        if not any(r["kind"] == "references" for r in records):
-            self.references()
-        if target is None:
-            if spec.target_formulation is None:
-                raise ValueError("campaign needs target_spectrum or target_formulation")
-            self.echo(f"preparing the target {tuple(spec.target_formulation)}")
-            target, where = self.prepare_and_measure(tuple(spec.target_formulation))
-            self.log.append({"kind": "target", "candidate": spec.target_formulation, "spectrum": target,
-                             "wavelengths": self.wavelengths, "where": where, "ts": m.utcnow()})
+    def _prepare_target(self) -> None:
+        if self.target is not None:  # given as a spectrum: nothing to prepare
+            return
+        assert self.spec.target_formulation is not None  # CampaignSpec requires one of the two targets
+        self._say(f"preparing the target {tuple(self.spec.target_formulation)}")
+        self.target, where = self.prepare_and_measure(tuple(self.spec.target_formulation))
+        self._record({"kind": "target", "candidate": self.spec.target_formulation, "spectrum": self.target,
+                      "wavelengths": self.wavelengths, "where": where})
+
+    def _experiment(self, trial: int, cand: tuple[int, ...]) -> None:
         opt = self.optimiser()
-        opt.wavelengths = list(self.wavelengths)
-        opt.set_target(target)
-        opt.resume(prior)
-        for r in records:
-            if r["kind"] == "decision" and r["action"] == "rejected":
-                opt.exclude([tuple(c) for c in r["batch"]])
-        best = float("inf")
-        for i, o in enumerate(prior, start=1):
-            best = min(best, o.value)
-            self.trials.append(Trial(i, o.candidate, o.value, best, list(o.spectrum or ())))
-        if prior:
-            self.echo(f"resumed with {len(prior)} observations from {self.log.path}")
-        while len(opt.history) < spec.budget:
-            batch = self._decide(opt, min(spec.batch, spec.budget - len(opt.history)))
-            if not batch:
-                break
-            for cand in batch:
-                s, where = self.prepare_and_measure(cand)
-                value = spectral_distance(spec.objective, self.wavelengths, s, target)
-                opt.tell(cand, value, s)
-                best = min(best, value)
-                t = Trial(len(opt.history), cand, value, best, s)
-                self.trials.append(t)
-                self.log.append({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
-                                 "spectrum": s, "where": where, "ts": m.utcnow()})
-                self.lab.put(self.lab.keys.observation(), ObservationMsg(trial=t.trial, candidate=list(cand),
-                                                                        value=value, best=best, spectrum=s))
-                self.echo(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
-        return self.trials
+        assert self.target is not None
+        s, where = self.prepare_and_measure(cand)
+        value = spectral_distance(self.spec.objective, self.wavelengths, s, self.target)
+        opt.tell(cand, value, s)
+        best = min([t.value for t in self.trials] + [value])
+        t = Trial(trial, cand, value, best, s)
+        self.trials.append(t)
+        self._record({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
+                      "spectrum": s, "where": where})
+        self.lab.put(self.lab.keys.observation(), m.Observation(trial=t.trial, candidate=list(cand), value=value,
+                                                                best=best, spectrum=s))
+        self._say(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
 
     def optimiser(self) -> Optimiser:
         """The campaign's optimiser (made once; an Approval gate checks edits against it)."""
@@ -218,21 +254,22 @@ class Campaign:
             if not batch:
                 return []
             if self.gate is None:
-                self.lab.put(self.lab.keys.proposal(), Proposal(batch=[list(b) for b in batch], trial=trial,
+                self.lab.put(self.lab.keys.proposal(), m.Proposal(batch=[list(b) for b in batch], trial=trial,
                                                                status="auto"))
                 return batch
-            self.echo(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
+            self._say(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
                       + "  ".join("/".join(map(str, c)) for c in batch)
                       + "  (rainbot-svc ceid approve | edit | reject)")
             action, decided = self.gate.propose(trial, batch)
-            self.log.append({"kind": "decision", "trial": trial, "action": action, "proposed": [list(c) for c in batch],
-                             "batch": [list(c) for c in decided], "ts": m.utcnow()})
-            self.echo(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
+            self._record({"kind": "decision", "trial": trial, "action": action,
+                          "proposed": [list(c) for c in batch], "batch": [list(c) for c in decided]})
+            self._say(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
                                        if decided != batch and action == "approved" else ""))
             if action == "approved":
                 return decided
             opt.exclude(decided)
 
+    # ----------------------------------------------------------------- results
     @property
     def best(self) -> Trial:
         return min(self.trials, key=lambda t: t.value)
@@ -262,14 +299,6 @@ class Campaign:
         fig.savefig(png, dpi=120)
         plt.close(fig)
         return csv_path, png
-
-
-class ObservationMsg(m.Message):
-    trial: int
-    candidate: list[int]
-    value: float
-    best: float
-    spectrum: list[float]
 
 
 HEADER = "trial  vR  vY  vB  vW   value    best"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -63,30 +64,32 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from ...shared.errors import RainbotError
-    from ...shared.lab import Lab
-    from .campaign import HEADER, Campaign, load_campaign
+    from ...lab import Lab
+    from ...lab.engine import Terminal, run_plan
+    from .campaign import HEADER, CampaignPlan, load_campaign
 
     spec = load_campaign(args.campaign)
+    log_path = Path(args.resume) if args.resume else Path(args.out) / "campaign.jsonl"
     with Lab.connect(args.config) as lab:
-        camp = Campaign(lab, spec, args.out, log_path=args.resume)
+        plan = CampaignPlan(lab, spec, args.out)
         if spec.mode == "approve":
             from .approval import Approval
 
-            camp.gate = Approval(lab.config, camp.optimiser())
-            camp.gate.start()
+            plan.gate = Approval(lab.config, plan.optimiser())
+            plan.gate.start()
         try:
-            print(HEADER)
-            camp.run()
-        except RainbotError as exc:  # the log holds every observation so far: say how to go on
-            raise type(exc)(f"{exc}\ncampaign stopped after {len(camp.trials)} observations; fix the cause, then "
-                            f"continue with: rainbot-svc ceid campaign {args.campaign} --resume {camp.log.path}",
-                            code=exc.code, field=exc.field) from exc
+            print(HEADER, flush=True)
+            state = run_plan(lab.config, lab, plan, log_path, bool(args.resume), subscribers=(Terminal(),))
         finally:
-            if camp.gate is not None:
-                camp.gate.stop()
-        csv_path, png = camp.write_results()
-    best = camp.best
+            if plan.gate is not None:
+                plan.gate.stop()
+        if plan.trials:
+            csv_path, png = plan.write_results()
+    if state != "done":
+        print(f"campaign {state} after {len(plan.trials)} observations; continue with: rainbot-svc ceid campaign "
+              f"{args.campaign} --resume {log_path}", flush=True)
+        return 3
+    best = plan.best
     print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
     return 0
 

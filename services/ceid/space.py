@@ -34,6 +34,14 @@ class Constraint(Model):
     op: Literal["<=", ">=", "=="]
     rhs: float
 
+    def lhs(self, names: list[str], values: np.ndarray) -> np.ndarray:
+        """The weighted sum, per row of `values` (columns in `names` order)."""
+        return sum(values[..., names.index(n)] * w for n, w in self.coefficients.items())
+
+    def holds(self, lhs: np.ndarray) -> np.ndarray:
+        eps = 1e-9
+        return {"<=": lhs <= self.rhs + eps, ">=": lhs >= self.rhs - eps, "==": np.abs(lhs - self.rhs) < eps}[self.op]
+
 
 class SpaceSpec(Model):
     variables: list[Variable] = Field(min_length=1)
@@ -78,8 +86,7 @@ class Space:
             if unknown:
                 raise BadInput(f"{source}: constraints[{i}] names unknown variables {sorted(unknown)}",
                                field=f"constraints[{i}]")
-            lhs = sum(grid[:, names.index(n)] * w for n, w in c.coefficients.items())
-            ok &= {"<=": lhs <= c.rhs + 1e-9, ">=": lhs >= c.rhs - 1e-9, "==": np.abs(lhs - c.rhs) < 1e-9}[c.op]
+            ok &= c.holds(c.lhs(names, grid))
         return cls(names, grid[ok], spec)
 
     @classmethod
@@ -121,10 +128,11 @@ class Space:
                 if not v.low <= x <= v.high:
                     raise BadInput(f"{where}: {v.name}={x} is outside {v.low}..{v.high}", field=where)
             for i, con in enumerate(self.spec.constraints):
-                lhs = sum(c[self.names.index(n)] * w for n, w in con.coefficients.items())
-                terms = " + ".join(f"{w:g}*{n}" for n, w in con.coefficients.items())
-                raise BadInput(f"{where}: violates constraints[{i}]: {terms} = {lhs:g}, must be {con.op} {con.rhs:g}",
-                               field=where)
+                lhs = float(con.lhs(self.names, np.array(c)))
+                if not con.holds(np.array(lhs)):
+                    terms = " + ".join(f"{w:g}*{n}" for n, w in con.coefficients.items())
+                    raise BadInput(f"{where}: violates constraints[{i}]: {terms} = {lhs:g}, must be {con.op} "
+                                   f"{con.rhs:g}", field=where)
         raise BadInput(f"{where}: {c} is not in the candidate pool", field=where)
 
 

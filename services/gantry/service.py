@@ -166,8 +166,8 @@ class GantryService(Service):
 
     def _traffic(self, direction: str, line: str) -> None:
         if self.session is not None:
-            msg = {"v": m.SCHEMA_VERSION, "ts": m.utcnow(), "dir": direction, "line": line}
-            self.session.put(self.keys.gcode(), m.msgpack.packb(msg), encoding=m.MSGPACK)
+            msg = m.GcodeLine(dir=direction, line=line)
+            self.session.put(self.keys.gcode(), m.encode(msg), encoding=m.MSGPACK)
 
     # ----------------------------------------------------------------- checks (before any byte is sent)
     def _check_speed(self, speed: float | None, field: str = "args.speed") -> float:

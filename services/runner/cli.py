@@ -48,6 +48,7 @@ def resolve_protocol(name: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from ...shared.clock import Clock
     from ...shared.config import load_config
     from ...shared.deck import load_deck
     from . import plan
@@ -60,7 +61,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     dry = plan.dry_run(proto, deck, cfg)
     if args.dry_run or (dry.problems and not args.resume):
         print(f"{proto.name}: {len(proto.steps)} steps (dry run against {cfg.deck})")
-        print(plan.describe(dry, proto.vessel, cfg.time_scale))
+        print(plan.describe(dry, proto.vessel, Clock.of(cfg)))
         for prob in dry.problems:
             print(f"PROBLEM {prob}")
         if dry.problems:
@@ -75,16 +76,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
-    from ...shared.lab import Lab
-    from .runner import Runner, echo_stdout
+    from ...lab import Lab
+    from ...lab.engine import Terminal, run_plan
+    from .runner import ProtocolPlan, RybVerdict, exit_code
 
+    terminal = Terminal()
+    verdict = RybVerdict(proto.ryb_tolerance_pp, say=lambda text: terminal({"kind": "say", "text": text}))
     with Lab.connect(cfg) as lab:
-        runner = Runner(cfg, lab, proto, digest, log_path, echo=echo_stdout)
-        runner.start()
-        try:
-            return runner.execute(resume)
-        finally:
-            runner.stop()
+        state = run_plan(cfg, lab, ProtocolPlan(cfg, lab, proto, digest), log_path, resume,
+                         subscribers=(terminal, verdict))
+    return exit_code(state, verdict)
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:

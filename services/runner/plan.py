@@ -10,11 +10,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ...lab.transfer import SETTLE_S, book_part, check_transfer
+from ...lab.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, pumped_vessel
+from ...shared.clock import Clock
 from ...shared.config import BenchConfig
 from ...shared.deck import Deck, Well
 from ...shared.errors import RainbotError, Refused
-from ..pipette.transfer import SETTLE_S, book_part, check_transfer
-from ..pipette.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, pumped_vessel
 from . import protocol as p
 
 BLANK_DYE_TRACE = 0.001  # a rinse leaves traces; a thousandth of the volume is optically nothing
@@ -169,14 +170,14 @@ def dry_run(proto: p.Protocol, deck: Deck, cfg: BenchConfig) -> DryRun:
     return out
 
 
-def describe(dry: DryRun, vessel: str, time_scale: float = 1.0) -> str:
+def describe(dry: DryRun, vessel: str, clock: Clock | None = None) -> str:
     lines = [f"{'step':>4}  {'kind':13} {'est s':>7}  {'tips':>4}  what / {vessel} after"]
     for r in dry.rows:
         lines.append(f"{r.step:>4}  {r.kind:13} {r.seconds:7.0f}  {r.tips_used:>4}  {r.what}")
         lines.append(f"{'':34}{vessel}: {_fmt(r.vessel) or 'empty'}")
     tips = dry.rows[-1].tips_used if dry.rows else 0
     when = f"estimated duration {dry.seconds / 60:.1f} min of bench time (a real bench's wall clock)"
-    if time_scale != 1.0:
-        when += f"; this bench runs at x{time_scale:g}: {dry.seconds / time_scale / 60:.1f} min of wall time"
+    if clock is not None and clock.scale != 1.0:
+        when += f"; this bench runs at x{clock.scale:g}: {clock.wall(dry.seconds) / 60:.1f} min of wall time"
     lines.append(f"{when}; tips used {tips}")
     return "\n".join(lines)

@@ -148,9 +148,9 @@ class SensorService(Service):
             self.readings[name].append((time.monotonic(), r))
             self._cond.notify_all()
         if self.session is not None:
-            msg = {"v": m.SCHEMA_VERSION, "ts": m.utcnow(), "sensor": name, "seq": r.seq,
-                   "channels": list(r.channels), "counts": list(r.counts), "saturated": r.saturated}
-            self.session.put(self.keys.sensor_reading(), m.msgpack.packb(msg), encoding=m.MSGPACK)
+            msg = m.SensorReading(sensor=name, seq=r.seq, channels=list(r.channels), counts=list(r.counts),
+                                  saturated=r.saturated)
+            self.session.put(self.keys.sensor_reading(), m.encode(msg), encoding=m.MSGPACK)
 
     # ----------------------------------------------------------------- measuring
     def _pick(self, sensor: str | None) -> str:
@@ -164,7 +164,7 @@ class SensorService(Service):
     def collect(self, name: str, n: int) -> list[Reading]:
         """The next n readings of one sensor that start after this call (fresh light, not a cached one)."""
         t0 = time.monotonic()
-        per = 0.3 / self.config.time_scale
+        per = self.clock.wall(0.3)
         deadline = t0 + self.cfg.timeout_s + n * max(per, 0.1) * 2  # a simulated sensor streams <= 20 Hz
         d = self.drivers[name]
         with self._cond:

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from ...shared.deck import Well
-from ...shared.errors import Refused
-from .relay import MIN_ON_S
+from ..services.pipette.relay import MIN_ON_S
+from ..shared.deck import Well
+from ..shared.errors import Refused
 
 DRAIN_S = 2.0  # drain pump on-time: empties the vessel to its residual
 DRAIN_RESIDUAL_UL = 10.0  # what the drain cannot reach

@@ -6,8 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ...shared.deck import Deck, Well
-from ...shared.errors import BadInput, Refused
+from ..shared.deck import Deck, Well
+from ..shared.errors import BadInput, Refused
 
 SUBMERGE_MM = 2.0  # the tip end stays this far below the surface after drawing
 BOTTOM_GAP_MM = 0.5  # never press the tip onto a vessel's bottom

@@ -18,12 +18,13 @@ from typing import Any
 
 import zenoh
 
-from . import messages as m
-from .bus import open_session
-from .config import BenchConfig, load_config
-from .errors import CommandTimeout, NotAlive, RainbotError, error_for
-from .keys import Keys
-from .registry import is_actuator, service_info
+from ..shared import messages as m
+from ..shared.bus import open_session
+from ..shared.clock import Clock
+from ..shared.config import BenchConfig, load_config
+from ..shared.errors import CommandTimeout, NotAlive, RainbotError, error_for
+from ..shared.keys import Keys
+from ..shared.registry import is_actuator, service_info
 
 
 @dataclass
@@ -50,6 +51,7 @@ class EStopResult:
 class Lab:
     def __init__(self, config: BenchConfig, session: zenoh.Session, *, own_session: bool = True) -> None:
         self.config = config
+        self.clock = Clock.of(config)
         self.keys = Keys(config.cell)
         self.session = session
         self._own = own_session
@@ -90,7 +92,7 @@ class Lab:
     @property
     def deck(self):  # -> Deck
         if self._deck is None:
-            from .deck import load_deck
+            from ..shared.deck import load_deck
 
             cfg = self.config
             self._deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
@@ -138,7 +140,7 @@ class Lab:
     def status(self) -> dict[str, m.State | None]:
         """Every live service with its current state (None if it did not answer)."""
         states: dict[str, m.State | None] = dict.fromkeys(sorted(self.alive()))
-        for reply in self.session.get(f"{self.keys.root}/*/state", timeout=1.0, target=zenoh.QueryTarget.ALL):
+        for reply in self.session.get(self.keys.all_states, timeout=1.0, target=zenoh.QueryTarget.ALL):
             if reply.ok is not None:
                 st = m.decode(reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
                 if st.service in states:
@@ -201,12 +203,12 @@ class Lab:
         self.session.put(key, m.encode(msg), encoding=m.MSGPACK)
 
     def sleep(self, seconds: float) -> None:
-        """Wait `seconds` of bench time (scaled on a simulated bench)."""
-        time.sleep(seconds / self.config.time_scale)
+        """Wait `seconds` of bench time (the bench's clock: faster on a simulated bench)."""
+        self.clock.sleep(seconds)
 
     # ----------------------------------------------------------------- composite operations
     def transfer(self, source: str, destination: str, volume_ul: float, on_stage: Any = None) -> dict[str, Any]:
-        """Move `volume_ul` from one vessel/well to another with a fresh tip (see pipette.transfer)."""
-        from ..services.pipette.transfer import transfer
+        """Move `volume_ul` from one vessel/well to another with a fresh tip (see lab/transfer.py)."""
+        from .transfer import transfer
 
         return transfer(self, source, destination, volume_ul, on_stage)
