@@ -35,6 +35,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp())
     port = free_port()
     cfg = sim_config(tmp / "run", router_port=port)
+    cfg.services = []  # only the three test actuators: a declared service that is down would fail the e-stop
     path = tmp / "bench.toml"
     cfg.save(path)
     procs = Procs(tmp)

@@ -10,6 +10,7 @@ from pydantic import Field, field_validator, model_validator
 
 from .keys import check_name
 from .model import Model, read_toml, validate
+from .vocab import SensorName
 
 
 class ZenohConfig(Model):
@@ -148,7 +149,7 @@ class SensorConfig(Model):
     gy33_port: str | None = None  # GY-33 module over UART
     gy33_integration_ms: float = 100.0
     tcs34725_i2c_bus: int | None = Field(None, ge=0)  # a bare TCS34725 on /dev/i2c-N
-    default: Literal["as7341", "gy33", "tcs34725"] = "as7341"
+    default: SensorName = "as7341"
     normalisation: Literal["blank", "max", "sum", "l2", "clear"] = "blank"
     references: str = "sensor-refs.json"  # blank and dark references, beside the bench config
     readings: int = Field(5, ge=1, le=100)

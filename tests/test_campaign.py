@@ -154,3 +154,18 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
     assert all(0 < r["value"] < 1 for r in obs)
     blank_like = [v for v in next(r for r in log if r["kind"] == "target")["spectrum"]]
     assert max(blank_like) < 0.9  # the sensor read the dyed well, not the blank or thin air
+
+
+@pytest.mark.slow
+def test_a_campaign_stops_early_at_a_good_enough_distance_and_says_why(procs, router, lab, tmp_path):
+    path = _fast(router)
+    start_bench(procs, path, lab, services=ALL)
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign",
+                          _campaign_file(tmp_path, budget=8, batch=2, n_init=2, stop_at=10.0), "-c", str(path),
+                          "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "stopped early after 2 experiments: the best distance" in res.stdout
+    records = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
+    assert [r["trials"] for r in records if r["kind"] == "stopped_early"] == [2]
+    assert sum(1 for r in records if r["kind"] == "observation") == 2

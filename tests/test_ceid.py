@@ -100,6 +100,31 @@ def test_ceid_finds_optimum_with_physics_surrogate():
     assert opt.best.candidate == (4, 3, 4, 2)
 
 
+def test_the_optimistic_gain_says_when_no_candidate_left_can_beat_the_best():
+    """The early stop's signal: unknown during the initial design, large while the optimum is not yet
+    found, within the noise once it is (on an exactly Beer-Lambert world with 0.002 measurement noise)."""
+    sp = Space.load()
+    rng = np.random.default_rng(0)
+    basis = rng.uniform(0.05, 1.5, size=(4, 8))
+    basis[3] = 0.0
+
+    def spectrum(x):
+        return 10 ** -((np.array(x, float) / sum(x)) @ basis)
+
+    target = spectrum((4, 3, 4, 2))
+    opt = Optimiser(sp, "ceid", seed=1, target=target.tolist())
+    gains = []
+    while len(opt.history) < 24:
+        gains.append(opt.optimistic_gain())
+        for c in opt.ask(4):
+            s = spectrum(c) + rng.normal(0, 0.002, 8)
+            opt.tell(c, float(np.abs(s - target).max()), s.tolist())
+    assert gains[:2] == [None, None]  # the initial design: no model yet
+    assert gains[2] > 0.01  # the optimum not yet measured: the model sees room
+    assert opt.best.candidate == (4, 3, 4, 2)
+    assert opt.optimistic_gain() < 0.01  # found: nothing left can beat it by more than a few noise SDs
+
+
 def test_suggest_cli_initial_design_then_resume(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "rainbot", "ceid", "suggest", *a],  # noqa: E731
                                     capture_output=True, text=True, timeout=60)

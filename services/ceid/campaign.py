@@ -23,6 +23,7 @@ from ...shared import messages as m
 from ...shared.deck import Well
 from ...shared.errors import BadInput, Refused
 from ...shared.model import Model, read_toml, validate
+from ...shared.vocab import SensorName
 from .objectives import spectral_distance
 from .optimiser import WAVELENGTHS, Observation, Optimiser
 from .space import Space
@@ -53,7 +54,12 @@ class CampaignSpec(Model):
     rinse_ul: float = Field(1500.0, ge=0)
     stir_s: float = Field(10.0, ge=0)
     readings: int = Field(5, ge=1, le=100)
-    sensor: Literal["as7341", "gy33", "tcs34725"] | None = None  # default: the bench's default sensor
+    sensor: SensorName | None = None  # default: the bench's default sensor
+    # Stopping before the budget is spent: a good-enough distance, or the model's own estimate that no
+    # candidate left can beat the best by more than the measurement noise (the objective's units).
+    stop_at: float | None = Field(None, ge=0, description="stop once the best distance is at or below this")
+    stop_noise: float | None = Field(None, gt=0, description="stop once no candidate left may beat the best by "
+                                     "more than this, by the model's optimistic bound (mean - 2 sd)")
 
     @model_validator(mode="after")
     def _one_target(self) -> CampaignSpec:
@@ -88,6 +94,7 @@ class CampaignPlan:
         self.opt: Optimiser | None = None
         self.engine: Engine | None = None
         self.target: list[float] | None = spec.target_spectrum
+        self.stopped_early: str | None = None  # why the campaign ended before its budget
         self._used_wells: set[str] = set()
         self.wavelengths: list[float] = list(WAVELENGTHS)  # replaced by the sensor's, once it has measured
         if spec.prepare == "wells":
@@ -145,12 +152,31 @@ class CampaignPlan:
         assert self.target is not None
         opt.set_target(self.target)
         while len(opt.history) < self.spec.budget:
+            self.stopped_early = self._stop_reason(opt)
+            if self.stopped_early:
+                self._record({"kind": "stopped_early", "reason": self.stopped_early, "trials": len(opt.history)})
+                self._say(f"stopped early after {len(opt.history)} experiments: {self.stopped_early}")
+                return
             batch = self._decide(opt, min(self.spec.batch, self.spec.budget - len(opt.history)))
             if not batch:
                 return
             for cand in batch:
                 trial = len(opt.history) + 1
                 yield Unit(f"trial {trial}", "experiment", functools.partial(self._experiment, trial, cand))
+
+    def _stop_reason(self, opt: Optimiser) -> str | None:
+        """Why the campaign may stop before its budget, or None."""
+        if not opt.history:
+            return None
+        best = min(o.value for o in opt.history)
+        if self.spec.stop_at is not None and best <= self.spec.stop_at:
+            return f"the best distance {best:.4f} is within stop_at {self.spec.stop_at:g}"
+        if self.spec.stop_noise is not None:
+            gain = opt.optimistic_gain()
+            if gain is not None and gain <= self.spec.stop_noise:
+                return (f"no candidate left may beat the best ({best:.4f}) by more than the noise "
+                        f"{self.spec.stop_noise:g} (the model's optimistic bound: {max(gain, 0.0):.4f} better)")
+        return None
 
     # ----------------------------------------------------------------- bench steps
     def _say(self, text: str) -> None:

@@ -170,17 +170,26 @@ class Optimiser:
         lo, hi = f.min(axis=0), f.max(axis=0)
         return (f - lo) / np.where(hi > lo, hi - lo, 1)
 
-    def _model_batch(self, free: np.ndarray, n: int) -> list[int]:
+    def _surrogate(self) -> tuple[np.ndarray, np.ndarray, list[int], list[float]]:
+        """The model's parts: GP inputs, its prior mean (the physics prediction, or 0), and the observed
+        points with their residuals from that prior."""
         u = self.features()
         xs = [self.space.index[o.candidate] for o in self.history]
         ys = np.array([o.value for o in self.history])
         phys = self.physics_prediction()
         base = phys if phys is not None else np.zeros(len(self.space))
-        resid = ys - base[xs]
+        return u, base, xs, list(ys - base[xs])
+
+    def _gp_noise(self) -> float:
+        return 1e-2 if self.physics_prediction() is not None else 1e-3
+
+    def _model_batch(self, free: np.ndarray, n: int) -> list[int]:
+        u, base, fx, fy = self._surrogate()
+        phys = self.physics_prediction()
+        ys = np.array([o.value for o in self.history])
         picks: list[int] = []
-        fx, fy = list(xs), list(resid)
         for _ in range(n):
-            gp = GP(noise=1e-2 if phys is not None else 1e-3).fit(u[fx], np.array(fy))
+            gp = GP(noise=self._gp_noise()).fit(u[fx], np.array(fy))
             mu, sd = gp.predict(u[free])
             mean = base[free] + mu
             if phys is not None:
@@ -196,6 +205,18 @@ class Optimiser:
             fx.append(int(free[j]))
             fy.append(float(mu[j]))  # kriging believer
         return picks
+
+    def optimistic_gain(self) -> float | None:
+        """By how much the most promising candidate not yet measured could still beat the best, on the
+        model's optimistic bound (mean - 2 sd); None before the model is fitted (the initial design)."""
+        free = np.array([i for i in range(len(self.space)) if i not in self._seen and i not in self._excluded],
+                        dtype=int)
+        if len(self.history) < max(2, self.n_init) or len(free) == 0:
+            return None
+        u, base, fx, fy = self._surrogate()
+        mu, sd = GP(noise=self._gp_noise()).fit(u[fx], np.array(fy)).predict(u[free])
+        best = min(o.value for o in self.history)
+        return float(best - np.min(base[free] + mu - 2.0 * sd))
 
 
 def _farthest_order(u: np.ndarray, start: list[int], total: int, allowed: set[int] | None = None) -> list[int]:

@@ -10,82 +10,20 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import operator
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import Field, ValidationError
 
 from ...shared.errors import BadInput
 from ...shared.model import Model, read_toml
+from .steps import KINDS, STEP_TYPES
 
-
-class Transfer(Model):
-    kind: Literal["transfer"]
-    source: str
-    destination: str
-    volume_ul: float = Field(gt=0)
-
-
-class Mix(Model):
-    """Stir the sensor vessel for `seconds`."""
-
-    kind: Literal["mix"]
-    seconds: float = Field(gt=0, le=3600)
-
-
-class Measure(Model):
-    kind: Literal["measure"]
-    name: str = Field(min_length=1, description="the result's name in the run log and summary")
-    n: int = Field(5, ge=1, le=100)
-    sensor: Literal["as7341", "gy33", "tcs34725"] | None = None
-    ryb: bool = Field(False, description="compare measured with expected R/Y/B % of the vessel's dyes")
-
-
-class Wait(Model):
-    kind: Literal["wait"]
-    seconds: float = Field(gt=0, le=86400)
-
-
-class Pause(Model):
-    """Wait for the operator (`rainbot-svc run-ctl resume`), showing the message."""
-
-    kind: Literal["pause"]
-    message: str = Field(min_length=1)
-
-
-class Empty(Model):
-    """Drain the sensor vessel (to its residual); with rinse_ul, rinse with water and drain again."""
-
-    kind: Literal["empty"]
-    rinse_ul: float = Field(0.0, ge=0)
-
-
-class Fill(Model):
-    """Pump water into the sensor vessel."""
-
-    kind: Literal["fill"]
-    volume_ul: float = Field(gt=0)
-
-
-class Blank(Model):
-    """Dark and blank references of the vessel's current (clear) contents."""
-
-    kind: Literal["blank"]
-    n: int = Field(10, ge=1, le=100)
-
-
-class ReferenceDye(Model):
-    """The vessel holds a known dilution of one dye now: store its absorbance per unit fraction (for RYB)."""
-
-    kind: Literal["reference_dye"]
-    dye: Literal["red", "yellow", "blue"]
-    n: int = Field(10, ge=1, le=100)
-
-
-Step = Annotated[Transfer | Mix | Measure | Wait | Pause | Empty | Fill | Blank | ReferenceDye,
-                 Field(discriminator="kind")]
-KINDS = ("transfer", "mix", "measure", "wait", "pause", "empty", "fill", "blank", "reference_dye")
+# The step kinds and what each does: steps.py. A protocol's steps are any of them, told apart by `kind`.
+AnyStep = Annotated[functools.reduce(operator.or_, STEP_TYPES), Field(discriminator="kind")]
 
 
 class Protocol(Model):
@@ -93,7 +31,7 @@ class Protocol(Model):
     description: str = ""
     vessel: str = "mix"  # the stirred, sensed vessel that empty/fill/mix/measure act on
     ryb_tolerance_pp: float = Field(2.0, gt=0)  # the RYB check passes when the mean absolute error is within this
-    steps: list[Step] = Field(min_length=1)
+    steps: list[AnyStep] = Field(min_length=1)
 
 
 def load_protocol(path: str | Path) -> tuple[Protocol, str]:

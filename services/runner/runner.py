@@ -1,5 +1,6 @@
-"""A protocol as a plan for the procedure engine (`lab/engine.py`): one unit per step, the run log's
-records replayed onto the deck on resume, and the RYB verdict as a subscriber.
+"""A protocol as a plan for the procedure engine (`lab/engine.py`): one unit per step (each step runs
+itself: steps.py), the run log's records replayed onto the deck on resume, and the RYB verdict as a
+subscriber.
 
 The engine owns the run's states, pause/resume/abort, waiting for the operator and recovery. This plan
 says what a step does, and rebuilds the tracked deck from the deck as the run found it plus the log:
@@ -15,13 +16,11 @@ from typing import Any
 
 from ...lab.engine import Document, Engine, Unit
 from ...lab.transfer import book_part
-from ...lab.vessel import fill, rinse
 from ...shared.config import BenchConfig
-from ...shared.errors import BadInput, Refused
+from ...shared.errors import BadInput
 from ...shared.jsonlog import JsonLog
-from ..sensor import ryb
-from . import plan
 from . import protocol as p
+from . import steps
 
 
 def step_key(i: int) -> str:
@@ -73,15 +72,15 @@ class ProtocolPlan:
         self.remaining = {}
         for i, step in enumerate(self.proto.steps, start=1):
             key = step_key(i)
-            if isinstance(step, p.Transfer) and key in by_unit:
+            if isinstance(step, steps.Transfer) and key in by_unit:
                 left = self._apply_stages(deck, step, by_unit[key])
                 if key not in done:
                     self.remaining[i] = left
             elif key in done:
-                plan.book(step, deck, self.config, self.proto.vessel)
+                step.book(steps.Books(deck, self.config, self.proto.vessel))
 
     @staticmethod
-    def _apply_stages(deck: Any, step: p.Transfer, records: list[Document]) -> float:
+    def _apply_stages(deck: Any, step: steps.Transfer, records: list[Document]) -> float:
         """Book a transfer's logged stages; returns the volume still to move."""
         src, dst = deck.well(step.source), deck.well(step.destination)
         moved, open_ul = 0.0, 0.0
@@ -106,57 +105,12 @@ class ProtocolPlan:
                 open_ul = 0.0
         return step.volume_ul - moved
 
-    # ----------------------------------------------------------------- the steps
-    def _run_step(self, i: int, step: p.Step) -> None:
-        engine, lab, vessel, key = self.engine, self.lab, self.proto.vessel, step_key(i)
-        assert engine is not None
-        if isinstance(step, p.Transfer):
-            volume = self.remaining.get(i, step.volume_ul)
-            if volume > 1e-6:
-                lab.transfer(step.source, step.destination, volume,
-                             on_stage=lambda stage, **d: engine.record({"kind": "stage", "unit": key, "stage": stage,
-                                                                        **d}))
-            self.remaining.pop(i, None)
-        elif isinstance(step, p.Empty):
-            rinse(lab, vessel, step.rinse_ul)
-        elif isinstance(step, p.Fill):
-            fill(lab, vessel, step.volume_ul)
-        elif isinstance(step, p.Mix):
-            lab.pipette.stir("seconds", step.seconds)
-        elif isinstance(step, p.Wait):
-            engine.sleep(step.seconds)
-        elif isinstance(step, p.Pause):
-            engine.pause_here(step.message)
-        elif isinstance(step, p.Blank):
-            plan.book(step, lab.deck, self.config, vessel)  # refuses a vessel that is not clear water
-            lab.sensor.dark(n=step.n)
-            lab.sensor.blank(n=step.n)
-        elif isinstance(step, p.ReferenceDye):
-            plan.book(step, lab.deck, self.config, vessel)
-            frac = plan.reference_fraction(lab.deck, lab.deck.well(vessel), step.dye)
-            lab.sensor.reference_dye(step.dye, frac, n=step.n)
-        elif isinstance(step, p.Measure):
-            self._measure(key, step)
-
-    def _measure(self, key: str, step: p.Measure) -> None:
-        assert self.engine is not None
-        res = self.lab.sensor.measure(n=step.n, sensor=step.sensor)
-        data = {k: res[k] for k in ("wavelengths", "normalised", "normalised_sd", "counts") if k in res}
-        rec: Document = {"kind": "result", "unit": key, "name": step.name, "data": data}
-        line = f"  {step.name}: " + " ".join(f"{v:.3f}" for v in res["normalised"])
-        if step.ryb:
-            if "ryb" not in res:
-                raise Refused("measure: no RYB from the sensor: run reference_dye for red, yellow and blue first",
-                              code="no_dye_reference")
-            deck = self.lab.deck
-            expected = ryb.expected(plan.dye_volumes(deck, deck.well(self.proto.vessel)))
-            err = ryb.error_pp(res["ryb"], expected)
-            rec["ryb"] = {"name": step.name, "measured": res["ryb"], "expected": expected, "error_pp": err}
-            line = (f"  {step.name}: measured R {res['ryb']['red']:5.1f} Y {res['ryb']['yellow']:5.1f} "
-                    f"B {res['ryb']['blue']:5.1f} %   expected R {expected['red']:5.1f} Y {expected['yellow']:5.1f} "
-                    f"B {expected['blue']:5.1f} %   error {max(abs(v) for v in err.values()):.2f} pp")
-        self.engine.record(rec)
-        self.engine.say(line)
+    # ----------------------------------------------------------------- a step
+    def _run_step(self, i: int, step: steps.Step) -> None:
+        """The step runs itself (steps.py); an interrupted transfer moves only what is left."""
+        step.run(steps.Bench(self.lab, self.engine, self.config, self.proto.vessel, step_key(i),
+                             remaining_ul=self.remaining.get(i)))
+        self.remaining.pop(i, None)
 
 
 class RybVerdict:

@@ -18,8 +18,8 @@ from collections.abc import Mapping
 import numpy as np
 
 from ...shared.errors import BadInput, Refused
+from ...shared.vocab import DYES
 
-DYES = ("red", "yellow", "blue")
 T_FLOOR = 1e-4  # below this the channel carries no information (absorbance 4)
 
 

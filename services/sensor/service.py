@@ -7,7 +7,7 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from pydantic import Field
@@ -17,11 +17,10 @@ from ...shared.config import BenchConfig, SensorConfig
 from ...shared.errors import BadInput, CommandTimeout, DeviceError, Refused
 from ...shared.jsonlog import write_json_atomic
 from ...shared.service import Context, Service, command
+from ...shared.vocab import DyeName, SensorName
 from . import ryb
 from .driver import SensorDriver
 from .reading import Reading, normalise
-
-SensorName = Literal["as7341", "gy33", "tcs34725"]
 
 
 class Measure(m.Args):
@@ -30,7 +29,7 @@ class Measure(m.Args):
 
 
 class ReferenceDye(m.Args):
-    dye: Literal["red", "yellow", "blue"]
+    dye: DyeName
     fraction: float = Field(gt=0, le=1, description="the stock's volume fraction in the vessel now")
     n: int = Field(10, ge=1, le=100)
     sensor: SensorName | None = None
