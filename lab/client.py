@@ -10,11 +10,12 @@ Every non-device component (CLI, runner, campaigns, notebooks) commands the benc
 
 from __future__ import annotations
 
+import importlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -25,6 +26,11 @@ from ..shared.config import BenchConfig, load_config
 from ..shared.errors import CommandTimeout, NotAlive, RainbotError, error_for
 from ..shared.keys import Keys
 from ..shared.registry import is_actuator, service_info
+
+if TYPE_CHECKING:
+    from ..services.gantry.client import GantryClient
+    from ..services.pipette.client import PipetteClient
+    from ..services.sensor.client import SensorClient
 
 
 @dataclass
@@ -57,14 +63,21 @@ class Lab:
         self._own = own_session
         self._subs: list[Any] = []
         self._deck = None
-        # Device frontends (PyLabRobot-style), imported here to keep one entry point.
-        from ..services.gantry.client import GantryClient
-        from ..services.pipette.client import PipetteClient
-        from ..services.sensor.client import SensorClient
 
-        self.gantry = GantryClient(self)
-        self.pipette = PipetteClient(self)
-        self.sensor = SensorClient(self)
+    if TYPE_CHECKING:  # the frontends the shipped services declare, for type checkers only
+        gantry: GantryClient
+        pipette: PipetteClient
+        sensor: SensorClient
+
+    def __getattr__(self, name: str) -> Any:
+        """A device's frontend (PyLabRobot-style), `lab.gantry`: the one its package declares (registry)."""
+        info = None if name.startswith("_") else service_info(name)
+        if info is None or info.client is None:
+            raise AttributeError(f"Lab has no {name!r}: no service package declares a client by that name")
+        module, _, cls = info.client.partition(":")
+        frontend = getattr(importlib.import_module(module), cls)(self)
+        setattr(self, name, frontend)  # made once
+        return frontend
 
     @classmethod
     def connect(cls, config: BenchConfig | str | Path | None = None) -> Lab:

@@ -86,7 +86,7 @@ def transfer(lab: Any, source: str, destination: str, volume_ul: float,
     moved: dict[str, float] = {}
     for v in parts:
         p.press(v)
-        g.to_well(src.labware, src.name, "bottom", offset=aspirate_z(src, v) - src.z_bottom)
+        g.to_well(src.labware, src.name, z=aspirate_z(src, v))  # an absolute height from the tracked level
         got = p.release(source=src.ref)["tip_volume_ul"]  # as the pipette measured its press
         note("aspirated", ul=got)
         lab.sleep(SETTLE_S)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import logging
 import os
 import signal
@@ -15,20 +16,17 @@ import sys
 
 from .shared.errors import RainbotError
 
-COMMANDS = [
-    "rainbot.tools",
-    "rainbot.guardian",
-    "rainbot.up",
-    "rainbot.services.bench.cli",
-    "rainbot.services.gantry.cli",
-    "rainbot.services.pipette.cli",
-    "rainbot.services.pipette.calibrate",
-    "rainbot.services.sensor.cli",
-    "rainbot.services.ceid.cli",
-    "rainbot.services.runner.cli",
-    "rainbot.services.twin.cli",
-    "rainbot.demo",
-]
+TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo"]
+
+
+def command_modules() -> list[str]:
+    """The tools, then every service package's cli.py (found, not listed: a new package needs no edit here)."""
+    import pkgutil
+
+    from . import services
+
+    found = [f"rainbot.services.{m.name}.cli" for m in pkgutil.iter_modules(services.__path__) if m.ispkg]
+    return TOOLS + [m for m in found if importlib.util.find_spec(m) is not None]
 
 
 def add_config(p: argparse.ArgumentParser) -> None:
@@ -88,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for mod in COMMANDS:
+    for mod in command_modules():
         importlib.import_module(mod).register(sub)
     return parser
 

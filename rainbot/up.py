@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -30,6 +31,8 @@ from .shared.errors import RainbotError
 
 if TYPE_CHECKING:
     from .lab import Lab
+
+log = logging.getLogger(__name__)
 
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0, 8.0)  # before the 1st, 2nd, ... restart
 START_LIMIT = (5, 60.0)  # at most this many restarts within this many seconds, then give up
@@ -149,17 +152,27 @@ class Supervisor:
         """Kill (and so halt and restart) a service that is alive but no longer answers its state query."""
 
         def loop() -> None:
+            import zenoh
+
             while not self._stopping.wait(HEALTH_PERIOD_S):
-                alive = lab.alive()
-                for child in list(self.children):
-                    if child.name not in lab.config.services or child.proc.poll() is not None:
-                        continue
-                    answered = child.name in alive and lab.state(child.name, timeout=HEALTH_PERIOD_S) is not None
-                    child.silent = 0 if answered else child.silent + 1
-                    if child.silent >= HUNG_AFTER and child.name in alive:
-                        self._note(child.name, "hung", f"{child.silent} state queries unanswered: killed")
-                        child.silent = 0
-                        child.proc.kill()  # the watcher halts its hardware and restarts it
+                try:
+                    check()
+                except zenoh.ZError:
+                    if lab.session.is_closed():  # the session it watches through has closed: the job is ending
+                        return
+                    log.warning("health check failed; trying again in %.1f s", HEALTH_PERIOD_S)
+
+        def check() -> None:
+            alive = lab.alive()
+            for child in list(self.children):
+                if child.name not in lab.config.services or child.proc.poll() is not None:
+                    continue
+                answered = child.name in alive and lab.state(child.name, timeout=HEALTH_PERIOD_S) is not None
+                child.silent = 0 if answered else child.silent + 1
+                if child.silent >= HUNG_AFTER and child.name in alive:
+                    self._note(child.name, "hung", f"{child.silent} state queries unanswered: killed")
+                    child.silent = 0
+                    child.proc.kill()  # the watcher halts its hardware and restarts it
 
         t = threading.Thread(target=loop, name="health", daemon=True)
         t.start()

@@ -1,8 +1,10 @@
 """What every service is, declared by its own package (`services/<name>/__init__.py` sets SERVICE).
 
 The bus tools use it to know which services a bench config declares are actuators (their silence at
-an e-stop is a failure, with what it means for the hardware), where each service's class is, and how
-to halt its hardware directly when the service itself is dead (the guardian's path). Importing a
+an e-stop is a failure, with what it means for the hardware), where each service's class is, how
+to halt its hardware directly when the service itself is dead (the guardian's path), and which
+frontend the lab client offers for it (`lab.gantry`). No central list names the services: a package
+under services/ that declares SERVICE is one, and its cli.py registers its commands. Importing a
 package's `__init__` is cheap: the service and its drivers load only when run.
 """
 
@@ -20,6 +22,7 @@ class ServiceInfo:
     actuator: bool = False
     halt: str | None = None  # "module:function(config)": stop the device directly, the service aside
     when_down: str = ""  # what it means for the hardware when this service does not answer an e-stop
+    client: str | None = None  # "module:Class" of its frontend in the lab client, reached as lab.<name>
 
 
 def service_info(name: str) -> ServiceInfo | None:

@@ -241,6 +241,7 @@ class Service:
             return
         self._stop.set()
         self._abort.set()
+        self._state_dirty.set()  # wake the state loop now, not at its next period
         try:
             self.make_safe()
         except Exception:

@@ -113,6 +113,7 @@ def test_the_driver_reads_the_printers_setup_over_both_links(tmp_path):
         assert d.position() == (0, 0, 0)
 
 
+@pytest.mark.slow  # waits out real device timings
 def test_klipper_driver_over_pty_m400_and_mid_sequence_error(tmp_path):
     sim = bench_printer(tmp_path, 20)
     with pty_link(sim, tmp_path / "printer") as (d, pty):
@@ -258,6 +259,11 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
     assert lab.call("bench", "truth")["position"] == pytest.approx([0, 0, 505])
     pos = lab.gantry.to_well("plate", "B3", "top")
     assert pos == pytest.approx([176.0, 313.0, 29.0])
+    assert lab.gantry.to_well("plate", "B3", z=20.0) == pytest.approx([176.0, 313.0, 20.0])  # an absolute height
+    with pytest.raises(Refused, match=r"plate:B3: z 11 would be below the well's bottom \(12\)"):
+        lab.gantry.to_well("plate", "B3", z=11.0)
+    with pytest.raises(BadInput, match="give z, or where with an offset, not both"):
+        lab.gantry.to_well("plate", "B3", "bottom", z=20.0)
     wait_for(lambda: any(g.startswith("G1") for g in gcode[sent:]), 2, "a valid move seen on the bus")  # control
 
 
@@ -291,6 +297,7 @@ def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
         assert lab.call("bench", "truth")["position"] == pytest.approx([0, 0, 0])  # nothing moved
 
 
+@pytest.mark.slow  # waits out real device timings
 def test_long_move_goes_out_in_pieces_with_bounded_lookahead_and_an_estop_cuts_it(procs, router, lab):
     path, cfg = router
     start_bench(procs, path, lab, services=("gantry",))

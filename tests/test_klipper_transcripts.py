@@ -18,16 +18,22 @@ from rainbot.services.bench.klipper_sim import KlipperSim
 from .support.transcripts import DATA, Replayer, normalise, parse
 
 OK_TOLERANCE_S = 0.25  # the real host answered within ms; a loaded 2-core machine sometimes schedules 0.1 s late
+# The e-stop session waits out the real host's restart deafness and timings: the slow tier.
 CASES = [("klippy-pty-basics.txt", 0, "n4max_variant.cfg"), ("klippy-pty-basics.txt", 1, "n4max_variant.cfg"),
-         ("klippy-pty-estop.txt", 0, "n4max_variant.cfg"), ("klippy-pty-order.txt", 0, "n4max_project.cfg"),
-         ("klippy-pty-order.txt", 1, "n4max_homing_override.cfg")]
+         pytest.param("klippy-pty-estop.txt", 0, "n4max_variant.cfg", marks=pytest.mark.slow),
+         ("klippy-pty-order.txt", 0, "n4max_project.cfg"), ("klippy-pty-order.txt", 1, "n4max_homing_override.cfg")]
 
 
 def _instant_sim(cfg: str) -> KlipperSim:
     return KlipperSim(DATA / cfg, clock=Clock(1e9), restart_s=1.0e9)
 
 
-@pytest.mark.parametrize(("name", "index", "cfg"), CASES, ids=[f"{n}[{i}]" for n, i, _ in CASES])
+def _case_id(case) -> str:
+    name, index, _cfg = case.values if hasattr(case, "values") else case
+    return f"{name}[{index}]"
+
+
+@pytest.mark.parametrize(("name", "index", "cfg"), CASES, ids=[_case_id(c) for c in CASES])
 def test_simulator_answers_every_exchange_as_real_klippy(tmp_path, name, index, cfg):
     session = parse(name)[index]
     sim = _instant_sim(cfg)

@@ -121,6 +121,7 @@ def test_gy33_driver_over_pty_streams_raw_readings_led_and_integration(tmp_path)
         sim.close()
 
 
+@pytest.mark.slow  # waits out real device timings
 def test_gy33_module_streams_until_a5_80_keeps_it_and_loses_commands_sent_too_soon(tmp_path):
     import serial
 

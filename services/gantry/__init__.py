@@ -7,4 +7,5 @@ SERVICE = ServiceInfo(
     "run the gantry service (Klipper or Moonraker printer)", actuator=True,
     halt="rainbot.services.gantry.halt:halt",
     when_down="gantry not running: the printer may still be moving; use the printer's own stop",
+    client="rainbot.services.gantry.client:GantryClient",
 )

@@ -24,8 +24,11 @@ class GantryClient:
         return self._call("move_to", **args)["position"]
 
     def to_well(self, labware: str, well: str = "A1", where: str = "above", offset: float = 0.0,
-                speed: float | None = None) -> list[float]:
+                speed: float | None = None, z: float | None = None) -> list[float]:
+        """`z`: an absolute height (mm) instead of where/offset."""
         args: dict[str, Any] = {"labware": labware, "well": well, "where": where, "offset": float(offset)}
+        if z is not None:
+            args["z"] = float(z)
         if speed is not None:
             args["speed"] = speed
         return self._call("to_well", **args)["position"]

@@ -15,7 +15,7 @@ import math
 import threading
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
@@ -42,7 +42,15 @@ class ToWell(m.Args):
     well: str = "A1"
     where: Literal["above", "top", "bottom"] = "above"
     offset: float = Field(0.0, description="mm added to the reference height (negative: deeper)")
+    z: float | None = Field(None, description="the absolute height, mm, instead of where/offset (e.g. a level "
+                            "the caller computed from the liquid it tracks)")
     speed: float | None = None
+
+    @model_validator(mode="after")
+    def _one_height(self) -> ToWell:
+        if self.z is not None and (self.where != "above" or self.offset != 0.0):
+            raise ValueError("give z, or where with an offset, not both")
+        return self
 
 
 class GantryService(Service):
@@ -303,11 +311,14 @@ class GantryService(Service):
 
     @command("to_well", ToWell)
     def to_well(self, args: ToWell, ctx: Context) -> dict[str, Any]:
-        """Go to a well: above it (safe height), at its top, or at its bottom, plus `offset` mm."""
+        """Go to a well: above it (safe height), at its top, or at its bottom, plus `offset` mm; or at the
+        absolute height `z`. Never below the well's bottom (the deck's geometry)."""
         speed = self._check_speed(args.speed)
         w = self.deck.well(args.labware, args.well)
-        base = {"above": self.deck.safe_z, "top": w.z_top, "bottom": w.z_bottom}[args.where]
-        z = base + args.offset
+        if args.z is not None:
+            z = args.z
+        else:
+            z = {"above": self.deck.safe_z, "top": w.z_top, "bottom": w.z_bottom}[args.where] + args.offset
         if z < w.z_bottom - 1e-6:
             raise Refused(f"{w.ref}: z {z:g} would be below the well's bottom ({w.z_bottom:g})", code="collision")
         points = self._route((w.x, w.y, z), direct=False)

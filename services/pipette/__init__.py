@@ -7,4 +7,5 @@ SERVICE = ServiceInfo(
     "run the pipette service (relay board: plunger, eject, stirrer, pumps)", actuator=True,
     halt="rainbot.services.pipette.halt:halt",
     when_down="pipette not running: relays may still be on; switch the relay board's power off",
+    client="rainbot.services.pipette.client:PipetteClient",
 )

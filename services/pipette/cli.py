@@ -1,4 +1,4 @@
-"""`rainbot-svc pipette`."""
+"""`rainbot-svc pipette` and `rainbot-svc calibrate gravimetric`."""
 
 from __future__ import annotations
 
@@ -7,5 +7,7 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ...cli import add_service
+    from . import calibrate
 
     add_service(sub, "pipette")
+    calibrate.register(sub)

@@ -1,0 +1,45 @@
+"""A new device is one folder: a test-only package (tests/support/devices/thermo) put on the services'
+path is found by the CLI, the registry and the lab client, and runs on the bus, with no list edited."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+DEVICES = Path(__file__).parent / "support" / "devices"
+
+
+@pytest.fixture
+def thermo_on_the_path(monkeypatch):
+    import rainbot.services
+
+    monkeypatch.setattr(rainbot.services, "__path__", [*rainbot.services.__path__, str(DEVICES)])
+    yield
+    for name in [m for m in sys.modules if m.startswith("rainbot.services.thermo")]:
+        del sys.modules[name]
+
+
+def test_a_new_device_package_is_found_and_runs_on_the_bus_with_no_list_edited(thermo_on_the_path, router, lab):
+    from rainbot.shared.registry import service_info
+
+    from rainbot.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert "thermo" in sub.choices and "gantry" in sub.choices  # its cli.py, found beside the shipped ones
+    assert service_info("thermo").client == "rainbot.services.thermo.client:ThermoClient"
+    with pytest.raises(AttributeError, match="no service package declares a client by that name"):
+        _ = lab.nosuch
+
+    from rainbot.services.thermo.service import ThermoService
+
+    _path, cfg = router
+    svc = ThermoService(cfg)
+    svc.start()
+    try:
+        assert "thermo" in lab.alive()
+        assert lab.thermo.read() == 21.5  # its frontend, made from what its package declares
+        assert lab.thermo is lab.thermo
+    finally:
+        svc.stop()
