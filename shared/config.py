@@ -6,10 +6,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
+from .errors import from_validation
 from .keys import check_name
 from .model import Model, read_toml, validate
+from .registry import section_model
 from .vocab import SensorName
 
 
@@ -179,6 +181,18 @@ class SimConfig(Model):
     power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
 
 
+def _device_section(name: str, section: Any) -> dict[str, Any]:
+    model = section_model(name)
+    if model is None:
+        raise ValueError(f"unknown key {name!r}: not a bench setting, and no service package declares a "
+                         f"[{name}] section")
+    try:
+        return model.model_validate(section).model_dump(mode="json")
+    except ValidationError as exc:
+        err = from_validation(exc)
+        raise ValueError(f"[{name}] {err.message}") from None
+
+
 class BenchConfig(Model):
     cell: str = "bench"
     time_scale: float = Field(1.0, gt=0, le=1000)  # simulated seconds per wall second (1 on real hardware)
@@ -192,8 +206,30 @@ class BenchConfig(Model):
     pipette: PipetteConfig = PipetteConfig()
     sensor: SensorConfig = SensorConfig()
     sim: SimConfig = SimConfig()
+    # The sections of device packages that declare their own settings model (ServiceInfo.config), as
+    # [<name>] tables of the file: validated by that model at load, read with section(name).
+    devices: dict[str, dict[str, Any]] = Field(default_factory=dict)
     # Where the file was read from: relative paths in it resolve against this folder.
     base_dir: str = "."
+
+    @model_validator(mode="before")
+    @classmethod
+    def _device_sections(cls, data: Any) -> Any:
+        """A table no field names is a device package's own section, validated by the model it declares."""
+        if not isinstance(data, dict) or all(k in cls.model_fields for k in data):
+            return data
+        devices = dict(data.get("devices") or {})
+        for name, section in data.items():
+            if name not in cls.model_fields:
+                devices[name] = _device_section(name, section)
+        return {**{k: v for k, v in data.items() if k in cls.model_fields}, "devices": devices}
+
+    def section(self, name: str) -> Model:
+        """A device package's settings from its [<name>] section (its defaults when the file has none)."""
+        model = section_model(name)
+        if model is None:
+            raise KeyError(f"no service package declares a [{name}] section")
+        return model.model_validate(self.devices.get(name, {}))
 
     @field_validator("cell")
     @classmethod
@@ -206,7 +242,8 @@ class BenchConfig(Model):
 
     def save(self, path: str | Path) -> None:
         """Write as TOML; relative paths then mean what they mean to every process loading this file."""
-        data = self.model_dump(mode="json", exclude={"base_dir"}, exclude_none=True)
+        data = self.model_dump(mode="json", exclude={"base_dir", "devices"}, exclude_none=True)
+        data.update(self.devices)  # each device's section as its own [<name>] table, as the user wrote it
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(tomli_w.dumps(data))
         self.base_dir = str(Path(path).resolve().parent)

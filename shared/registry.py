@@ -23,10 +23,13 @@ class ServiceInfo:
     halt: str | None = None  # "module:function(config)": stop the device directly, the service aside
     when_down: str = ""  # what it means for the hardware when this service does not answer an e-stop
     client: str | None = None  # "module:Class" of its frontend in the lab client, reached as lab.<name>
+    config: str | None = None  # "module:Class": the model of its own [<name>] section of the bench config
 
 
 def service_info(name: str) -> ServiceInfo | None:
     """The service a bench config names, or None for a name no package declares."""
+    if not isinstance(name, str) or not name.isidentifier():
+        return None
     try:
         pkg = importlib.import_module(f"rainbot.services.{name}")
     except ImportError:
@@ -38,3 +41,12 @@ def service_info(name: str) -> ServiceInfo | None:
 def is_actuator(name: str) -> bool:
     info = service_info(name)
     return bool(info and info.actuator)
+
+
+def section_model(name: str) -> type | None:
+    """The settings model a package declares for its [<name>] section of the bench config, or None."""
+    info = service_info(name)
+    if info is None or info.config is None:
+        return None
+    module, _, cls = info.config.partition(":")
+    return getattr(importlib.import_module(module), cls)

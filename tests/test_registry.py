@@ -1,5 +1,6 @@
 """A new device is one folder: a test-only package (tests/support/devices/thermo) put on the services'
-path is found by the CLI, the registry and the lab client, and runs on the bus, with no list edited."""
+path is found by the CLI, the registry, the bench config (its own [thermo] section) and the lab client,
+and runs on the bus, with no list edited."""
 
 from __future__ import annotations
 
@@ -33,13 +34,29 @@ def test_a_new_device_package_is_found_and_runs_on_the_bus_with_no_list_edited(t
         _ = lab.nosuch
 
     from rainbot.services.thermo.service import ThermoService
+    from rainbot.shared.config import load_config
+    from rainbot.shared.errors import BadInput
 
-    _path, cfg = router
+    path, cfg = router
+    cfg.save(path)
+    with path.open("a") as fh:
+        fh.write("\n[thermo]\noffset_c = 1.0\n")  # its own section, validated by the model it declares
+    cfg = load_config(path)
+    assert cfg.section("thermo").offset_c == 1.0
+    cfg.save(path)
+    assert load_config(path).section("thermo").offset_c == 1.0  # saved back as a [thermo] table
     svc = ThermoService(cfg)
     svc.start()
     try:
         assert "thermo" in lab.alive()
-        assert lab.thermo.read() == 21.5  # its frontend, made from what its package declares
+        assert lab.thermo.read() == 22.5  # its frontend, made from what its package declares
         assert lab.thermo is lab.thermo
     finally:
         svc.stop()
+    text = path.read_text()
+    path.write_text(text.replace("offset_c = 1.0", "offset_c = 50.0"))
+    with pytest.raises(BadInput, match=r"\[thermo\] offset_c: Input should be less than or equal to 5"):
+        load_config(path)
+    path.write_text(text + "\n[thermos]\nx = 1\n")
+    with pytest.raises(BadInput, match="unknown key 'thermos': not a bench setting, and no service package"):
+        load_config(path)

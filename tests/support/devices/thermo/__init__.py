@@ -4,4 +4,5 @@
 from rainbot.shared.registry import ServiceInfo
 
 SERVICE = ServiceInfo("thermo", "rainbot.services.thermo.service:ThermoService", "run the thermometer service",
-                      client="rainbot.services.thermo.client:ThermoClient")
+                      client="rainbot.services.thermo.client:ThermoClient",
+                      config="rainbot.services.thermo.config:ThermoConfig")

@@ -14,4 +14,4 @@ class ThermoService(Service):
     @command("read", NoArgs, motion=False)
     def read(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """The vessel's temperature, C."""
-        return {"celsius": 21.5}
+        return {"celsius": 21.5 + self.config.section("thermo").offset_c}
