@@ -189,6 +189,10 @@ class Engine(Service):
         if not self.wait_for_operator("waiting", message):
             raise Aborted
 
+    def abort_requested(self) -> bool:
+        """For a plan that waits between units (an approval): has the operator aborted?"""
+        return self._abort_req.is_set() or self._stop.is_set()
+
     def sleep(self, seconds: float) -> None:
         """Wait `seconds` of bench time; an abort ends it (Aborted)."""
         if not self.clock.sleep(seconds, self._abort_req):
@@ -218,7 +222,16 @@ class Engine(Service):
         if resume:  # whatever the stop left on the cone goes to the waste first
             self._recover(min(open_units, default="start"))
             self.plan.recovered(self.log.read())
-        for index, unit in enumerate(self.plan.units(), start=1):
+        units = self.plan.units()
+        index = 0
+        while True:
+            try:  # an adaptive plan decides its next unit here, and may wait (an operator's approval)
+                unit = next(units)
+            except StopIteration:
+                return self._finish("done")
+            except Aborted:
+                return self._finish("aborted")
+            index += 1
             self.index, self.kind = index, unit.kind
             if unit.key in done:
                 continue
@@ -229,7 +242,6 @@ class Engine(Service):
             if not self._run_unit(unit):
                 return self._finish("aborted")
             self.record({"kind": "done", "unit": unit.key})
-        return self._finish("done")
 
     def _run_unit(self, unit: Unit) -> bool:
         """Run one unit until it completes (True) or the operator aborts (False)."""

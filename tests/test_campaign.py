@@ -169,3 +169,21 @@ def test_a_campaign_stops_early_at_a_good_enough_distance_and_says_why(procs, ro
     records = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
     assert [r["trials"] for r in records if r["kind"] == "stopped_early"] == [2]
     assert sum(1 for r in records if r["kind"] == "observation") == 2
+
+
+@pytest.mark.slow
+def test_an_abort_while_a_batch_waits_for_approval_ends_the_campaign_resumably(procs, router, lab, tmp_path):
+    path = _fast(router)
+    start_bench(procs, path, lab, services=ALL)
+    out = tmp_path / "out"
+    run = procs.rainbot("ceid", "campaign", _campaign_file(tmp_path, mode="approve"), "-c", str(path),
+                        "--out", str(out), name="campaign")
+    wait_for(lambda: "ceid" in lab.alive() and _pending(lab), 120, "the first batch pending")
+    ctl = subprocess.run([sys.executable, "-m", "rainbot", "run-ctl", "abort", "-c", str(path)], capture_output=True,
+                         text=True, timeout=30, stdin=subprocess.DEVNULL)
+    assert ctl.returncode == 0 and "abort_requested=True" in ctl.stdout, ctl.stdout + ctl.stderr
+    assert run.wait(timeout=30) == 3, procs.log("campaign")  # aborted while it waited, not after an approval
+    assert "--resume" in procs.log("campaign")
+    records = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
+    assert records[-1]["kind"] == "finished" and records[-1]["state"] == "aborted"
+    assert not any(r["kind"] in ("observation", "decision") for r in records)

@@ -8,10 +8,12 @@ one and leaves the batch pending; a reject discards the batch and its candidates
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import Field
 
+from ...lab.engine import Aborted
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, Refused
@@ -47,15 +49,21 @@ class Approval(Service):
             self.session.put(self.keys.proposal(), m.encode(msg), encoding=m.MSGPACK)
         self.publish_state()
 
-    def propose(self, trial: int, batch: list[tuple[int, ...]]) -> tuple[str, list[tuple[int, ...]]]:
-        """Block until the operator decides; returns ('approved', batch as edited) or ('rejected', batch)."""
+    def propose(self, trial: int, batch: list[tuple[int, ...]],
+                cancelled: Callable[[], bool] = lambda: False) -> tuple[str, list[tuple[int, ...]]]:
+        """Block until the operator decides; returns ('approved', batch as edited) or ('rejected', batch).
+        `cancelled()` true (the run aborted): raises Aborted, the batch withdrawn."""
         with self._cond:
             self.pending, self.trial, self.decided, self.edits = list(batch), trial, None, 0
         self.publish("pending")
         with self._cond:
             while self.decided is None:
-                self._cond.wait(0.5)
+                self._cond.wait(0.2)
                 self.check_abort()
+                if cancelled():
+                    self.pending = None
+                    self.publish_state()
+                    raise Aborted
             decided, out = self.decided, list(self.pending or [])
             self.pending = None
         self.publish_state()

@@ -286,7 +286,8 @@ class CampaignPlan:
             self._say(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
                       + "  ".join("/".join(map(str, c)) for c in batch)
                       + "  (rainbot-svc ceid approve | edit | reject)")
-            action, decided = self.gate.propose(trial, batch)
+            assert self.engine is not None
+            action, decided = self.gate.propose(trial, batch, cancelled=self.engine.abort_requested)
             self._record({"kind": "decision", "trial": trial, "action": action,
                           "proposed": [list(c) for c in batch], "batch": [list(c) for c in decided]})
             self._say(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
