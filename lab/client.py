@@ -160,6 +160,10 @@ class Lab:
                     states[st.service] = st
         return states
 
+    def latched(self) -> list[str]:
+        """The live services an e-stop has latched (only actuators latch), sorted by name."""
+        return sorted(n for n, st in self.status().items() if st is not None and st.estopped)
+
     def estop(self, timeout: float = 1.0) -> EStopResult:
         """Fan-out e-stop to every service's e-stop queryable; reports who did not confirm."""
         res = EStopResult()

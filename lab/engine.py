@@ -143,7 +143,7 @@ class Engine(Service):
         """Continue a paused run, or one waiting for the operator."""
         if self.run_state not in ("paused", "waiting") and not self._pause_req.is_set():
             raise Refused(f"nothing to resume: the run is {self.run_state}", code="not_paused")
-        latched = sorted(n for n, st in self.lab.status().items() if st is not None and st.actuator and st.estopped)
+        latched = self.lab.latched()
         if latched:
             raise Refused(f"{', '.join(latched)} still latched by the e-stop: reset first (rainbot-svc reset all), "
                           "then resume", code="latched")
@@ -271,7 +271,7 @@ class Engine(Service):
 
     def _recover(self, key: str) -> None:
         """Before continuing after a stop: nothing e-stopped, gantry homed, no tip on the cone."""
-        stopped = [n for n, st in self.lab.status().items() if st is not None and st.estopped]
+        stopped = self.lab.latched()
         if stopped:
             raise EStopped(f"still e-stopped: {', '.join(stopped)} (rainbot-svc reset {' '.join(stopped)})")
         self.lab.gantry.home()

@@ -150,9 +150,9 @@ def cmd_reset(args: argparse.Namespace) -> int:
     from .shared.keys import check_name
 
     with Lab.connect(args.config) as lab:
-        states = lab.status()
+        live = lab.alive()
         if "all" in args.services:
-            names = sorted(n for n, st in states.items() if st is not None and st.estopped)
+            names = lab.latched()
             if not names:
                 print("nothing is latched: nothing to reset")
                 return 0
@@ -165,8 +165,8 @@ def cmd_reset(args: argparse.Namespace) -> int:
                     raise BadInput(f"SERVICE: {exc}", field="service") from exc
         failed = 0
         for name in names:
-            if name not in states:
-                print(f"{name:10s} NOT RESET: not running (live: {', '.join(sorted(states)) or 'none'})")
+            if name not in live:
+                print(f"{name:10s} NOT RESET: not running (live: {', '.join(sorted(live)) or 'none'})")
                 failed += 1
                 continue
             try:
