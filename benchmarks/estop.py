@@ -101,7 +101,7 @@ def relay_all_off_worst(trials: int, tmp: Path) -> None:
 
 def relay_all_off(trials: int, tmp: Path) -> None:
     port = free_port()
-    cfg = sim_config(tmp / "relay" / "run", router_port=port, time_scale=1.0, services=["pipette"])
+    cfg = sim_config(tmp / "relay" / "run", router_port=port, speed=1.0, services=["pipette"])
     path = tmp / "relay" / "bench.toml"
     cfg.save(path)
     procs = Procs(tmp / "relay")

@@ -32,13 +32,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.lab import Lab
 from rainbot.services.bench.clock import Clock
+from rainbot.services.bench.config import SimConfig
 from rainbot.services.bench.klipper_pty import KlipperPty
 from rainbot.services.bench.klipper_sim import KlipperSim
 from rainbot.services.bench.printer_cfg import write_bench_printer
 from rainbot.services.bench.simconfig import sim_config
+from rainbot.services.gantry.config import GantryConfig
+from rainbot.services.gantry.kinematics import plan
 from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.shared.errors import EStopped
-from rainbot.shared.kinematics import plan
 
 from rainbot.up import free_port, port_open
 from tests.conftest import Procs, wait_for
@@ -65,7 +67,7 @@ def pty_throughput(n: int, tmp: Path) -> float:
 
 def estop_trials(driver: str, trials: int, tmp: Path, scale: float = SCALE) -> dict:
     port = free_port()
-    cfg = sim_config(tmp / driver / "run", router_port=port, time_scale=scale, services=["gantry"],
+    cfg = sim_config(tmp / driver / "run", router_port=port, speed=scale, services=["gantry"],
                      moonraker_port=free_port() if driver == "moonraker" else None)
     path = tmp / driver / "bench.toml"
     cfg.save(path)
@@ -101,7 +103,7 @@ def estop_trials(driver: str, trials: int, tmp: Path, scale: float = SCALE) -> d
                     out["confirmed"].append(lab.state("gantry").data["estop"]["ms"])
                 lab.reset("gantry")
             out["max_queued_s"] = lab.call("bench", "truth")["printer_max_queued_s"]
-            out["lookahead_s"] = cfg.gantry.lookahead_s
+            out["lookahead_s"] = GantryConfig.of(cfg).lookahead_s
     finally:
         procs.stop_all()
     return out
@@ -121,13 +123,13 @@ def _smoothness(lab: Lab, cfg) -> tuple[float, float]:
     """(measured / planned duration) of a long straight move sent in pieces (the call's overhead included),
     its planned seconds, and how many pieces came too late to join the one before (each a stop and start)."""
     lab.gantry.move_to(10, 10, 500, speed=50.0)
-    lim = cfg.gantry.limits
+    lim = GantryConfig.of(cfg).limits
     mv = plan((10, 10, 500), (420, 420, 500), 0.0, 50.0, lim.max_velocity, lim.max_accel, lim.max_z_velocity,
               lim.max_z_accel)
     late0 = lab.call("bench", "truth")["printer_late_pieces"]
     t0 = time.perf_counter()
     lab.gantry.move_to(420, 420, 500, speed=50.0, direct=True)
-    ratio = (time.perf_counter() - t0) * cfg.time_scale / mv.duration
+    ratio = (time.perf_counter() - t0) * SimConfig.of(cfg).time_scale / mv.duration
     return ratio, mv.duration, lab.call("bench", "truth")["printer_late_pieces"] - late0
 
 

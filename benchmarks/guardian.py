@@ -94,7 +94,7 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=10)
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
-    cfg = sim_config(tmp / "run", router_port=free_port(), time_scale=20.0)
+    cfg = sim_config(tmp / "run", router_port=free_port(), speed=20.0)
     stop, ready, back = [], [], []
     with simulated_bench(cfg, tmp, watch=True, start_limit=(10 * a.trials, 60.0)) as (sup, lab, _path):
         for _ in range(a.trials):

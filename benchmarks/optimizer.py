@@ -42,6 +42,9 @@ UNIT_UL = 100.0
 BUDGET, BATCH, READINGS = 24, 4, 5
 CHECKPOINTS = (12, 16, 24)
 WITHIN = 0.005
+# Early stop (a campaign's stop_noise): before each batch, stop once the model's optimistic bound says no
+# candidate left can beat the best by more than this. Evaluated on the ceid (spectra) campaigns.
+STOP_NOISE = (0.001, 0.002, 0.005, 0.01)
 
 
 # ----------------------------------------------------------------- physics variants
@@ -98,10 +101,13 @@ VARIANTS: dict[str, Callable[[np.random.Generator], Physics]] = {"bench": Physic
 
 # ----------------------------------------------------------------- strategies
 def run_builtin(strategy: str, spectra: bool) -> Callable:
-    def run(space: Space, target: np.ndarray, evaluate, seed: int, times: list[float]) -> list[tuple[int, ...]]:
+    def run(space: Space, target: np.ndarray, evaluate, seed: int, times: list[float],
+            gains: list[tuple[int, float]] | None = None) -> list[tuple[int, ...]]:
         opt = Optimiser(space, strategy, seed=seed, target=target.tolist() if spectra else None)
         order: list[tuple[int, ...]] = []
         while len(order) < BUDGET:
+            if gains is not None and (gain := opt.optimistic_gain()) is not None:
+                gains.append((len(order), gain))  # what a campaign's stop_noise would see before this batch
             t0 = time.perf_counter()
             batch = opt.ask(min(BATCH, BUDGET - len(order)))
             times.append(time.perf_counter() - t0)
@@ -114,7 +120,8 @@ def run_builtin(strategy: str, spectra: bool) -> Callable:
     return run
 
 
-def run_optuna(space: Space, target: np.ndarray, evaluate, seed: int, times: list[float]) -> list[tuple[int, ...]]:
+def run_optuna(space: Space, target: np.ndarray, evaluate, seed: int, times: list[float],
+               gains: list[tuple[int, float]] | None = None) -> list[tuple[int, ...]]:
     """Optuna's TPE on the integer box; infeasible and repeated proposals are told and cost no experiment."""
     import optuna
 
@@ -165,6 +172,7 @@ class Result:
     within_at: list[int] = field(default_factory=list)
     regret: list[list[float]] = field(default_factory=list)  # per campaign, best-so-far after k experiments
     ask_s: list[float] = field(default_factory=list)
+    gains: list[list[tuple[int, float]]] = field(default_factory=list)  # per campaign, (experiments done, gain)
 
 
 def campaign(space: Space, physics: Physics, target_c: tuple[int, ...], strategy: Callable, seed: int,
@@ -177,7 +185,9 @@ def campaign(space: Space, physics: Physics, target_c: tuple[int, ...], strategy
         s = physics.measure(c)
         return spectral_distance("frechet", WAVELENGTHS, s, target), s
 
-    order = strategy(space, target, evaluate, seed, res.ask_s)
+    gains: list[tuple[int, float]] = []
+    order = strategy(space, target, evaluate, seed, res.ask_s, gains)
+    res.gains.append(gains)
     d = np.array([true_d[space.index[c]] for c in order])
     regret = np.minimum.accumulate(d) - best_true
     hit = np.nonzero(d <= best_true + 1e-12)[0]
@@ -195,11 +205,23 @@ def summarise(res: Result) -> dict[str, float]:
     out["within_by_24"] = float((within <= BUDGET).mean())
     reg = np.array(res.regret)
     out["median_regret"] = np.median(reg, axis=0).tolist()
+    if any(res.gains):
+        out["early_stop"] = {str(noise): early_stop(res, noise) for noise in STOP_NOISE}
     if res.ask_s:
         ms = np.array(res.ask_s) * 1000
         out["ask_ms_p50"], out["ask_ms_p95"], out["ask_ms_max"] = (float(np.percentile(ms, 50)),
                                                                    float(np.percentile(ms, 95)), float(ms.max()))
     return out
+
+
+def early_stop(res: Result, noise: float) -> dict[str, float]:
+    """Campaigns stopped by stop_noise: where they stop, and whether the optimum was evaluated by then."""
+    stops = np.array([next((n for n, g in gains if g <= noise), BUDGET) for gains in res.gains])
+    found = np.array(res.found_at)
+    regret = np.array([r[s - 1] for r, s in zip(res.regret, stops, strict=True)])
+    return {"median_stop": float(np.median(stops)), "p90_stop": float(np.percentile(stops, 90)),
+            "found_before_stop": float((found <= stops).mean()), "median_regret_at_stop": float(np.median(regret)),
+            "p90_regret_at_stop": float(np.percentile(regret, 90))}
 
 
 def main() -> int:
@@ -255,6 +277,15 @@ def write_table(results: dict, a: argparse.Namespace, path: Path, seconds: float
             lines.append(f"| {sname} | {r['found_by_12']:.0%} | {r['found_by_16']:.0%} | {r['found_by_24']:.0%} | "
                          f"{r['within_by_24']:.0%} | {r['median_to_within']:g} | {ask} |")
         lines.append("")
+        stops = {s: r["early_stop"] for s, r in per.items() if "early_stop" in r}
+        for sname, by_noise in stops.items():
+            lines += [f"Early stop, {sname} ({vname}): a campaign's `stop_noise`, checked before each batch", "",
+                      "| stop_noise | median / p90 experiments | optimum evaluated before the stop "
+                      "| median / p90 regret at the stop |", "| --- | --- | --- | --- |"]
+            for noise, e in by_noise.items():
+                lines.append(f"| {noise} | {e['median_stop']:g} / {e['p90_stop']:g} | {e['found_before_stop']:.0%} | "
+                             f"{e['median_regret_at_stop']:.4f} / {e['p90_regret_at_stop']:.4f} |")
+            lines.append("")
     path.write_text("\n".join(lines))
 
 

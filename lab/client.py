@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
+from ..services.gantry.config import GantryConfig
 from ..shared import messages as m
 from ..shared.bus import open_session
 from ..shared.clock import Clock
@@ -108,8 +109,15 @@ class Lab:
             from ..shared.deck import load_deck
 
             cfg = self.config
-            self._deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
+            self._deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
+            self._deck.watchers.append(self._publish_deck)
         return self._deck
+
+    def _publish_deck(self, deck: Any) -> None:
+        """This process owns the deck's truth: every change goes on the bus (the twin draws it)."""
+        snap = deck.snapshot()
+        self.put(self.keys.deck(), m.DeckSnapshot(used=snap["used"], contents=snap["contents"],
+                                                  spec=deck.spec.model_dump(mode="json")))
 
     def reload_deck(self):  # -> Deck
         """Forget the tracking: the deck as its file describes it (a run log then replays onto it)."""

@@ -96,6 +96,8 @@ class Engine(Service):
         self._pause_req = threading.Event()
         self._abort_req = threading.Event()
         self._t0 = time.monotonic()
+        # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
+        self.run_id = f"{_slug(plan.name)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
         plan.bind(self)
 
     # ----------------------------------------------------------------- documents
@@ -125,7 +127,8 @@ class Engine(Service):
                 "kind": self.kind, "progress": round((self.index - 1 if self.run_state != "done" else n) / n, 4),
                 "paused": self.run_state == "paused", "waiting_for_operator": self.run_state == "waiting",
                 "pause_requested": self._pause_req.is_set(), "abort_requested": self._abort_req.is_set(),
-                "message": self.message, "error": self.error, "log": str(self.log.path)}
+                "message": self.message, "error": self.error, "log": str(self.log.path),
+                "run_id": self.run_id}
 
     def halt(self) -> None:
         """The devices stop themselves; the unit in hand fails and the run waits for an operator."""
@@ -136,6 +139,7 @@ class Engine(Service):
         if self.run_state in ("done", "aborted"):
             raise Refused(f"the run is {self.run_state}", code="finished")
         self._pause_req.set()
+        ctx.emit("operator", action="pause")
         return self.state_data()
 
     @command("resume", NoArgs, motion=False)
@@ -147,6 +151,7 @@ class Engine(Service):
         if latched:
             raise Refused(f"{', '.join(latched)} still latched by the e-stop: reset first (rainbot-svc reset all), "
                           "then resume", code="latched")
+        ctx.emit("operator", action="resume")
         return self._release(self._pause_req.clear)
 
     @command("abort", NoArgs, motion=False)
@@ -154,6 +159,7 @@ class Engine(Service):
         """Stop at the next unit boundary (at once, if paused or waiting); the log stays resumable."""
         if self.run_state in ("done", "aborted"):
             raise Refused(f"the run is {self.run_state}", code="finished")
+        ctx.emit("operator", action="abort")
         return self._release(self._abort_req.set)
 
     def _release(self, before_go: Callable[[], None]) -> dict[str, Any]:
@@ -209,8 +215,9 @@ class Engine(Service):
             if start is None:
                 raise BadInput(f"{self.log.path}: not a run log (no start record)", field="resume")
             self.plan.check_log(start)
+            self.run_id = str(start.get("run_id") or self.log.path.stem)
         else:
-            self.record({"kind": "start", "plan": self.plan.name, **self.plan.header()})
+            self.record({"kind": "start", "plan": self.plan.name, "run_id": self.run_id, **self.plan.header()})
         records = self.log.read()
         done = {r["unit"] for r in records if r.get("kind") == "done"}
         open_units = {r["unit"] for r in records if "unit" in r and r["unit"] not in done}
@@ -335,3 +342,8 @@ class Terminal:
         if tty:
             print("\r" + " " * 100 + "\r", end="", file=self.out)
         print(text, flush=True, file=self.out)
+
+
+def _slug(name: str) -> str:
+    """A plan's name as a file-name part: letters, digits, '-' and '_' kept, the rest '-'."""
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)[:40].strip("-") or "run"

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from ..services.pipette.config import PipetteConfig
 from ..shared.deck import Deck, Well
 from ..shared.errors import BadInput, Refused
 
@@ -72,7 +73,7 @@ def transfer(lab: Any, source: str, destination: str, volume_ul: float,
     """One transfer with a fresh tip. `on_stage(stage, **data)` hears tip / aspirated / dispensed / ejected,
     so a protocol run can log them and resume an interrupted transfer without repeating a dispense."""
     deck: Deck = lab.deck
-    pc = lab.config.pipette
+    pc = PipetteConfig.of(lab.config)
     src, dst, parts = check_transfer(deck, source, destination, volume_ul, pc.min_ul, pc.max_ul)
     g, p = lab.gantry, lab.pipette
     note = on_stage or (lambda stage, **data: None)

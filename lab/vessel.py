@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..services.pipette.config import PipetteConfig
 from ..services.pipette.relay import MIN_ON_S
 from ..shared.deck import Well
 from ..shared.errors import Refused
@@ -59,7 +60,7 @@ def drain(lab: Any, vessel: str) -> None:
 def fill(lab: Any, vessel: str, volume_ul: float) -> None:
     """Pump water in, then stir it through."""
     well = pumped_vessel(lab.deck, vessel)
-    rate = lab.config.pipette.pump_ul_s
+    rate = PipetteConfig.of(lab.config).pump_ul_s
     check_pumpable(volume_ul, rate)
     check_fill(well, volume_ul)
     ran = lab.pipette.switch("rinse", "seconds", volume_ul / rate)["last_actuation"]["actual_s"]

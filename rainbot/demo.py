@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="fixes the simulated world and the optimiser")
     p.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
-    p.add_argument("--time-scale", type=float, default=40.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=float, default=40.0, help="the simulated bench runs this many times real time")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=cmd_demo)
 
@@ -23,18 +23,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, CampaignPlan, CampaignSpec
-    from .up import free_port, simulated_bench
+    from .up import free_port, simulated_bench, start_twin
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "campaign.jsonl"
     log.unlink(missing_ok=True)  # a fresh campaign, not a resume
-    cfg = sim_config(out / "run", router_port=free_port(), time_scale=args.time_scale, seed=args.seed)
+    cfg = sim_config(out / "run", router_port=free_port(), speed=args.speed, seed=args.seed)
     shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
-    print(f"rainbot demo: simulated bench at x{args.time_scale:g} time, logs in {out / 'logs'}", flush=True)
+    shutil.rmtree(out / "twin", ignore_errors=True)  # this demo's recording and bus log only
+    print(f"rainbot demo: simulated bench at x{args.speed:g} time, logs in {out / 'logs'}", flush=True)
     with simulated_bench(cfg, out) as (sup, lab, _path):
-        rrd = _start_recorder(sup, lab, out)
+        url = start_twin(sup, lab, out / "twin")
+        if url:
+            print(f"  twin: open {url}", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
                             seed=args.seed, strategy=args.strategy)
@@ -47,8 +50,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}")
     print(f"files: trajectory {csv_path}\n       plot {png}\n       log {log}")
-    if rrd is not None:
-        print(f"       twin recording {rrd} (open it: rerun {rrd}); raw bus messages {rrd.with_suffix('.jsonl')}")
+    if url:
+        print(f"       twin recording {out / 'twin' / 'bench.rrd'} (open it: rerun {out / 'twin' / 'bench.rrd'}); "
+              f"every bus sample in {out / 'twin' / 'buslog'}")
     else:
         print("       (no twin recording: pip install 'rainbot[twin]')")
     print(f"       services' logs {out / 'logs'}")
@@ -60,16 +64,3 @@ def _print_said(doc: dict) -> None:
     """The campaign's own lines (the trial table), without the engine's progress bar."""
     if doc["kind"] == "say":
         print(doc["text"], flush=True)
-
-
-def _start_recorder(sup, lab, out: Path) -> Path | None:
-    """The recorder (the twin's .rrd), when rerun-sdk is installed; the demo runs without it otherwise."""
-    import importlib.util
-
-    if importlib.util.find_spec("rerun") is None:
-        return None
-    rrd = out / "bench.rrd"
-    rrd.unlink(missing_ok=True)
-    rrd.with_suffix(".jsonl").unlink(missing_ok=True)
-    sup.start("recorder", ["recorder", "--out", str(rrd)], ready=lambda: "recorder" in lab.alive(), timeout=60)
-    return rrd

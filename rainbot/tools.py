@@ -7,6 +7,7 @@ import signal
 import threading
 import time
 
+from .services.gantry.config import GantryConfig
 from .shared.config import load_config
 
 
@@ -187,7 +188,7 @@ def cmd_deck(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.action == "reset":
         DeckState(cfg.path(cfg.deck_state)).clear()
-    deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
+    deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
     racks = [r.name for r in deck.of_kind("tiprack")]
     if args.action == "refill-tips":
         if args.rack is not None and args.rack not in racks:

@@ -238,6 +238,21 @@ def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool,
             sup.start(name, [name], ready=lambda n=name: n in lab.alive(), timeout=30)
 
 
+def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc_port: int = 0) -> str | None:
+    """The live twin (recording out_dir/bench.rrd and out_dir/buslog), serving its viewer on loopback; its
+    page's URL, or None when rerun-sdk is not installed (everything else runs without it)."""
+    import importlib.util
+
+    if importlib.util.find_spec("rerun") is None:
+        return None
+    from .services.twin.viewer import ServeOptions, urls
+
+    opts = ServeOptions(grpc_port=grpc_port or free_port(), web_port=web_port or free_port())
+    sup.start("twin", ["twin", "--out", str(out_dir), "--web-port", str(opts.web_port), "--grpc-port",
+                       str(opts.grpc_port)], ready=lambda: "twin" in lab.alive(), timeout=60)
+    return urls(opts)[0]
+
+
 @contextlib.contextmanager
 def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
                     **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
@@ -288,6 +303,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--sim", action="store_true", help="also start the simulated bench (no hardware needed)")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
+    p.add_argument("--no-twin", action="store_true", help="with --sim: do not start the live twin")
     p.add_argument("--port", type=int, default=7447,
                    help="with --sim and no --config: the loopback router's port (default 7447, the default config's)")
     p.add_argument("--run-dir", default=None,
@@ -319,10 +335,13 @@ def cmd_up(args: argparse.Namespace) -> int:
         from .lab import Lab
 
         with Lab.connect(cfg) as lab:
+            url = None if args.no_twin or not args.sim else start_twin(sup, lab, config_path.parent / "twin")
             sup.watch_health(lab)
             print(f"bench up (config {config_path}):", flush=True)
             for c in sup.children:
                 print(f"  {c.name:8s} pid {c.proc.pid}", flush=True)
+            if url:
+                print(f"twin: open {url}", flush=True)
             print(f"try: rainbot-svc status -c {config_path}   (or export RAINBOT_CONFIG={config_path})",
                   flush=True)
             print("Ctrl-C stops every process.", flush=True)

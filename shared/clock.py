@@ -1,8 +1,9 @@
 """Device time, the one clock every service and procedure reads (as klippy reads reactor.monotonic()).
 
 On hardware one device second is one wall second. A simulated bench runs its world `scale` times
-faster and every process on it is given the same scale (the bench config's `time_scale`), so no other
-module converts between the two: they ask this clock for the time, to wait, and for a wall timeout.
+faster and every process on it is given the same scale (the `time_scale` of the simulator's [bench]
+section), so no other module converts between the two: they ask this clock for the time, to wait,
+and for a wall timeout.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ class Clock:
 
     @classmethod
     def of(cls, config: Any) -> Clock:
-        """The clock a bench config implies (its time_scale: 1 on hardware)."""
-        return cls(getattr(config, "time_scale", 1.0))
+        """The clock a bench config implies: a simulated bench's time_scale, 1 on hardware (no [bench])."""
+        sim = getattr(config, "devices", {}).get("bench")
+        return cls(getattr(sim, "time_scale", 1.0))
 
     def now(self) -> float:
         """Device seconds since this clock started (monotonic)."""

@@ -181,6 +181,7 @@ class Deck:
         self.wells: dict[str, dict[str, Well]] = {}
         self.used_tips: set[str] = set()
         self.state: DeckState | None = None  # where used tips and contents persist between processes
+        self.watchers: list[Callable[[Deck], None]] = []  # told after each saved change (the lab publishes it)
         self._build()
 
     # ----------------------------------------------------------------- construction and validation
@@ -236,10 +237,11 @@ class Deck:
     def clone(self) -> Deck:
         """A copy to simulate on: nothing it does is persisted."""
         saved, self.state = self.state, None
+        watchers, self.watchers = self.watchers, []
         try:
             twin = copy.deepcopy(self)
         finally:
-            self.state = saved
+            self.state, self.watchers = saved, watchers
         for w in twin.all_wells():
             w.on_change = None
         return twin
@@ -257,6 +259,8 @@ class Deck:
         """Persist the tips and contents now (done after every change when the deck has a state file)."""
         if self.state is not None:
             self.state.save(self)
+            for watch in self.watchers:
+                watch(self)
 
     def snapshot(self) -> dict:
         return {"used": sorted(self.used_tips),

@@ -58,6 +58,11 @@ def from_validation(exc: ValidationError, prefix: str = "") -> BadInput:
     parts = []
     first_field = None
     for err in exc.errors(include_url=False):
+        ctx = err.get("ctx") or {}
+        if "field" in ctx:  # a nested model's error, re-raised with its own field and message (config sections)
+            first_field = first_field or ctx["field"]
+            parts.append(ctx["message"])
+            continue
         loc = ".".join(str(p) for p in err["loc"]) or "(root)"
         loc = f"{prefix}{loc}" if prefix else loc
         first_field = first_field or loc

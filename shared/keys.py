@@ -64,6 +64,14 @@ class Keys:
         """Each measured experiment of a CEID campaign (candidate, value, best so far)."""
         return f"{self.root}/ceid/observation"
 
+    def target(self) -> str:
+        """The spectrum a CEID campaign matches, once measured (again when a campaign resumes)."""
+        return f"{self.root}/ceid/target"
+
+    def deck(self) -> str:
+        """The tracked deck (tips used, every well's contents), put by the process that owns it on each change."""
+        return f"{self.root}/lab/deck"
+
     # Wildcards used by clients.
     @property
     def everything(self) -> str:

@@ -129,6 +129,23 @@ class Observation(Message):
     spectrum: list[float]
 
 
+class Target(Message):
+    """`<cell>/ceid/target`: the spectrum a campaign matches (its formulation, when it was made here)."""
+
+    spectrum: list[float]
+    wavelengths: list[float]
+    candidate: list[int] | None = None
+
+
+class DeckSnapshot(Message):
+    """`<cell>/lab/deck`: the tracked deck after a change: tips used, every non-empty well's contents (uL by
+    liquid), and the deck file it tracks (so a twin on another host draws the labware)."""
+
+    used: list[str]
+    contents: dict[str, dict[str, float]]
+    spec: dict[str, Any]
+
+
 class Proposal(Message):
     """`<cell>/ceid/proposal`: a batch a campaign proposes (approve mode: republished after each edit)."""
 

@@ -81,7 +81,7 @@ def router(procs: Procs, tmp_path: Path):
     from rainbot.services.bench.simconfig import sim_config
 
     port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, time_scale=20.0)
+    cfg = sim_config(tmp_path / "run", router_port=port, speed=20.0)
     path = tmp_path / "bench.toml"
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")

@@ -10,6 +10,7 @@ import sys
 
 import pytest
 from rainbot.services.bench.simconfig import sim_config
+from rainbot.services.pipette.config import PipetteConfig
 from rainbot.services.pipette.gravimetric import water_density
 from rainbot.shared.config import load_config
 
@@ -48,7 +49,7 @@ def test_statistics_match_an_independent_computation_and_config_is_written(tmp_p
         assert float(r["mean_ul"]) == pytest.approx(mean / rho, rel=3e-5)
         assert float(r["error_ul"]) == pytest.approx(mean / rho - v, abs=0.02)
         assert float(r["error_pct"]) == pytest.approx(100 * (mean / rho - v) / v, abs=0.005)
-    cal = {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration}
+    cal = {p.nominal_ul: p.factor for p in PipetteConfig.of(load_config(bench)).calibration}
     assert cal == {v: pytest.approx(v / (statistics.fmean(ms) / rho), abs=1e-4) for v, ms in READINGS.items()}
     assert "CV %" in out.stdout and "written to" in out.stdout
 
@@ -56,7 +57,8 @@ def test_statistics_match_an_independent_computation_and_config_is_written(tmp_p
     perfect = _write(tmp_path / "p.csv", [(v, v * 0.998) for v in READINGS for _ in range(2)])
     again = _calibrate(str(perfect), "--config", str(bench), "--write-config")
     assert again.returncode == 0, again.stderr
-    assert {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration} == pytest.approx(cal, abs=1e-4)
+    written = PipetteConfig.of(load_config(bench)).calibration
+    assert {p.nominal_ul: p.factor for p in written} == pytest.approx(cal, abs=1e-4)
 
 
 @pytest.mark.parametrize("content, match", [
@@ -95,7 +97,7 @@ def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_pat
     # tens of ms; the balance weighs what was delivered, so the time scale sets how much that shows.
     tmp = tmp_path / "tmp"  # the temporary folder the simulated bench uses, removed at the end
     tmp.mkdir()
-    out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3", "--time-scale", "5",
+    out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3", "--speed", "5",
                      "--speed-error", "-0.05", "--out", str(tmp_path / "stats.csv"), "--config", str(bench),
                      "--write-config", env=dict(os.environ, TMPDIR=str(tmp)))
     assert out.returncode == 0, out.stdout + out.stderr
@@ -105,5 +107,5 @@ def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_pat
         assert int(stats[v]["n"]) == 3
         assert float(stats[v]["error_pct"]) == pytest.approx(-5.0, abs=2.5)  # the slow plunger delivers 5 % less
         assert float(stats[v]["cv_pct"]) < 2.5
-    cal = {p.nominal_ul: p.factor for p in load_config(bench).pipette.calibration}
+    cal = {p.nominal_ul: p.factor for p in PipetteConfig.of(load_config(bench)).calibration}
     assert cal[1000.0] == pytest.approx(1 / 0.95, abs=0.03)

@@ -6,9 +6,10 @@ import csv
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+
+from .test_twin import rrd_rows
 
 
 @pytest.mark.slow
@@ -27,14 +28,19 @@ def test_demo_short_campaign(tmp_path):
     assert sum('"observation"' in line for line in log) == 4
     records = [json.loads(line) for line in log]
     assert [r["kind"] for r in records[:5]] == ["start", "references", "done", "target", "done"]
-    # The twin's recording: a Rerun file the rerun tool reads, with the campaign's values in it.
-    rrd = out / "bench.rrd"
-    assert "twin recording" in r.stdout and rrd.stat().st_size > 10_000
-    rerun = Path(sys.executable).with_name("rerun")
-    stats = subprocess.run([str(rerun), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120)
-    assert stats.returncode == 0, stats.stderr
-    raw = [json.loads(x) for x in (out / "bench.jsonl").read_text().splitlines()]
-    assert sum(1 for x in raw if x["key"].endswith("/ceid/observation")) == 4
-    assert any(x["key"].endswith("/gantry/gcode") for x in raw)
+    # The live twin: its page announced; its recording read back with Rerun's reader holds the campaign.
+    assert "twin: open http://127.0.0.1:" in r.stdout
+    rows = rrd_rows(out / "twin" / "bench.rrd")
+    assert [x["Scalars:scalars"][0] for x in rows["/plots/ceid/distance"]] == pytest.approx(values, abs=1e-6)
+    assert len(rows["/plots/ceid/best"]) == 4 and "/spectra/target" in rows and len(rows["/spectra/latest"]) == 4
+    # Its bus log: every sample, in files named by the campaign's run id.
+    from rainbot.services.twin.buslog import LogReader
+
+    run_id = records[0]["run_id"]
+    files = sorted((out / "twin" / "buslog").glob("*.rblog"))
+    assert any(f.name.startswith(f"bench-{run_id}-") for f in files), [f.name for f in files]
+    bus = list(LogReader(out / "twin" / "buslog"))
+    assert sum(1 for x in bus if x.key.endswith("/ceid/observation")) == 4
+    assert any(x.key.endswith("/gantry/gcode") for x in bus) and any(x.key.endswith("/lab/deck") for x in bus)
     tips = json.loads((out / "deck-state.json").read_text())["used"]
     assert len(tips) == 4 * 5  # target + 4 experiments, 4 liquids each: every tip tracked

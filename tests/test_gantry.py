@@ -11,11 +11,13 @@ import time
 
 import pytest
 from rainbot.services.bench.clock import Clock
+from rainbot.services.bench.config import SimConfig
 from rainbot.services.bench.klipper_pty import KlipperPty
 from rainbot.services.bench.klipper_sim import KlipperSim
 from rainbot.services.bench.moonraker_sim import MoonrakerSim
 from rainbot.services.bench.printer_cfg import stock_printer, write_bench_printer
 from rainbot.services.gantry import setup_check
+from rainbot.services.gantry.config import GantryConfig
 from rainbot.services.gantry.driver import PrinterSetup
 from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.services.gantry.moonraker import MoonrakerDriver
@@ -278,7 +280,7 @@ def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
 
     cfg = sim_config(tmp_path / "run", router_port=free_port(),
                      moonraker_port=free_port() if link == "moonraker" else None)
-    cfg.sim.printer_cfg = str(stock_printer())
+    SimConfig.of(cfg).printer_cfg = str(stock_printer())
     path = tmp_path / "bench.toml"
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")
@@ -312,7 +314,7 @@ def test_long_move_goes_out_in_pieces_with_bounded_lookahead_and_an_estop_cuts_i
     time.sleep(1.0)
     # Never more than the bound queued in the printer (+0.1 s: at x20 the pty's millisecond latency is 20x).
     queued = lab.call("bench", "truth")["printer_max_queued_s"]
-    assert queued <= cfg.gantry.lookahead_s + 0.1, queued
+    assert queued <= GantryConfig.of(cfg).lookahead_s + 0.1, queued
     out = subprocess.run([sys.executable, "-m", "rainbot", "estop", "--config", str(path)], capture_output=True,
                          text=True, timeout=30, stdin=subprocess.DEVNULL)
     assert "gantry" in out.stdout and "latched" in out.stdout, out.stdout + out.stderr

@@ -100,8 +100,8 @@ def test_the_wrong_relay_driver_fails_loudly_at_open(tmp_path):
 
 
 def test_ft245r_bit_map_from_config_and_its_validation():
+    from rainbot.services.pipette.config import PipetteConfig
     from rainbot.services.pipette.relay import make_board
-    from rainbot.shared.config import PipetteConfig
 
     board = make_board(PipetteConfig(driver="ft245r", board_channels=4, bit_map={1: 3, 4: 0}))
     assert board.bit_map == {1: 3, 2: 1, 3: 2, 4: 0}
@@ -121,6 +121,7 @@ def start_bench(procs, path, lab, services=("gantry", "pipette")):
     wait_for(lambda: set(services) <= lab.alive(), 20, "services")
 
 
+@pytest.mark.slow  # bench, gantry and pipette processes, and real transfers
 def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     path, _ = router
     start_bench(procs, path, lab)

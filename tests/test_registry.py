@@ -55,8 +55,8 @@ def test_a_new_device_package_is_found_and_runs_on_the_bus_with_no_list_edited(t
         svc.stop()
     text = path.read_text()
     path.write_text(text.replace("offset_c = 1.0", "offset_c = 50.0"))
-    with pytest.raises(BadInput, match=r"\[thermo\] offset_c: Input should be less than or equal to 5"):
+    with pytest.raises(BadInput, match=r"thermo\.offset_c: Input should be less than or equal to 5"):
         load_config(path)
     path.write_text(text + "\n[thermos]\nx = 1\n")
-    with pytest.raises(BadInput, match="unknown key 'thermos': not a bench setting, and no service package"):
+    with pytest.raises(BadInput, match="thermos: unknown key: not a bench setting, and no service package"):
         load_config(path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from rainbot.services.sensor.config import SensorConfig
 from rainbot.shared.errors import BadInput, CommandTimeout, Refused
 
 from .conftest import wait_for
@@ -22,7 +23,7 @@ def test_measure_blank_dark_saturation_silence_and_bad_frames(procs, router, lab
     dark = lab.sensor.dark(n=5)
     blank = lab.sensor.blank(n=5)
     assert max(dark["counts"][:8]) < 200 < min(blank["counts"][:8])
-    refs = json.loads((cfg.path(cfg.sensor.references)).read_text())
+    refs = json.loads((cfg.path(SensorConfig.of(cfg).references)).read_text())
     assert refs["as7341"]["blank"] == pytest.approx(blank["counts"]) and refs["as7341"]["dark"] == dark["counts"]
 
     m = lab.sensor.measure(n=8)

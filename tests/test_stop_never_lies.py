@@ -85,7 +85,7 @@ def supervised(tmp_path):
 
     from rainbot.up import free_port, simulated_bench
 
-    cfg = sim_config(tmp_path / "run", router_port=free_port(), time_scale=20.0)
+    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0)
     with simulated_bench(cfg, tmp_path, watch=True) as bench:
         yield bench
 

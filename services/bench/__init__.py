@@ -3,4 +3,5 @@
 from ...shared.registry import ServiceInfo
 
 SERVICE = ServiceInfo("bench", "rainbot.services.bench.service:BenchService",
-                      "run the simulated bench (printer, relay board, sensors)")
+                      "run the simulated bench (printer, relay board, sensors)",
+                      config="rainbot.services.bench.config:SimConfig")

@@ -11,7 +11,9 @@ import numpy as np
 
 from ...shared.config import BenchConfig
 from ..sensor.bridge_protocol import GAINS, BridgeReading, format_reading
+from ..sensor.config import SensorConfig
 from .clock import STREAM_MIN_PERIOD_S
+from .config import SimConfig
 from .gy33_sim import Gy33Sim
 from .optics import Optics, SimSensor, as7341_responses, load_optics, tcs34725_responses
 from .pty import PtyDevice
@@ -120,12 +122,13 @@ def vessel_transmission(world: World, optics: Optics) -> np.ndarray:
 
 def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
     """The sensors the bench config names: an AS7341 bridge and a GY-33, each on its own pty."""
-    optics = Optics(load_optics(config.path(config.sim.dyes) if config.sim.dyes else None))
-    run = config.path(config.sim.run_dir)
+    sim, sensors = SimConfig.of(config), SensorConfig.of(config)
+    optics = Optics(load_optics(config.path(sim.dyes) if sim.dyes else None))
+    run = config.path(sim.run_dir)
     out: dict[str, Any] = {}
-    if config.sensor.as7341_port:
+    if sensors.as7341_port:
         out["as7341"] = As7341BridgeSim(run / "as7341", world, optics)
-    if config.sensor.gy33_port:
+    if sensors.gy33_port:
         out["gy33"] = Gy33Sim(run / "gy33", lambda: vessel_transmission(world, optics),
                               SimSensor(optics, tcs34725_responses(), world.rng), world.clock)
     return out

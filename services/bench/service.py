@@ -12,7 +12,10 @@ from ...shared.config import BenchConfig
 from ...shared.deck import DeckState, load_deck
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
+from ..gantry.config import GantryConfig
+from ..pipette.config import PipetteConfig
 from .clock import Clock
+from .config import SimConfig
 from .klipper_pty import KlipperPty
 from .klipper_sim import KlipperSim
 from .printer_cfg import write_bench_printer
@@ -44,15 +47,15 @@ class BenchService(Service):
 
     def __init__(self, config: BenchConfig) -> None:
         super().__init__(config)
-        self.clock = Clock(config.time_scale)
-        self.deck = load_deck(config.path(config.deck), config.gantry.limits)
-        pc = config.pipette
-        self.world = World(self.deck, self.clock, seed=config.sim.seed, full_ul=1000.0,
-                           stroke_mm=pc.stroke_mm, speed_mm_s=pc.speed_mm_s * (1 + config.sim.plunger_speed_error),
-                           eject_stroke_mm=pc.eject_stroke_mm,
-                           pump_ul_s=pc.pump_ul_s)
-        self.world.tip_blockage = config.sim.tip_blockage
-        self.run_dir = config.path(config.sim.run_dir)
+        self.clock = Clock.of(config)
+        self.deck = load_deck(config.path(config.deck), GantryConfig.of(config).limits)
+        self.sim, pc = SimConfig.of(config), PipetteConfig.of(config)
+        self.pipette = pc
+        self.world = World(self.deck, self.clock, seed=self.sim.seed, full_ul=1000.0, stroke_mm=pc.stroke_mm,
+                           speed_mm_s=pc.speed_mm_s * (1 + self.sim.plunger_speed_error),
+                           eject_stroke_mm=pc.eject_stroke_mm, pump_ul_s=pc.pump_ul_s)
+        self.world.tip_blockage = self.sim.tip_blockage
+        self.run_dir = config.path(self.sim.run_dir)
         self.devices: list[Any] = []
         self.ports: dict[str, str] = {}
         self._ticker_stop = threading.Event()
@@ -61,7 +64,7 @@ class BenchService(Service):
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         DeckState(self.config.path(self.config.deck_state)).clear()  # a fresh simulated bench: full racks and tubes
-        sc = self.config.sim
+        sc = self.sim
         cfg_path = self.config.path(sc.printer_cfg) if sc.printer_cfg else write_bench_printer(self.run_dir)
         self.printer = KlipperSim(cfg_path, self.clock, position=sc.power_on_position)
         self.world.position = self.printer.position
@@ -70,13 +73,13 @@ class BenchService(Service):
         self.terminal = KlipperPty(self.printer, self.run_dir / "klipper")
         self.devices.append(self.terminal)
         self.ports["klipper"] = str(self.run_dir / "klipper")
-        if self.config.sim.moonraker_port is not None:
+        if sc.moonraker_port is not None:
             from .moonraker_sim import MoonrakerSim
 
-            self.moonraker = MoonrakerSim(self.printer, self.config.sim.moonraker_port, self.config.gantry.api_key)
+            self.moonraker = MoonrakerSim(self.printer, sc.moonraker_port, GantryConfig.of(self.config).api_key)
             self.devices.append(self.moonraker)
             self.ports["moonraker"] = self.moonraker.url
-        self.relay = LcusSim(self.config.pipette.board_channels, self._on_relays, self.clock, port=sc.relay_port or 0)
+        self.relay = LcusSim(self.pipette.board_channels, self._on_relays, self.clock, port=sc.relay_port or 0)
         self.devices.append(self.relay)
         self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
@@ -93,7 +96,7 @@ class BenchService(Service):
             self.ports[name] = str(dev.pty.path)
 
     def _on_relays(self, state: dict[int, bool], at: float) -> None:
-        ch = self.config.pipette.channels
+        ch = self.pipette.channels
         on = lambda role: state.get(ch.get(role, -1), False)  # noqa: E731
         self.world.set_plunger(on("plunger"), on("plunger_up"), at)
         self.world.set_ejector(on("eject"), on("eject_up"), at)

@@ -6,13 +6,15 @@ from importlib import resources
 from pathlib import Path
 
 from ...shared.config import BenchConfig
+from ..sensor.config import SensorConfig
+from .config import SimConfig
 
 
 def example_deck() -> Path:
     return Path(str(resources.files("rainbot.deploy") / "deck.example.toml"))
 
 
-def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: float = 20.0, seed: int = 0,
+def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 20.0, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
                services: list[str] | None = None, relay_port: int | None = None) -> BenchConfig:
     from ...up import free_port
@@ -25,7 +27,6 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: floa
         gantry = {"driver": "moonraker", "url": f"http://127.0.0.1:{moonraker_port}"}
     return BenchConfig.model_validate({
         "cell": cell,
-        "time_scale": time_scale,
         "deck": str(deck or example_deck()),
         "services": services if services is not None else ["gantry", "pipette", "sensor"],
         "zenoh": {"mode": "client", "connect": [ep]},
@@ -35,14 +36,14 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, time_scale: floa
         "pipette": {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"},
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
-        "sim": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port, "relay_port": relay_port},
+        "bench": {"time_scale": speed, "run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
+                  "relay_port": relay_port},
         "base_dir": str(run),
     })
 
 
 def sim_ports(cfg: BenchConfig) -> list[str]:
     """The pty paths the bench creates, so a supervisor can wait for them."""
-    run = cfg.path(cfg.sim.run_dir)
-    names = ["klipper"] + [n for n, port in (("as7341", cfg.sensor.as7341_port), ("gy33", cfg.sensor.gy33_port))
-                           if port]
+    run, sensors = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg)
+    names = ["klipper"] + [n for n, port in (("as7341", sensors.as7341_port), ("gy33", sensors.gy33_port)) if port]
     return [str(run / n) for n in names]

@@ -81,6 +81,7 @@ class Approval(Service):
             batch = self._need_pending()
             self.decided = "approved"
             self._cond.notify_all()
+        ctx.emit("operator", action="approve", batch=[list(c) for c in batch])
         return {"approved": [list(c) for c in batch]}
 
     @command("reject", NoArgs, motion=False)
@@ -90,6 +91,7 @@ class Approval(Service):
             batch = self._need_pending()
             self.decided = "rejected"
             self._cond.notify_all()
+        ctx.emit("operator", action="reject", batch=[list(c) for c in batch])
         return {"rejected": [list(c) for c in batch]}
 
     @command("edit", Edit, motion=False)
@@ -108,5 +110,6 @@ class Approval(Service):
                 raise BadInput(f"args.candidate: {cand} is already in the batch", field="args.candidate")
             batch[args.index] = cand
             self.edits += 1
+        ctx.emit("operator", action="edit", index=args.index, candidate=list(cand))
         self.publish("pending")
         return {"pending": [list(c) for c in batch]}

@@ -151,6 +151,8 @@ class CampaignPlan:
         opt.wavelengths = list(self.wavelengths)
         assert self.target is not None
         opt.set_target(self.target)
+        self.lab.put(self.lab.keys.target(), m.Target(spectrum=list(self.target), wavelengths=list(self.wavelengths),
+                                                      candidate=self.spec.target_formulation))
         while len(opt.history) < self.spec.budget:
             self.stopped_early = self._stop_reason(opt)
             if self.stopped_early:

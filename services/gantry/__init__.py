@@ -8,4 +8,5 @@ SERVICE = ServiceInfo(
     halt="rainbot.services.gantry.halt:halt",
     when_down="gantry not running: the printer may still be moving; use the printer's own stop",
     client="rainbot.services.gantry.client:GantryClient",
+    config="rainbot.services.gantry.config:GantryConfig",
 )

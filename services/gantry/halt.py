@@ -12,10 +12,11 @@ import urllib.request
 
 from ...shared.errors import DeviceError
 from ...shared.serialport import open_serial
+from .config import GantryConfig
 
 
 def halt(config) -> str:  # config: BenchConfig
-    g = config.gantry
+    g = GantryConfig.of(config)
     if g.driver == "moonraker":
         req = urllib.request.Request(g.url.rstrip("/") + "/printer/emergency_stop", data=b"", method="POST")
         if g.api_key:

@@ -21,10 +21,11 @@ from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.deck import Deck, load_deck
 from ...shared.errors import BadInput, DeviceError, EStopped, RainbotError, Refused
-from ...shared.kinematics import Move, plan
 from ...shared.service import Context, NoArgs, Service, command
 from . import setup_check
+from .config import GantryConfig
 from .driver import PrinterDriver, make_driver
+from .kinematics import Move, plan
 
 Vec = tuple[float, float, float]
 
@@ -58,7 +59,7 @@ class GantryService(Service):
 
     def __init__(self, config: BenchConfig, driver: PrinterDriver | None = None, deck: Deck | None = None) -> None:
         super().__init__(config)
-        self.cfg = config.gantry
+        self.cfg = GantryConfig.of(config)
         self.driver = driver or make_driver(self.cfg)
         self.deck = deck or load_deck(config.path(config.deck), self.cfg.limits)
         self.homed: set[str] = set()
@@ -148,6 +149,7 @@ class GantryService(Service):
         p = self.live_position()
         return {
             "position": list(p) if p else None,
+            "target": self._target(),  # where the last command sends the carriage (the position gets there)
             "homed_axes": "".join(a for a in "xyz" if a in self.homed),
             "moving": self._moving(),
             "printer_state": self.driver.state,
@@ -157,6 +159,10 @@ class GantryService(Service):
         }
 
     # ----------------------------------------------------------------- position model
+    def _target(self) -> list[float] | None:
+        with self._plan_lock:
+            return list(self._plan[-1].end) if self._plan else None
+
     def _moving(self) -> bool:
         with self._plan_lock:
             return bool(self._plan) and self._plan[-1].t_end > self.clock.now()

@@ -8,4 +8,5 @@ SERVICE = ServiceInfo(
     halt="rainbot.services.pipette.halt:halt",
     when_down="pipette not running: relays may still be on; switch the relay board's power off",
     client="rainbot.services.pipette.client:PipetteClient",
+    config="rainbot.services.pipette.config:PipetteConfig",
 )

@@ -8,7 +8,9 @@ import tempfile
 from pathlib import Path
 
 from ...shared.errors import BadInput
+from ..bench.config import SimConfig
 from . import gravimetric as g
+from .config import PipetteConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="write the fitted correction into the bench config given by --config")
     p.add_argument("--volumes", default="200,500,1000", help="with --simulate: nominal volumes in uL")
     p.add_argument("--replicates", type=int, default=10, help="with --simulate: dispenses per volume")
-    p.add_argument("--time-scale", type=float, default=10.0, help="with --simulate: simulated seconds per second")
+    p.add_argument("--speed", type=float, default=10.0, help="with --simulate: the bench runs this fast (x real time)")
     p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
     p.add_argument("--keep", metavar="DIR", help="with --simulate: keep the simulated bench's files (readings.csv, "
                    "config, logs) in DIR; by default they go in a temporary folder removed at the end")
@@ -64,14 +66,14 @@ def cmd_gravimetric(args: argparse.Namespace) -> int:
                 out_dir.mkdir(parents=True, exist_ok=True)
             else:
                 out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rainbot-gravimetric-")))
-            readings = simulate(out_dir, volumes, args.replicates, args.time_scale, args.seed, args.speed_error,
-                                calibration=cfg.pipette.calibration if cfg else None)
+            readings = simulate(out_dir, volumes, args.replicates, args.speed, args.seed, args.speed_error,
+                                calibration=PipetteConfig.of(cfg).calibration if cfg else None)
             g.write_readings(readings, out_dir / "readings.csv")
             where = f"readings in {out_dir / 'readings.csv'}" if args.keep else "(--keep DIR keeps the readings)"
             print(f"simulated bench: {len(readings)} dispenses weighed {where}")
     else:
         readings = g.read_readings(args.readings)
-    prior = cfg.pipette.calibration if cfg else []
+    prior = PipetteConfig.of(cfg).calibration if cfg else []
     stats = g.summarise(readings, density, prior)
     print(f"density {density:.5f} mg/uL")
     print(g.table(stats))
@@ -81,7 +83,7 @@ def cmd_gravimetric(args: argparse.Namespace) -> int:
     points = g.fit_calibration(stats)
     print("fitted time correction: " + ", ".join(f"{p.nominal_ul:g} uL x{p.factor:.5f}" for p in points))
     if args.write_config:
-        cfg.pipette.calibration = points
+        PipetteConfig.of(cfg).calibration = points
         cfg.save(args.config)
         print(f"written to {args.config} [pipette].calibration")
     return 0
@@ -111,17 +113,17 @@ def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "w
     return readings
 
 
-def simulate(out_dir: Path, volumes: list[float], replicates: int, time_scale: float, seed: int,
+def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float, seed: int,
              speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
     """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
     from ...up import free_port, simulated_bench
     from ..bench.simconfig import sim_config
 
-    cfg = sim_config(out_dir / "run", router_port=free_port(), time_scale=time_scale, seed=seed,
+    cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
                      services=["gantry", "pipette"])
-    cfg.sim.plunger_speed_error = speed_error
+    SimConfig.of(cfg).plunger_speed_error = speed_error
     if calibration:
-        cfg.pipette.calibration = list(calibration)
+        PipetteConfig.of(cfg).calibration = list(calibration)
     need = sum(volumes) * replicates
     with simulated_bench(cfg, out_dir) as (_sup, lab, _path):
         water = lab.deck.well("water")

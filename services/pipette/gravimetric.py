@@ -14,8 +14,8 @@ from collections import defaultdict
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
-from ...shared.config import CalibrationPoint
 from ...shared.errors import BadInput
+from .config import CalibrationPoint
 from .model import calibration_factor
 
 DEFAULT_DENSITY = 0.998  # mg/uL, water near 21 C

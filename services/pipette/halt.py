@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+from .config import PipetteConfig
 from .relay import make_board
 
 
 def halt(config) -> str:  # config: BenchConfig
-    board = make_board(config.pipette)
+    board = make_board(PipetteConfig.of(config))
     board.open()
     try:
         board.all_off()  # confirmed by the board's read-back where it has one; DeviceError names a relay left on
     finally:
         board.close()
-    return f"every relay off on the {config.pipette.driver} board"
+    return f"every relay off on the {PipetteConfig.of(config).driver} board"

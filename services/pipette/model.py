@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...shared.config import CalibrationPoint, PipetteConfig
 from ...shared.errors import BadInput
+from .config import CalibrationPoint, PipetteConfig
 
 
 def calibration_factor(points: list[CalibrationPoint], volume_ul: float) -> float:

@@ -11,6 +11,7 @@ from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, DeviceError, Refused
 from ...shared.service import Context, Service, command
+from .config import PipetteConfig
 from .model import PlungerModel
 from .relay import MIN_ON_S, RelayBoard, make_board
 
@@ -55,7 +56,7 @@ class PipetteService(Service):
 
     def __init__(self, config: BenchConfig, board: RelayBoard | None = None) -> None:
         super().__init__(config)
-        self.cfg = config.pipette
+        self.cfg = PipetteConfig.of(config)
         self.board = board or make_board(self.cfg, self.clock)
         self.model = PlungerModel(self.cfg)
         self.tip = False

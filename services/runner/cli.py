@@ -6,6 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
+from ..gantry.config import GantryConfig
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ...cli import add_config
@@ -57,7 +59,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     path = resolve_protocol(args.protocol)
     proto, digest = load_protocol(path)
     cfg = load_config(args.config)
-    deck = load_deck(cfg.path(cfg.deck), cfg.gantry.limits, cfg.path(cfg.deck_state))
+    deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
     dry = plan.dry_run(proto, deck, cfg)
     if args.dry_run or (dry.problems and not args.resume):
         print(f"{proto.name}: {len(proto.steps)} steps (dry run against {cfg.deck})")

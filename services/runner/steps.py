@@ -18,6 +18,8 @@ from ...shared.deck import Deck, Well
 from ...shared.errors import RainbotError, Refused
 from ...shared.model import Model
 from ...shared.vocab import DyeName, SensorName
+from ..gantry.config import GantryConfig
+from ..pipette.config import PipetteConfig
 from ..sensor import ryb
 
 BLANK_DYE_TRACE = 0.001  # a rinse leaves traces; a thousandth of the volume is optically nothing
@@ -71,7 +73,7 @@ class Transfer(Step):
     volume_ul: float = Field(gt=0)
 
     def book(self, b: Books) -> str:
-        pc = b.cfg.pipette
+        pc = PipetteConfig.of(b.cfg)
         src, dst, parts = check_transfer(b.deck, self.source, self.destination, self.volume_ul, pc.min_ul, pc.max_ul)
         b.deck.use_tip(b.deck.next_tip())
         for v in parts:
@@ -80,7 +82,7 @@ class Transfer(Step):
                                                                    else "")
 
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
-        pc, gc, deck = b.cfg.pipette, b.cfg.gantry, b.deck
+        pc, gc, deck = PipetteConfig.of(b.cfg), GantryConfig.of(b.cfg), b.deck
         try:
             src, dst = deck.well(self.source), deck.well(self.destination)
             tip, waste = deck.next_tip(), deck.waste()
@@ -198,13 +200,13 @@ class Empty(Step):
         well = pumped_vessel(b.deck, b.vessel)
         book_drain(well)
         if self.rinse_ul > 0:
-            check_pumpable(self.rinse_ul, b.cfg.pipette.pump_ul_s)
+            check_pumpable(self.rinse_ul, PipetteConfig.of(b.cfg).pump_ul_s)
             book_fill(well, self.rinse_ul)
             book_drain(well)
         return f"drain {well.ref}" + (f", rinse {self.rinse_ul:g} uL" if self.rinse_ul else "")
 
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
-        pump = b.cfg.pipette.pump_ul_s
+        pump = PipetteConfig.of(b.cfg).pump_ul_s
         return DRAIN_S + (self.rinse_ul / pump + RINSE_STIR_S + DRAIN_S if self.rinse_ul else 0.0), position
 
     def run(self, b: Bench) -> None:
@@ -219,12 +221,12 @@ class Fill(Step):
 
     def book(self, b: Books) -> str:
         well = pumped_vessel(b.deck, b.vessel)
-        check_pumpable(self.volume_ul, b.cfg.pipette.pump_ul_s)
+        check_pumpable(self.volume_ul, PipetteConfig.of(b.cfg).pump_ul_s)
         book_fill(well, self.volume_ul)
         return f"{self.volume_ul:g} uL water into {well.ref}"
 
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
-        return self.volume_ul / b.cfg.pipette.pump_ul_s + RINSE_STIR_S, position
+        return self.volume_ul / PipetteConfig.of(b.cfg).pump_ul_s + RINSE_STIR_S, position
 
     def run(self, b: Bench) -> None:
         fill(b.lab, b.vessel, self.volume_ul)

@@ -13,12 +13,13 @@ import numpy as np
 from pydantic import Field
 
 from ...shared import messages as m
-from ...shared.config import BenchConfig, SensorConfig
+from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, CommandTimeout, DeviceError, Refused
 from ...shared.jsonlog import write_json_atomic
 from ...shared.service import Context, Service, command
 from ...shared.vocab import DyeName, SensorName
 from . import ryb
+from .config import SensorConfig
 from .driver import SensorDriver
 from .reading import Reading, normalise
 
@@ -73,7 +74,7 @@ class SensorService(Service):
 
     def __init__(self, config: BenchConfig, drivers: dict[str, SensorDriver] | None = None) -> None:
         super().__init__(config)
-        self.cfg = config.sensor
+        self.cfg = SensorConfig.of(config)
         self.drivers = drivers if drivers is not None else make_drivers(self.cfg)
         if not self.drivers:
             raise DeviceError("no sensor configured: set sensor.as7341_port, as7341_i2c_bus, gy33_port or "

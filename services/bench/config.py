@@ -1,0 +1,26 @@
+"""The simulated bench's [bench] section: its time scale, seed, run folder and injected imperfections."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field
+
+from ...shared.config import Section
+
+
+class SimConfig(Section):
+    SECTION: ClassVar[str] = "bench"
+
+    # Simulated seconds per wall second; every process on the bench reads it through its Clock.
+    time_scale: float = Field(1.0, gt=0, le=1000)
+    run_dir: str = "/tmp/rainbot-sim"
+    seed: int = 0
+    moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
+    relay_port: int | None = Field(None, ge=1, le=65535)  # the relay board's loopback UDP port (datagram_device)
+    dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
+    tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
+    plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
+    # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
+    printer_cfg: str | None = None
+    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts

@@ -1,0 +1,320 @@
+"""The twin's one rendering path: bus samples (live, from a log, or replayed) into a Rerun scene.
+
+Static, once: the printer's working volume, the deck's labware as shapes (tubes, vessel, wells, each
+tip of a rack), the sensor and what it looks at. Live: the carriage as a transform, the tip and the
+liquid it holds, every well's liquid level and colour from the tracked deck, the tip's trail, the
+commanded beside the reported position; time series (gantry X/Y/Z, each sensor channel, the
+campaign's value and best, relays); the target and latest spectra as bars; an event log.
+Everything is stamped with the sample's own time (its Zenoh timestamp), so replays draw as live.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from ...shared.deck import Deck, DeckSpec, LabwareSpec
+from ...shared.errors import RainbotError
+
+TIMELINE = "bench_time"
+TRAIL = 400  # positions kept in the tip's trail
+READING_DRAW_S = 0.1  # sensors stream fast: each is drawn at most 10 times per second (the log keeps all)
+TIP_LENGTH_MM = 50.0
+TIP_FULL_UL = 1000.0
+GREY = (170, 170, 170)
+
+
+def blueprint() -> rrb.Blueprint:
+    """What a newcomer sees: the bench in 3D, the plots beside it, the event log below."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="bench", name="bench"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="plots/gantry", name="gantry X/Y/Z (mm)"),
+                rrb.TimeSeriesView(origin="plots/sensor", name="sensor channels (counts)"),
+                rrb.TimeSeriesView(origin="plots/ceid", name="campaign: distance and best"),
+                rrb.Horizontal(rrb.BarChartView(origin="spectra/target", name="target spectrum"),
+                               rrb.BarChartView(origin="spectra/latest", name="latest spectrum")),
+                rrb.TimeSeriesView(origin="plots/relays", name="relays"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TextLogView(origin="events", name="events"),
+        collapse_panels=True,
+    )
+
+
+def rgb(color: str) -> tuple[int, int, int]:
+    c = color.lstrip("#")
+    try:
+        return (int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16)) if len(c) == 6 else GREY
+    except ValueError:
+        return GREY
+
+
+def spectrum_rgb(wavelengths: list[float], values: list[float]) -> tuple[int, int, int]:
+    """A measured transmission spectrum as a display colour: its mean in the red, green and blue bands."""
+    wl, v = np.asarray(wavelengths, float), np.clip(np.asarray(values, float), 0, 1)
+
+    def band(lo: float, hi: float) -> float:
+        sel = (wl >= lo) & (wl < hi)
+        return float(v[sel].mean()) if sel.any() else 0.5
+
+    return (int(255 * band(580, 720)), int(255 * band(490, 580)), int(255 * band(380, 490)))
+
+
+class Scene:
+    """Draws samples into one RecordingStream. `draw(key, t_ns, data)` for every decoded sample."""
+
+    def __init__(self, rec: rr.RecordingStream, cell: str, limits: Any, deck_spec: DeckSpec | None) -> None:
+        self.rec, self.cell, self.limits = rec, cell, limits
+        self.deck: Deck | None = None
+        self.colors: dict[str, tuple[int, int, int]] = {}
+        self.trail: deque[list[float]] = deque(maxlen=TRAIL)
+        self.last_reading: dict[str, float] = {}
+        self.relays: dict[str, bool] = {}
+        self.tip: tuple[bool, float, str | None] | None = None
+        self.contents: dict[str, dict[str, float]] = {}
+        self.measured: dict[str, tuple[int, int, int]] = {}  # a well's colour from its last measured spectrum
+        self.wavelengths: list[float] = []
+        self.unknown = 0  # samples of no shape the scene knows (kept in the log, drawn as text)
+        self._draw_volume()
+        if deck_spec is not None:
+            self.set_deck(deck_spec)
+
+    # ----------------------------------------------------------------- static
+    def _draw_volume(self) -> None:
+        lim = self.limits
+        mins = [lim.x.min, lim.y.min, lim.z.min]
+        sizes = [lim.x.max - lim.x.min, lim.y.max - lim.y.min, lim.z.max - lim.z.min]
+        self.rec.log("bench/volume", rr.Boxes3D(mins=[mins], sizes=[sizes], colors=[(90, 90, 110)],
+                                                fill_mode="MajorWireframe", labels=["working volume"]), static=True)
+        self.rec.log("bench/carriage/pipette", rr.Cylinders3D(
+            centers=[[0, 0, TIP_LENGTH_MM + 40]], lengths=[80], radii=[8], colors=[(220, 220, 230)]), static=True)
+
+    def set_deck(self, spec: DeckSpec) -> None:
+        """The labware as shapes (again only when the deck file changed)."""
+        if self.deck is not None and self.deck.spec == spec:
+            return
+        self.deck = Deck(spec, self.limits, source="bus")
+        self.colors = {name: rgb(liq.color) for name, liq in spec.liquids.items()}
+        for lw in spec.labware:
+            self._draw_labware(lw)
+        self._draw_sensor()
+        self.contents = {w.ref: dict(w.contents) for w in self.deck.all_wells() if w.contents}
+        self._draw_liquids(set(self.deck.wells))
+
+    def _wells(self, lw: LabwareSpec) -> list[Any]:
+        assert self.deck is not None
+        return list(self.deck.wells[lw.name].values())
+
+    def _draw_labware(self, lw: LabwareSpec) -> None:
+        wells = self._wells(lw)
+        path = f"bench/deck/{lw.name}"
+        if lw.kind == "tiprack":
+            self.rec.log(path, rr.Boxes3D(mins=[[*lw.footprint()[:2], lw.z_bottom - 2]],
+                                          sizes=[[lw.footprint()[2] - lw.footprint()[0],
+                                                  lw.footprint()[3] - lw.footprint()[1], 2]],
+                                          colors=[(80, 80, 90)], labels=[lw.name]), static=True)
+            self._draw_tips(lw)
+            return
+        centers = [[w.x, w.y, lw.z_bottom + lw.depth / 2] for w in wells]
+        outline = (150, 150, 160) if lw.kind != "waste" else (120, 90, 60)
+        if lw.diameter is not None:
+            self.rec.log(path, rr.Cylinders3D(centers=centers, lengths=[lw.depth] * len(wells),
+                                              radii=[lw.diameter / 2] * len(wells), colors=[outline],
+                                              fill_mode="MajorWireframe", labels=[lw.name] + [""] * (len(wells) - 1)),
+                         static=True)
+        else:
+            assert lw.size is not None
+            self.rec.log(path, rr.Boxes3D(centers=centers, sizes=[[*lw.size, lw.depth]] * len(wells),
+                                          colors=[outline], fill_mode="MajorWireframe",
+                                          labels=[lw.name] + [""] * (len(wells) - 1)), static=True)
+
+    def _draw_tips(self, lw: LabwareSpec, used: set[str] | None = None) -> None:
+        wells = self._wells(lw)
+        used = used or set()
+        colors = [(60, 60, 60) if w.ref in used else (235, 235, 225) for w in wells]
+        self.rec.log(f"bench/deck/{lw.name}/tips", rr.Cylinders3D(
+            centers=[[w.x, w.y, lw.z_bottom + TIP_LENGTH_MM / 2] for w in wells],
+            lengths=[TIP_LENGTH_MM] * len(wells), radii=[2.5] * len(wells), colors=colors))
+
+    def _draw_sensor(self) -> None:
+        assert self.deck is not None
+        looked = [lw for lw in self.deck.spec.labware if lw.sensor]
+        if self.deck.spec.carriage_sensor is not None:
+            cs = self.deck.spec.carriage_sensor
+            self.rec.log("bench/carriage/sensor", rr.Boxes3D(centers=[[cs.dx, cs.dy, 10]], sizes=[[12, 12, 8]],
+                                                             colors=[(40, 160, 90)], labels=["sensor"]), static=True)
+            self.rec.log("bench/carriage/sensor/view", rr.Arrows3D(origins=[[cs.dx, cs.dy, 6]], vectors=[[0, 0, -20]],
+                                                                   colors=[(40, 160, 90)]), static=True)
+        for lw in looked:
+            hx = lw.half_extent[0]
+            at = [lw.x + hx + 12, lw.y, lw.z_bottom + lw.depth / 3]
+            self.rec.log("bench/sensor", rr.Boxes3D(centers=[at], sizes=[[10, 14, 14]], colors=[(40, 160, 90)],
+                                                    labels=["sensor"]), static=True)
+            self.rec.log("bench/sensor/view", rr.Arrows3D(origins=[at], vectors=[[-(hx + 7), 0, 0]],
+                                                          colors=[(40, 160, 90)]), static=True)
+
+    # ----------------------------------------------------------------- live
+    def _mix(self, contents: dict[str, float]) -> tuple[int, int, int]:
+        total = sum(contents.values())
+        if total <= 0:
+            return GREY
+        acc = np.zeros(3)
+        for liquid, ul in contents.items():
+            acc += np.array(self.colors.get(liquid, GREY), float) * ul
+        return tuple(int(c) for c in acc / total)  # type: ignore[return-value]
+
+    def _draw_liquids(self, labware: set[str]) -> None:
+        """Each well's liquid as a solid column: height from its volume, colour from what it holds."""
+        assert self.deck is not None
+        for name in sorted(labware):
+            lw = self.deck.labware[name]
+            if lw.kind == "tiprack":
+                continue
+            wells = self._wells(lw)
+            heights, centers, colors = [], [], []
+            for w in wells:
+                held = self.contents.get(w.ref, {})
+                h = min(sum(held.values()) / w.area_mm2, lw.depth) if held else 0.0
+                heights.append(max(h, 0.05))  # an empty well keeps a sliver: the entity stays, the level is 0
+                centers.append([w.x, w.y, lw.z_bottom + h / 2])
+                colors.append(self.measured.get(w.ref) or (self._mix(held) if held else (240, 240, 240)))
+            path = f"bench/deck/{name}/liquid"
+            if lw.diameter is not None:
+                self.rec.log(path, rr.Cylinders3D(centers=centers, lengths=heights,
+                                                  radii=[lw.diameter / 2 * 0.96] * len(wells), colors=colors))
+            else:
+                assert lw.size is not None
+                self.rec.log(path, rr.Boxes3D(centers=centers, sizes=[[lw.size[0] * .96, lw.size[1] * .96, h]
+                                                                      for h in heights], colors=colors))
+
+    def _deck(self, d: dict[str, Any]) -> None:
+        spec = DeckSpec.model_validate(d["spec"])
+        self.set_deck(spec)
+        assert self.deck is not None
+        new = {ref: {k: float(v) for k, v in c.items()} for ref, c in d["contents"].items()}
+        changed = {ref for ref in set(new) | set(self.contents) if new.get(ref) != self.contents.get(ref)}
+        for ref in changed:
+            self.measured.pop(ref, None)  # its liquid changed since it was measured
+        self.contents = new
+        self._draw_liquids({ref.split(":")[0] for ref in changed if ref.split(":")[0] in self.deck.labware})
+        used = set(d["used"])
+        for lw in spec.labware:
+            if lw.kind == "tiprack":
+                self._draw_tips(lw, used)
+
+    def _gantry(self, d: dict[str, Any]) -> None:
+        if d.get("position"):
+            x, y, z = (float(v) for v in d["position"])
+            self.rec.log("bench/carriage", rr.Transform3D(translation=[x, y, z]))
+            for axis, v in zip("xyz", (x, y, z), strict=True):
+                self.rec.log(f"plots/gantry/{axis}", rr.Scalars(v))
+            if not self.trail or self.trail[-1] != [x, y, z]:
+                self.trail.append([x, y, z])
+                self.rec.log("bench/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)], radii=[0.6]))
+        if d.get("target"):
+            self.rec.log("bench/commanded", rr.Points3D([d["target"]], radii=[2.5], colors=[(60, 140, 255)],
+                                                        labels=["commanded"]))
+
+    def _pipette(self, d: dict[str, Any]) -> None:
+        tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
+        if tip != self.tip:
+            self.tip = tip
+            present, ul, liquid = tip
+            if not present:
+                self.rec.log("bench/carriage/tip", rr.Clear(recursive=True))
+            else:
+                self.rec.log("bench/carriage/tip", rr.Cylinders3D(
+                    centers=[[0, 0, TIP_LENGTH_MM / 2]], lengths=[TIP_LENGTH_MM], radii=[3.0],
+                    colors=[(235, 235, 225, 120)], fill_mode="MajorWireframe"))
+                h = TIP_LENGTH_MM * 0.8 * min(ul / TIP_FULL_UL, 1.0)
+                color = self._mix({str(liquid): ul}) if liquid else GREY
+                self.rec.log("bench/carriage/tip/liquid", rr.Cylinders3D(
+                    centers=[[0, 0, h / 2]], lengths=[max(h, 0.05)], radii=[2.6], colors=[color]))
+        for ch, on in (d.get("relays") or {}).items():
+            if self.relays.get(ch) != bool(on):
+                self.relays[ch] = bool(on)
+                self.rec.log(f"plots/relays/{ch}", rr.Scalars(1.0 if on else 0.0))
+
+    def _reading(self, d: dict[str, Any], t_s: float) -> None:
+        name = str(d["sensor"])
+        if t_s - self.last_reading.get(name, -1e18) < READING_DRAW_S:
+            return
+        self.last_reading[name] = t_s
+        for ch, c in zip(d["channels"], d["counts"], strict=True):
+            self.rec.log(f"plots/sensor/{name}/{ch}", rr.Scalars(float(c)))
+
+    def _spectrum(self, path: str, values: list[float]) -> None:
+        self.rec.log(path, rr.BarChart(np.asarray(values, float), abscissa=np.asarray(self.wavelengths, float)
+                                       if len(self.wavelengths) == len(values) else None))
+
+    def _observation(self, d: dict[str, Any]) -> None:
+        self.rec.log("plots/ceid/distance", rr.Scalars(float(d["value"])))
+        self.rec.log("plots/ceid/best", rr.Scalars(float(d["best"])))
+        self._spectrum("spectra/latest", d["spectrum"])
+        looked = [lw.name for lw in self.deck.spec.labware if lw.sensor] if self.deck else []
+        if looked and len(self.wavelengths) == len(d["spectrum"]):
+            ref = f"{looked[0]}:A1"
+            self.measured[ref] = spectrum_rgb(self.wavelengths, d["spectrum"])
+            self._draw_liquids({looked[0]})
+        self._event("ceid", None, "observation", f"trial {d['trial']}: {'/'.join(map(str, d['candidate']))} "
+                    f"-> {d['value']:.4f} (best {d['best']:.4f})")
+
+    def _event(self, service: str, op: str | None, kind: str, text: str, level: str = "INFO") -> None:
+        self.rec.log("events", rr.TextLog(f"[{service}] {kind}{f' op={op}' if op else ''}: {text}", level=level))
+
+    # ----------------------------------------------------------------- every sample
+    def draw(self, key: str, t_ns: int, data: Any) -> bool:
+        """Draw one decoded sample; False (and drawn as text) when its shape is not one the scene knows."""
+        self.rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
+        parts = key.split("/")[2:]
+        if len(parts) < 2 or not isinstance(data, dict):
+            return self._unknown(key, data)
+        service, kind = parts[0], "/".join(parts[1:])
+        try:
+            self._draw(service, kind, data, t_ns / 1e9)
+            return True
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError, RainbotError):
+            return self._unknown(key, data)
+
+    def _draw(self, service: str, kind: str, d: dict[str, Any], t_s: float) -> None:
+        if kind == "state":
+            data = d["data"]
+            if service == "gantry":
+                self._gantry(data)
+            elif service == "pipette":
+                self._pipette(data)
+            elif service == "run":
+                self.rec.log("plots/run/progress", rr.Scalars(float(data["progress"])))
+        elif kind == "event":
+            level = {"estop": "ERROR", "fault": "WARN", "not_a_query": "WARN"}.get(d["kind"], "INFO")
+            self._event(d["service"], d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
+                        level)
+        elif service == "gantry" and kind == "gcode":
+            self.rec.log("gcode", rr.TextLog(f"{d['dir']} {d['line']}"))
+        elif service == "sensor" and kind == "reading":
+            self._reading(d, t_s)
+        elif service == "ceid" and kind == "observation":
+            self._observation(d)
+        elif service == "ceid" and kind == "target":
+            self.wavelengths = [float(w) for w in d["wavelengths"]]
+            self._spectrum("spectra/target", d["spectrum"])
+        elif service == "ceid" and kind == "proposal":
+            self._event("ceid", None, f"proposal ({d['status']})", f"from trial {d['trial']}: "
+                        + "  ".join("/".join(map(str, c)) for c in d["batch"]))
+        elif service == "lab" and kind == "deck":
+            self._deck(d)
+        else:
+            raise KeyError(kind)
+
+    def _unknown(self, key: str, data: Any) -> bool:
+        self.unknown += 1
+        self.rec.log("events/unknown", rr.TextLog(f"{key}: {json.dumps(data, default=str)[:300]}", level="WARN"))
+        return False

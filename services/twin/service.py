@@ -1,0 +1,174 @@
+"""`rainbot-svc twin`: the live twin. Every sample on rainbot/<cell>/** is appended to the bus log as it
+arrives (on Zenoh's thread: nothing received is lost to a kill), then drawn by the scene on a thread of
+its own into a Rerun recording that streams to a served viewer and to an .rrd file.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from ...shared import messages as m
+from ...shared.config import BenchConfig
+from ...shared.errors import RainbotError
+from ...shared.service import Service
+from ..gantry.config import GantryConfig
+from .buslog import BusLog, Record
+from .viewer import RerunServer, ServeOptions
+
+LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
+
+
+def open_recording(cell: str, rrd: Path, grpc_url: str | None) -> Any:
+    """A Rerun recording to the file (and the served viewer), with the default layout."""
+    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    import rerun as rr
+
+    from .scene import blueprint
+
+    rrd.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("rainbot", recording_id=f"{cell}-{int(time.time())}")
+    sinks: list[Any] = [rr.FileSink(str(rrd))]
+    if grpc_url:
+        sinks.append(rr.GrpcSink(grpc_url))
+    rec.set_sinks(*sinks, default_blueprint=blueprint())
+    return rec
+
+
+def make_scene(rec: Any, config: BenchConfig) -> Any:
+    """The scene with the deck drawn from this host's deck file and state when they are here (a twin on
+    another host draws them from the lab's first deck message)."""
+    from ...shared.deck import load_deck
+    from .scene import Scene
+
+    limits = GantryConfig.of(config).limits
+    deck_path, state_path = config.path(config.deck), config.path(config.deck_state)
+    spec = None
+    if deck_path.exists():
+        deck = load_deck(deck_path, limits, state_path if state_path.exists() else None)
+        spec = deck.spec
+    scene = Scene(rec, config.cell, limits, spec)
+    if spec is not None and state_path.exists():
+        snap = deck.snapshot()
+        scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
+                   {"used": snap["used"], "contents": snap["contents"], "spec": spec.model_dump(mode="json")})
+    return scene
+
+
+def decoded(rec: Record) -> Any:
+    """A logged sample's payload as data; one that is not msgpack or JSON is drawn as its first bytes."""
+    try:
+        return m.raw_decode(rec.payload, rec.encoding)
+    except RainbotError:
+        return {"undecodable": rec.payload[:64].hex()}
+
+
+class TwinService(Service):
+    name = "twin"
+    actuator = False
+
+    def __init__(self, config: BenchConfig, out_dir: str | Path, serve: ServeOptions | None = None,
+                 max_log_bytes: int = 256 << 20) -> None:
+        super().__init__(config)
+        self.out = Path(out_dir)
+        self.rrd = self.out / "bench.rrd"
+        self.serve_opts = serve
+        self.max_log_bytes = max_log_bytes
+        self.server: RerunServer | None = None
+        self.buslog: BusLog | None = None
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue[Record | None] = queue.SimpleQueue()
+        self._lag_ms: deque[float] = deque(maxlen=LAG_WINDOW)
+        self.undecodable = 0
+        self.write_errors = 0
+        self._renderer: threading.Thread | None = None
+
+    # ----------------------------------------------------------------- lifecycle
+    def open(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.buslog = BusLog(self.out / "buslog", self.config.cell, self.max_log_bytes)
+        if self.serve_opts is not None:
+            self.server = RerunServer(self.serve_opts, self.out / "rerun-server.log")
+        self.rec = open_recording(self.config.cell, self.rrd, self.server.grpc_url if self.server else None)
+        self.scene = make_scene(self.rec, self.config)
+        self._renderer = threading.Thread(target=self._render, name="twin-render", daemon=True)
+        self._renderer.start()
+
+    def start(self) -> None:
+        super().start()
+        assert self.session is not None
+        self._declared.append(self.session.declare_subscriber(self.keys.everything, self._on_sample))
+        if self.server is not None:
+            print(f"twin: open {self.server.web_url}\n      (a native viewer: rerun {self.server.grpc_url})",
+                  flush=True)
+        print(f"twin: recording {self.rrd}; bus log in {self.out / 'buslog'}", flush=True)
+
+    def close(self) -> None:
+        with self._lock:
+            if self.buslog is not None:
+                self.buslog.close()
+                self.buslog = None
+        self._queue.put(None)
+        if self._renderer is not None:
+            self._renderer.join(timeout=10)
+        self.rec.flush()
+        self.rec.disconnect()
+        if self.server is not None:
+            self.server.close()
+
+    def state_data(self) -> dict[str, Any]:
+        lag = sorted(self._lag_ms)
+        pct = (lambda q: round(lag[min(len(lag) - 1, int(q * len(lag)))], 2)) if lag else (lambda q: None)
+        log = self.buslog
+        return {"log": str(log.path) if log else None, "log_records": log.records if log else 0,
+                "log_bytes": log.bytes if log else 0, "rrd": str(self.rrd),
+                "url": self.server.web_url if self.server else None,
+                "grpc": self.server.grpc_url if self.server else None,
+                "unknown": self.scene.unknown, "undecodable": self.undecodable, "write_errors": self.write_errors,
+                "queued": self._queue.qsize(), "draw_lag_ms": {"p50": pct(0.5), "p99": pct(0.99)}}
+
+    # ----------------------------------------------------------------- the log (Zenoh's thread)
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        ts = sample.timestamp
+        rec = Record(str(sample.key_expr), str(ts) if ts is not None else None, time.time_ns(),
+                     str(sample.encoding), sample.payload.to_bytes())
+        with self._lock:
+            if self.buslog is None:
+                return
+            if rec.key.endswith("/run/state"):
+                self._follow_run(rec)
+            try:
+                self.buslog.append(rec)
+            except OSError:  # a full disk: counted and shown in the state; the drawing goes on
+                self.write_errors += 1
+        self._queue.put(rec)
+
+    def _follow_run(self, rec: Record) -> None:
+        """A run's samples go in files named by its id (a new run starts a new file)."""
+        try:
+            run_id = m.raw_decode(rec.payload, rec.encoding)["data"]["run_id"]
+        except (RainbotError, KeyError, TypeError):
+            return
+        if isinstance(run_id, str) and run_id:
+            assert self.buslog is not None
+            self.buslog.for_run("".join(c if c.isalnum() or c in "-_" else "-" for c in run_id))
+
+    # ----------------------------------------------------------------- the drawing (its own thread)
+    def _render(self) -> None:
+        while True:
+            rec = self._queue.get()
+            if rec is None:
+                return
+            data = decoded(rec)
+            if isinstance(data, dict) and "undecodable" in data:
+                self.undecodable += 1
+            self.scene.draw(rec.key, rec.t_ns, data)
+            if rec.key.endswith("/gantry/state") and rec.zenoh_ts:
+                self._lag_ms.append((time.time_ns() - rec.t_ns) / 1e6)

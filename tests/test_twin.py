@@ -1,0 +1,247 @@
+"""The live twin: its bus log (lossless, SIGKILL-safe, damage found), replay, export, and the Rerun scene of a
+simulated bench read back with Rerun's own reader and served to a real rerun client."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+import warnings
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+from rainbot.services.twin.buslog import MAGIC, BusLog, LogDamage, LogReader, Record, read_log
+
+from rainbot.up import free_port
+
+from .conftest import TRACK_REL, wait_for
+from .test_pipette_bench import start_bench
+
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def _svc(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", *args], capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+def _state(i: int) -> bytes:
+    return msgpack.packb({"v": 1, "ts": "2026-12-12T00:00:00Z", "service": "gantry", "seq": i, "actuator": True,
+                          "estopped": False, "busy": False, "fault": None, "latched_why": None,
+                          "data": {"position": [i * 0.1, 2.0, 3.0], "target": None, "homed_axes": "xyz",
+                                   "moving": True}})
+
+
+def _reading(i: int) -> bytes:
+    return msgpack.packb({"v": 1, "ts": "2026-12-12T00:00:00Z", "sensor": "gy33", "seq": i,
+                          "channels": ["r", "g", "b", "clear"], "counts": [i, 2 * i, 3 * i, 4 * i], "saturated": []})
+
+
+def rrd_rows(path: Path) -> dict[str, list[dict]]:
+    """Every row of an .rrd by entity, read with Rerun's own reader (times as ns integers)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list[dict]] = {}
+    with warnings.catch_warnings():  # a streamed download has no footer: the reader says so, and scans it
+        warnings.simplefilter("ignore")
+        chunks = list(RrdReader(str(path)).stream().to_chunks())
+    for chunk in chunks:
+        rb = chunk.to_record_batch()
+        cols = {}
+        for name in rb.schema.names:
+            col = rb.column(name)
+            cols[name] = col.cast(pa.int64()).to_pylist() if pa.types.is_timestamp(col.type) else col.to_pylist()
+        rows = [dict(zip(cols, vals, strict=True)) for vals in zip(*cols.values(), strict=True)]
+        out.setdefault(chunk.entity_path, []).extend(rows)
+    for rows in out.values():
+        rows.sort(key=lambda r: r.get("bench_time") or 0)
+    return out
+
+
+# ----------------------------------------------------------------- the log, offline
+def test_a_cut_or_damaged_log_keeps_everything_before_it_and_says_where(tmp_path):
+    log = BusLog(tmp_path, "bench")
+    recs = [Record("rainbot/bench/gantry/state", None, 1_000 + i, "application/msgpack", _state(i)) for i in range(50)]
+    for r in recs:
+        log.append(r)
+    log.close()
+    assert list(read_log(log.path)) == recs
+    whole = log.path.read_bytes()
+    log.path.write_bytes(whole + Record("k", None, 1, "e", b"x" * 100).pack()[:37])  # a kill mid-write
+    reader = LogReader(log.path)
+    assert list(reader) == recs and reader.damage is None
+    assert reader.partial == [(log.path, len(whole))] and "partial last record" in reader.report()
+    # A flipped byte in record 20: the 20 before it are read, and the damage's offset is named.
+    offset = len(MAGIC) + sum(len(r.pack()) for r in recs[:20])
+    bad = bytearray(whole)
+    bad[offset + 20] ^= 0xFF
+    log.path.write_bytes(bytes(bad))
+    reader = LogReader(log.path)
+    assert list(reader) == recs[:20]
+    assert isinstance(reader.damage, LogDamage) and reader.damage.offset == offset
+    assert f"damaged at byte {offset}: checksum mismatch" in reader.report()
+    res = _svc("export", str(log.path), "--to", str(tmp_path / "tables"))  # export stops there too, keeping the rest
+    assert res.returncode == 1 and f"damaged at byte {offset}" in res.stderr, res.stderr
+    with (tmp_path / "tables" / "gantry_positions.csv").open() as fh:
+        assert len(list(csv.DictReader(fh))) == 20
+    (tmp_path / "junk.rblog").write_bytes(b"not a log")
+    with pytest.raises(LogDamage, match="not a rainbot bus log"):
+        list(read_log(tmp_path / "junk.rblog"))
+
+
+def test_export_tables_equal_the_samples_of_each_stream(tmp_path):
+    log = BusLog(tmp_path / "log", "bench")
+    states = [Record("rainbot/bench/gantry/state", None, 10**18 + i * 1000, "application/msgpack", _state(i))
+              for i in range(30)]
+    readings = [Record("rainbot/bench/sensor/reading", None, 10**18 + i * 1000 + 500, "application/msgpack",
+                       _reading(i)) for i in range(30)]
+    gcode = Record("rainbot/bench/gantry/gcode", None, 10**18 + 7, "application/json",
+                   json.dumps({"v": 1, "ts": "x", "dir": "tx", "line": "G1 X10"}).encode())
+    odd = Record("rainbot/bench/weird/thing", None, 10**18 + 9, "zenoh/bytes", b"\x00\x01binary")
+    for r in [x for pair in zip(states, readings, strict=True) for x in pair] + [gcode, odd]:
+        log.append(r)
+    log.close()
+    out = tmp_path / "csv"
+    res = _svc("export", str(log.path), "--to", str(out))
+    assert res.returncode == 0, res.stderr
+    with (out / "gantry_positions.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [float(r["x"]) for r in rows] == pytest.approx([i * 0.1 for i in range(30)])
+    assert rows[3]["utc"].startswith("2001-09-09T01:46:40.000003") and rows[3]["utc"].endswith("Z")
+    with (out / "sensor_gy33.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(int(r["seq"]), int(r["g"])) for r in rows] == [(i, 2 * i) for i in range(30)]
+    with (out / "gcode.csv").open() as fh:
+        assert [r["line"] for r in csv.DictReader(fh)] == ["G1 X10"]
+    with (out / "unknown.csv").open() as fh:
+        assert [bytes.fromhex(r["payload_hex"]) for r in csv.DictReader(fh)] == [b"\x00\x01binary"]
+    res = _svc("export", str(log.path), "--to", str(tmp_path / "pq"), "--format", "parquet")
+    assert res.returncode == 0, res.stderr
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "pq" / "sensor_gy33.parquet")
+    assert table.column("clear").to_pylist() == [4 * i for i in range(30)]
+    assert str(table.schema.field("utc").type) == "timestamp[ns, tz=UTC]"
+
+
+# ----------------------------------------------------------------- the log and replay, on the bus
+@pytest.mark.slow
+def test_sigkilled_twin_keeps_every_sample_and_replay_republishes_them_in_order(procs, router, lab, tmp_path):
+    path, _ = router
+    twin = procs.rainbot("twin", "-c", str(path), "--out", str(tmp_path / "twin"), "--no-serve", name="twin")
+    wait_for(lambda: "twin" in lab.alive(), 60, "the twin")
+    sent = []
+    # As fast as one publisher goes, a gantry state and a reading in turn; blocking rather than dropping when
+    # its own queue is full (Zenoh's default drops there, before the twin could see them).
+    block = zenoh.CongestionControl.BLOCK
+    for i in range(3000):
+        key, payload = ("rainbot/bench/gantry/state", _state(i)) if i % 2 else ("rainbot/bench/sensor/reading",
+                                                                                _reading(i))
+        lab.session.put(key, payload, congestion_control=block)
+        sent.append((key, payload))
+    lab.session.put("rainbot/bench/weird/thing", b"\xc1 not msgpack", congestion_control=block)  # unknown shape
+    sent.append(("rainbot/bench/weird/thing", b"\xc1 not msgpack"))
+
+    def logged() -> int:
+        st = lab.state("twin")
+        return -1 if st is None else st.data["log_records"]
+
+    wait_for(lambda: logged() >= len(sent), 30, "the twin to log every sample")
+    wait_for(lambda: lab.state("twin").data["unknown"] >= 1, 30, "the odd sample counted (and drawn as text)")
+    twin.send_signal(signal.SIGKILL)
+    twin.wait(timeout=10)
+    reader = LogReader(tmp_path / "twin" / "buslog")
+    recs = list(reader)
+    assert reader.damage is None and len(reader.partial) <= 1
+    ours = [(r.key, r.payload) for r in recs if r.key in {k for k, _ in sent}]
+    assert ours == sent  # every sample published before the kill, in order, byte for byte
+    assert all(r.zenoh_ts for r in recs)  # the router's timestamps, kept
+
+    # Rendered offline: the odd sample is drawn as a text entry in the event log.
+    past = tmp_path / "past.rrd"
+    res = _svc("twin", "-c", str(path), "--from", str(tmp_path / "twin" / "buslog"), "--out", str(past))
+    assert res.returncode == 0 and f"{len(recs)} samples rendered" in res.stdout, res.stdout + res.stderr
+    drawn = rrd_rows(past)
+    assert any("weird/thing" in t for r in drawn["/events/unknown"] for t in r["TextLog:text"])
+    assert len(drawn["/plots/gantry/x"]) == 1500
+
+    got: list[tuple[str, bytes]] = []
+    sub = lab.session.declare_subscriber("rainbot/replay/**", lambda s: got.append((str(s.key_expr),
+                                                                                   s.payload.to_bytes())))
+    try:
+        res = _svc("replay", str(tmp_path / "twin" / "buslog"), "-c", str(path), "--speed", "20")
+        assert res.returncode == 0, res.stdout + res.stderr
+        wanted = [(k.replace("rainbot/bench/", "rainbot/replay/", 1), p) for k, p in
+                  ((r.key, r.payload) for r in recs) if "/alive/" not in k and "/cmd/" not in k]
+        wait_for(lambda: len(got) >= len(wanted), 20, "the replayed samples")
+        assert got == wanted
+        assert f"replayed {len(wanted)} samples" in res.stdout
+    finally:
+        sub.undeclare()
+    same = _svc("replay", str(tmp_path / "twin" / "buslog"), "-c", str(path), "--cell", "bench")
+    assert same.returncode == 2 and "the cell this log was recorded on" in same.stderr
+
+
+# ----------------------------------------------------------------- the scene, on a simulated bench
+@pytest.mark.slow
+def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab, tmp_path):
+    path, _ = router
+    start_bench(procs, path, lab, services=("gantry", "pipette", "sensor"))
+    grpc, web = free_port(), free_port()
+    out = tmp_path / "twin"
+    twin = procs.rainbot("twin", "-c", str(path), "--out", str(out), "--grpc-port", str(grpc), "--web-port",
+                         str(web), name="twin")
+    wait_for(lambda: "twin" in lab.alive(), 60, "the twin")
+    url = lab.state("twin").data["url"]
+    assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
+    with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=30) as page:
+        assert b"<html" in page.read().lower()  # the bundled viewer, served locally
+    lab.gantry.home()
+    lab.sensor.dark(n=3)
+    lab.sensor.blank(n=3)
+    truths = []
+    for source, dest, ul in (("red", "plate:A1", 300), ("blue", "plate:A1", 200), ("yellow", "mix", 400)):
+        lab.transfer(source, dest, ul)
+        truths.append((dest, lab.call("bench", "truth")["volumes"][dest]))
+    lab.sensor.measure(n=3)
+    # A real rerun client on the served stream: what the server buffered, then live data while the carriage moves.
+    client = procs.start([str(RERUN), "download", f"rerun+http://127.0.0.1:{grpc}/proxy", "-o", str(tmp_path / "dl")],
+                         name="rerun-client")
+    time.sleep(2.0)
+    lab.gantry.move_to(100, 100, 300)
+    client.send_signal(signal.SIGINT)  # it streams until stopped, writing as it goes
+    client.wait(timeout=20)
+    live = rrd_rows(next((tmp_path / "dl").glob("*.rrd")))
+    assert len(live["/bench/carriage"]) > 10 and "/bench/deck/plate/liquid" in live
+    twin.send_signal(signal.SIGTERM)
+    assert twin.wait(timeout=30) == 0
+    rows = rrd_rows(out / "bench.rrd")
+    for entity in ("/bench/volume", "/bench/deck/red", "/bench/deck/plate", "/bench/deck/tips/tips",
+                   "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette", "/bench/carriage/tip",
+                   "/bench/trail", "/bench/commanded", "/bench/sensor", "/plots/gantry/z", "/plots/relays/1",
+                   "/events"):
+        assert entity in rows, (entity, sorted(rows))
+    assert any(k.startswith("/plots/sensor/as7341/") for k in rows)
+    events = " ".join(t for r in rows["/events"] for t in r["TextLog:text"])
+    for word in ("move_started", "aspirate", "dispense", "eject", "measurement"):
+        assert word in events, word
+    # The liquid in each destination after each transfer, as drawn: height x area = the bench's truth.
+    from rainbot.shared.config import load_config
+    from rainbot.shared.deck import load_deck
+
+    cfg = load_config(path)
+    deck = load_deck(cfg.path(cfg.deck))
+    for dest, truth in truths:
+        lw, well = dest.split(":") if ":" in dest else (dest, "A1")
+        index = list(deck.wells[lw]).index(well)
+        area = deck.wells[lw][well].area_mm2
+        drawn = [r["Cylinders3D:lengths"][index] * area for r in rows[f"/bench/deck/{lw}/liquid"]]
+        assert any(v == pytest.approx(sum(truth.values()), rel=TRACK_REL, abs=2.0) for v in drawn), (dest, truth,
+                                                                                                      drawn[-3:])
