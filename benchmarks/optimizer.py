@@ -277,7 +277,7 @@ def write_table(results: dict, a: argparse.Namespace, path: Path, seconds: float
             lines.append(f"| {sname} | {r['found_by_12']:.0%} | {r['found_by_16']:.0%} | {r['found_by_24']:.0%} | "
                          f"{r['within_by_24']:.0%} | {r['median_to_within']:g} | {ask} |")
         lines.append("")
-        stops = {s: r["early_stop"] for s, r in per.items() if "early_stop" in r}
+        stops = {s: r["early_stop"] for s, r in per.items() if "early_stop" in r and s.startswith("ceid")}
         for sname, by_noise in stops.items():
             lines += [f"Early stop, {sname} ({vname}): a campaign's `stop_noise`, checked before each batch", "",
                       "| stop_noise | median / p90 experiments | optimum evaluated before the stop "

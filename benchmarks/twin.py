@@ -117,7 +117,8 @@ def throughput(tmp: Path, rate: int, seconds: float) -> dict:
             if left > 0:
                 time.sleep(left)
         achieved = n / (time.perf_counter() - t0)
-        wait_for(lambda: b.lab.state("twin").data["log_records"] >= n, 60, "the twin's log to catch up")
+        wait_for(lambda: getattr(b.lab.state("twin"), "data", {}).get("log_records", -1) >= n, 60,
+                 "the twin's log to catch up")
     except AssertionError:
         pass
     finally:
@@ -161,7 +162,7 @@ def demo(tmp: Path) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--rates", default="5000,10000,20000")
+    ap.add_argument("--rates", default="10000,20000,40000")
     ap.add_argument("--skip-demo", action="store_true")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rainbot-twin-bench-") as d:

@@ -14,6 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="fixes the simulated world and the optimiser")
     p.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
+    p.add_argument("--stop-noise", type=float, default=0.002,
+                   help="stop early once no candidate left may beat the best by more than this (0: spend the budget)")
     p.add_argument("--speed", type=float, default=40.0, help="the simulated bench runs this many times real time")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=cmd_demo)
@@ -40,7 +42,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f"  twin: open {url}", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
-                            seed=args.seed, strategy=args.strategy)
+                            seed=args.seed, strategy=args.strategy, stop_noise=args.stop_noise or None)
         camp = CampaignPlan(lab, spec, out)
         print(HEADER, flush=True)
         # Unattended: a failure stops the campaign (its log resumable) instead of waiting for an operator.

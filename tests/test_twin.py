@@ -170,7 +170,11 @@ def test_sigkilled_twin_keeps_every_sample_and_replay_republishes_them_in_order(
     assert res.returncode == 0 and f"{len(recs)} samples rendered" in res.stdout, res.stdout + res.stderr
     drawn = rrd_rows(past)
     assert any("weird/thing" in t for r in drawn["/events/unknown"] for t in r["TextLog:text"])
-    assert len(drawn["/plots/gantry/x"]) == 1500
+    xs = [r["Scalars:scalars"][0] for r in drawn["/plots/gantry/x"]]
+    published = [i * 0.1 for i in range(1, 3000, 2)]
+    assert xs[0] == pytest.approx(published[0]) and 1 <= len(xs) < len(published)  # drawn at <= 50 Hz, logged all
+    it = iter(published)
+    assert all(any(x == pytest.approx(p) for p in it) for x in xs)  # in order, each one a published position
 
     got: list[tuple[str, bytes]] = []
     sub = lab.session.declare_subscriber("rainbot/replay/**", lambda s: got.append((str(s.key_expr),

@@ -24,6 +24,7 @@ from ...shared.errors import RainbotError
 TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
 READING_DRAW_S = 0.1  # sensors stream fast: each is drawn at most 10 times per second (the log keeps all)
+GANTRY_DRAW_S = 0.02  # the gantry's 25 Hz drawn in full; a faster stream at most 50 per second
 TIP_LENGTH_MM = 50.0
 TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
@@ -77,6 +78,7 @@ class Scene:
         self.colors: dict[str, tuple[int, int, int]] = {}
         self.trail: deque[list[float]] = deque(maxlen=TRAIL)
         self.last_reading: dict[str, float] = {}
+        self.last_gantry = -1e18
         self.relays: dict[str, bool] = {}
         self.tip: tuple[bool, float, str | None] | None = None
         self.contents: dict[str, dict[str, float]] = {}
@@ -210,7 +212,10 @@ class Scene:
             if lw.kind == "tiprack":
                 self._draw_tips(lw, used)
 
-    def _gantry(self, d: dict[str, Any]) -> None:
+    def _gantry(self, d: dict[str, Any], t_s: float) -> None:
+        if t_s - self.last_gantry < GANTRY_DRAW_S and d.get("moving"):
+            return  # drawn often enough; the one that says it stopped always is
+        self.last_gantry = t_s
         if d.get("position"):
             x, y, z = (float(v) for v in d["position"])
             self.rec.log("bench/carriage", rr.Transform3D(translation=[x, y, z]))
@@ -288,7 +293,7 @@ class Scene:
         if kind == "state":
             data = d["data"]
             if service == "gantry":
-                self._gantry(data)
+                self._gantry(data, t_s)
             elif service == "pipette":
                 self._pipette(data)
             elif service == "run":
