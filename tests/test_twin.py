@@ -249,3 +249,24 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
         drawn = [r["Cylinders3D:lengths"][index] * area for r in rows[f"/bench/deck/{lw}/liquid"]]
         assert any(v == pytest.approx(sum(truth.values()), rel=TRACK_REL, abs=2.0) for v in drawn), (dest, truth,
                                                                                                       drawn[-3:])
+
+
+def test_log_files_are_named_by_run_and_rotate_by_size(tmp_path):
+    log = BusLog(tmp_path, "bench", max_bytes=4000)
+    first = [Record("rainbot/bench/gantry/state", None, i, "application/msgpack", _state(i)) for i in range(40)]
+    for r in first:
+        log.append(r)
+    log.for_run("CEID-campaign-20261212T000000Z")
+    second = [Record("rainbot/bench/gantry/state", None, 100 + i, "application/msgpack", _state(i)) for i in range(40)]
+    for r in second:
+        log.append(r)
+    log.close()
+    names = [f.name for f in sorted(tmp_path.glob("*.rblog"))]
+    runs = [n for n in names if n.startswith("bench-CEID-campaign-20261212T000000Z-")]
+    assert len(runs) >= 2 and len(names) - len(runs) >= 2  # each run's own files, a new part past 4000 bytes
+    assert all(f.stat().st_size <= 4000 for f in tmp_path.glob("*.rblog"))
+    assert list(LogReader(tmp_path)) == first + second  # the folder reads back in the order it was written
+    again = BusLog(tmp_path, "bench")  # a restarted twin never appends to an earlier file
+    again.for_run("CEID-campaign-20261212T000000Z")
+    assert again.path.name not in names
+    again.close()
