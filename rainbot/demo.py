@@ -25,7 +25,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, CampaignPlan, CampaignSpec
-    from .up import free_port, simulated_bench, start_twin
+    from .up import free_port, simulated_bench, start_console, start_twin
 
     t0 = time.monotonic()
     out = Path(args.out).resolve()
@@ -40,6 +40,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         url = start_twin(sup, lab, out / "twin")
         if url:
             print(f"  twin: open {url}", flush=True)
+        console = start_console(sup)
+        if console:
+            print(f"  console: open {console}   (E-STOP, pause and abort from any browser)", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
         spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
                             seed=args.seed, strategy=args.strategy, stop_noise=args.stop_noise or None)

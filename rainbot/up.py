@@ -253,6 +253,17 @@ def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc
     return urls(opts)[0]
 
 
+def start_console(sup: Supervisor, port: int = 0) -> str | None:
+    """The browser console on loopback; its URL, or None when aiohttp is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("aiohttp") is None:
+        return None
+    port = port or free_port()
+    sup.start("console", ["console", "--port", str(port)], ready=port_open(f"tcp/127.0.0.1:{port}"), timeout=30)
+    return f"http://127.0.0.1:{port}/"
+
+
 @contextlib.contextmanager
 def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
                     **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
@@ -304,6 +315,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim", action="store_true", help="also start the simulated bench (no hardware needed)")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
     p.add_argument("--no-twin", action="store_true", help="with --sim: do not start the live twin")
+    p.add_argument("--no-console", action="store_true", help="with --sim: do not start the browser console")
     p.add_argument("--port", type=int, default=7447,
                    help="with --sim and no --config: the loopback router's port (default 7447, the default config's)")
     p.add_argument("--run-dir", default=None,
@@ -336,12 +348,15 @@ def cmd_up(args: argparse.Namespace) -> int:
 
         with Lab.connect(cfg) as lab:
             url = None if args.no_twin or not args.sim else start_twin(sup, lab, config_path.parent / "twin")
+            console = None if args.no_console or not args.sim else start_console(sup)
             sup.watch_health(lab)
             print(f"bench up (config {config_path}):", flush=True)
             for c in sup.children:
                 print(f"  {c.name:8s} pid {c.proc.pid}", flush=True)
             if url:
                 print(f"twin: open {url}", flush=True)
+            if console:
+                print(f"console: open {console}   (E-STOP, run control, approvals; on a phone too)", flush=True)
             print(f"try: rainbot-svc status -c {config_path}   (or export RAINBOT_CONFIG={config_path})",
                   flush=True)
             print("Ctrl-C stops every process.", flush=True)

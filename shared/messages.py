@@ -152,6 +152,7 @@ class Proposal(Message):
     trial: int  # the first trial number the batch would take
     batch: list[list[int]]
     status: Literal["pending", "approved", "rejected", "auto"]
+    version: int = 0  # approve mode: each publication of the batch (an edit makes a new one)
 
 
 M = TypeVar("M", bound=BaseModel)

@@ -29,7 +29,7 @@ def test_demo_short_campaign(tmp_path):
     records = [json.loads(line) for line in log]
     assert [r["kind"] for r in records[:5]] == ["start", "references", "done", "target", "done"]
     # The live twin: its page announced; its recording read back with Rerun's reader holds the campaign.
-    assert "twin: open http://127.0.0.1:" in r.stdout
+    assert "twin: open http://127.0.0.1:" in r.stdout and "console: open http://127.0.0.1:" in r.stdout
     rows = rrd_rows(out / "twin" / "bench.rrd")
     assert [x["Scalars:scalars"][0] for x in rows["/plots/ceid/distance"]] == pytest.approx(values, abs=1e-6)
     assert len(rows["/plots/ceid/best"]) == 4 and "/spectra/target" in rows and len(rows["/spectra/latest"]) == 4

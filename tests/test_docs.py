@@ -93,6 +93,8 @@ def test_readme_commands_run_as_written(tmp_path):
     assert (tmp_path / "work" / "bus-tables" / "gantry_positions.csv").exists()
     assert "samples rendered to past.rrd" in r.stdout and (tmp_path / "work" / "past.rrd").stat().st_size > 10_000
     assert re.search(r"^replayed \d+ samples of \d+ into rainbot/replay/", r.stdout, re.M)
+    assert re.search(r"^console: open http://127\.0\.0\.1:\d+/", r.stdout, re.M)
+    assert re.search(r"^scrypt\$16384\$8\$1\$[0-9a-f]{32}\$[0-9a-f]{128}$", r.stdout, re.M)
     assert list((tmp_path / "tmp").iterdir()) == [tmp_path / "tmp" / "rainbot-sim"]  # up's folder, nothing else
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-from rainbot.services.twin.buslog import MAGIC, BusLog, LogDamage, LogReader, Record, read_log
+from rainbot.services.twin.buslog import HEADER_LEN, BusLog, LogDamage, LogReader, Record, read_log
 
 from rainbot.up import free_port
 
@@ -79,7 +79,7 @@ def test_a_cut_or_damaged_log_keeps_everything_before_it_and_says_where(tmp_path
     assert list(reader) == recs and reader.damage is None
     assert reader.partial == [(log.path, len(whole))] and "partial last record" in reader.report()
     # A flipped byte in record 20: the 20 before it are read, and the damage's offset is named.
-    offset = len(MAGIC) + sum(len(r.pack()) for r in recs[:20])
+    offset = HEADER_LEN + sum(len(r.pack()) for r in recs[:20])
     bad = bytearray(whole)
     bad[offset + 20] ^= 0xFF
     log.path.write_bytes(bytes(bad))

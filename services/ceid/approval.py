@@ -17,11 +17,16 @@ from ...lab.engine import Aborted
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, Refused
-from ...shared.service import Context, NoArgs, Service, command
+from ...shared.service import Context, Service, command
 from .optimiser import Optimiser
 
 
-class Edit(m.Args):
+class Decide(m.Args):
+    # The proposal's version the decision was made on (a console sends it): a batch edited since is refused.
+    version: int | None = Field(None, ge=0)
+
+
+class Edit(Decide):
     index: int = Field(ge=0, description="position in the pending batch (0-based)")
     candidate: list[int]
 
@@ -37,15 +42,19 @@ class Approval(Service):
         self.trial = 0
         self.decided: str | None = None
         self.edits = 0
+        self.version = 0  # of the proposal as published: every publication is a new one
         self._cond = threading.Condition()
 
     def state_data(self) -> dict[str, Any]:
         return {"mode": "approve", "pending": None if self.pending is None else [list(c) for c in self.pending],
-                "trial": self.trial, "observations": len(self.opt.history), "edits": self.edits}
+                "trial": self.trial, "observations": len(self.opt.history), "edits": self.edits,
+                "version": self.version}
 
     def publish(self, status: str) -> None:
         if self.session is not None and self.pending is not None:
-            msg = m.Proposal(trial=self.trial, batch=[list(c) for c in self.pending], status=status)
+            self.version += 1
+            msg = m.Proposal(trial=self.trial, batch=[list(c) for c in self.pending], status=status,
+                             version=self.version)
             self.session.put(self.keys.proposal(), m.encode(msg), encoding=m.MSGPACK)
         self.publish_state()
 
@@ -69,26 +78,29 @@ class Approval(Service):
         self.publish_state()
         return decided, out
 
-    def _need_pending(self) -> list[tuple[int, ...]]:
+    def _need_pending(self, version: int | None = None) -> list[tuple[int, ...]]:
         if self.pending is None:
             raise Refused("no batch is waiting for approval", code="nothing_pending")
+        if version is not None and version != self.version:
+            raise Refused(f"args.version: the proposal changed (version {version} was decided on, it is now "
+                          f"{self.version}): look at it again", code="stale", field="args.version")
         return self.pending
 
-    @command("approve", NoArgs, motion=False)
-    def approve(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+    @command("approve", Decide, motion=False)
+    def approve(self, args: Decide, ctx: Context) -> dict[str, Any]:
         """Run the pending batch as it stands."""
         with self._cond:
-            batch = self._need_pending()
+            batch = self._need_pending(args.version)
             self.decided = "approved"
             self._cond.notify_all()
         ctx.emit("operator", action="approve", batch=[list(c) for c in batch])
         return {"approved": [list(c) for c in batch]}
 
-    @command("reject", NoArgs, motion=False)
-    def reject(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+    @command("reject", Decide, motion=False)
+    def reject(self, args: Decide, ctx: Context) -> dict[str, Any]:
         """Discard the pending batch; its candidates are not proposed again."""
         with self._cond:
-            batch = self._need_pending()
+            batch = self._need_pending(args.version)
             self.decided = "rejected"
             self._cond.notify_all()
         ctx.emit("operator", action="reject", batch=[list(c) for c in batch])
@@ -98,7 +110,7 @@ class Approval(Service):
     def edit(self, args: Edit, ctx: Context) -> dict[str, Any]:
         """Replace one candidate of the pending batch; the batch stays pending."""
         with self._cond:
-            batch = self._need_pending()
+            batch = self._need_pending(args.version)
             if args.index >= len(batch):
                 raise BadInput(f"args.index: the batch has {len(batch)} candidates (0..{len(batch) - 1})",
                                field="args.index")

@@ -96,14 +96,19 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 def cmd_operator(args: argparse.Namespace) -> int:
     from ...cli import operator_call
-    from ...shared.errors import BadInput
 
     extra: dict[str, object] = {}
     if args.verb == "edit":
-        try:
-            extra = {"index": args.index, "candidate": [int(x) for x in args.candidate.split(",")]}
-        except ValueError:
-            raise BadInput(f"--candidate: {args.candidate!r} is not comma-separated integers",
-                           field="candidate") from None
+        extra = {"index": args.index, "candidate": parse_candidate(args.candidate)}
     verb = "state" if args.verb == "proposal" else args.verb
     return operator_call(args.config, "ceid", verb, "no approve-mode campaign is live on this bench", **extra)
+
+
+def parse_candidate(text: str) -> list[int]:
+    """A candidate as an operator types it, "4,3,4,2" (the CLI's --candidate and the console's edit box)."""
+    from ...shared.errors import BadInput
+
+    try:
+        return [int(x) for x in str(text).split(",")]
+    except ValueError:
+        raise BadInput(f"--candidate: {text!r} is not comma-separated integers", field="candidate") from None

@@ -1,7 +1,8 @@
 """The bus log: every sample on rainbot/<cell>/** appended losslessly, for replay and offline analysis.
 
-A file is a header line then records. A record is `RBR1`, the body's length and CRC-32, and the body
-(msgpack: key, the sample's Zenoh timestamp, the receive time, the encoding, the payload bytes). Each
+A file is a header line (format and creation time, which orders a folder's files) then records. A
+record is `RBR1`, the body's length and CRC-32, and the body (msgpack: key, the sample's Zenoh
+timestamp, the receive time, the encoding, the payload bytes). Each
 record goes out in one write(2) as it arrives, so a SIGKILL loses at most the record being written:
 the reader finds a short last record, skips it and says where. A record whose marker or checksum is
 wrong is damage: reading stops there, with its byte offset, keeping everything before it.
@@ -19,7 +20,8 @@ from pathlib import Path
 
 import msgpack
 
-MAGIC = b"rainbot-buslog 1\n"
+MAGIC = b"rainbot-buslog 1 "  # then the file's creation time (UTC ns, 20 digits) and a newline
+HEADER_LEN = len(MAGIC) + 21
 MARK = b"RBR1"
 HEAD = struct.Struct("<4sII")  # marker, body length, crc32 of the body
 MAX_BODY = 64 << 20  # no sample is this large: a bigger length is damage, not a record
@@ -73,9 +75,9 @@ def read_log(path: str | Path, tail: Tail | None = None) -> Iterator[Record]:
     tail = tail if tail is not None else Tail()
     with p.open("rb") as fh:
         data = fh.read()
-    if not data.startswith(MAGIC):
+    if not data.startswith(MAGIC) or data[HEADER_LEN - 1:HEADER_LEN] != b"\n":
         raise LogDamage(p, 0, "not a rainbot bus log (no header)")
-    off = len(MAGIC)
+    off = HEADER_LEN
     while off < len(data):
         if len(data) - off < HEAD.size:
             tail.partial_at = off
@@ -99,11 +101,21 @@ def read_log(path: str | Path, tail: Tail | None = None) -> Iterator[Record]:
         off += HEAD.size + n
 
 
+def created_ns(path: Path) -> int:
+    """When a log file was started, from its header (a file without one sorts first and fails to read)."""
+    with path.open("rb") as fh:
+        head = fh.read(HEADER_LEN)
+    try:
+        return int(head[len(MAGIC):HEADER_LEN - 1]) if head.startswith(MAGIC) else 0
+    except ValueError:
+        return 0
+
+
 def log_files(path: str | Path) -> list[Path]:
-    """A log given as one file, or a folder of them (in the order they were written)."""
+    """A log given as one file, or a folder of them (in the order they were started)."""
     p = Path(path)
     if p.is_dir():
-        return sorted(p.glob(f"*{SUFFIX}"), key=lambda f: (f.stat().st_mtime_ns, f.name))
+        return sorted(p.glob(f"*{SUFFIX}"), key=lambda f: (created_ns(f), f.name))
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such log")
     return [p]
@@ -161,8 +173,8 @@ class BusLog:
                 break
             self.part += 1  # a restarted twin never appends to (or overwrites) an earlier file
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_EXCL, 0o644)
-        os.write(self._fd, MAGIC)
-        self._size = len(MAGIC)
+        os.write(self._fd, MAGIC + f"{time.time_ns():020d}\n".encode())
+        self._size = HEADER_LEN
         return path
 
     def _reopen(self) -> None:
@@ -177,7 +189,7 @@ class BusLog:
 
     def append(self, rec: Record) -> None:
         data = rec.pack()
-        if self._size + len(data) > self.max_bytes and self._size > len(MAGIC):
+        if self._size + len(data) > self.max_bytes and self._size > HEADER_LEN:
             self.part += 1
             self._reopen()
         assert self._fd is not None

@@ -1,0 +1,294 @@
+"""The browser console in the distribution's headless Chromium: E-STOP from the page, operator control and
+approvals, bad input, the gateway's loss and recovery; its edge (Origin, CSRF) over plain HTTP."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+from rainbot.services.console.auth import hash_password
+from rainbot.shared.errors import EStopped, Refused
+
+from rainbot.up import free_port, port_open
+
+from .conftest import wait_for
+from .test_campaign import _campaign_file
+from .test_pipette_bench import start_bench
+
+ALL = ("gantry", "pipette", "sensor")
+PASSWORD = "correct horse battery"
+
+
+@pytest.fixture
+def browser():
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if not (chromium and driver):
+        if os.environ.get("CI"):
+            pytest.fail("CI runs the browser tests: chromium and chromium-driver are missing (.ci/run installs them)")
+        pytest.skip("needs the distribution's chromium and chromium-driver (apt install chromium chromium-driver)")
+    from selenium import webdriver
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=480,1400"):
+        opts.add_argument(arg)
+    drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
+    drv.set_page_load_timeout(30)
+    yield drv
+    drv.quit()
+
+
+def start_console(procs, router, name="console"):
+    """The bench config given a [console] section (an operator, a free port); the gateway started on it."""
+    from rainbot.services.console.config import ConsoleConfig
+    from rainbot.shared.config import load_config
+
+    path, _cfg = router
+    cfg = load_config(path)
+    console = ConsoleConfig.of(cfg)
+    if not console.operators:
+        console.port, console.operators = free_port(), {"alice": hash_password(PASSWORD)}
+        cfg.save(path)
+    procs.rainbot("console", "-c", str(path), name=name)
+    wait_for(port_open(f"tcp/127.0.0.1:{console.port}"), 30, "the console")
+    return f"http://127.0.0.1:{console.port}/"
+
+
+def open_page(drv, url):
+    drv.get(url)
+    wait_for(lambda: text_of(drv, "banner") == "connected", 15, "the page connected")
+
+
+def row(drv, service: str) -> str:
+    """A service's row as shown (read in one script: the table is redrawn on every state)."""
+    return drv.execute_script(f'const r = document.querySelector(\'tr[data-service="{service}"]\'); '
+                              'return r ? r.innerText : "";')
+
+
+def reset_button(drv, service: str) -> dict:
+    return drv.execute_script(f'const b = document.querySelector(\'button[data-reset="{service}"]\'); '
+                              'return b ? {enabled: !b.disabled} : null;')
+
+
+def text_of(drv, element_id: str) -> str:
+    """An element's text, read in one script (parts of the page are redrawn on every change, or reloaded)."""
+    return drv.execute_script("const e = document.getElementById(arguments[0]); return e ? e.innerText : '';",
+                              element_id) or ""
+
+
+def message(drv) -> str:
+    return text_of(drv, "msg")
+
+
+def login(drv, url):
+    form = drv.find_element("id", "login")
+    form.find_element("name", "user").send_keys("alice")
+    form.find_element("name", "password").send_keys(PASSWORD)
+    form.find_element("css selector", "button").click()
+    wait_for(lambda: "operator alice" in text_of(drv, "who"), 15, "logged in")
+
+
+def ws_send(drv, msg: dict) -> None:
+    drv.execute_script("send(arguments[0])", msg)
+
+
+@pytest.mark.slow
+def test_estop_from_the_page_latches_every_actuator_and_reset_then_needs_a_home(procs, router, lab, browser):
+    path, _ = router
+    start_bench(procs, path, lab, services=ALL)
+    url = start_console(procs, router)
+    open_page(browser, url)
+    wait_for(lambda: "ready" in row(browser, "gantry") and "ready" in row(browser, "pipette"), 15, "services shown")
+    events: list[dict] = []
+    lab.subscribe("rainbot/bench/console/event", lambda _k, d: events.append(d))
+    lab.gantry.home()
+    mover = threading.Thread(target=lambda: _quiet(lambda: lab.gantry.move_to(400, 400, 450, speed=20)), daemon=True)
+    mover.start()
+    wait_for(lambda: lab.state("gantry").data["moving"], 10, "the gantry moving")
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    ActionChains(browser).click(browser.find_element("id", "estop")).perform()
+    wait_for(lambda: "every actuator latched" in text_of(browser, "stopped"), 5, "acks shown")
+    acks = {p.get_attribute("data-ack"): p.text for p in browser.find_elements("css selector", "[data-ack]")}
+    assert "latched" in acks["gantry"] and "latched" in acks["pipette"], acks
+    assert "stopped" in browser.find_element("tag name", "body").get_attribute("class")  # red until reset
+    wait_for(lambda: "LATCHED" in row(browser, "gantry") and "LATCHED" in row(browser, "pipette"), 5, "rows latched")
+    assert lab.call("bench", "truth")["printer_state"] == "shutdown"
+    with pytest.raises(EStopped):
+        lab.gantry.move_to(100, 100, 400)
+    # A viewer cannot reset: the button is disabled, and the gateway refuses a hand-made message too.
+    assert reset_button(browser, "gantry") == {"enabled": False}
+    ws_send(browser, {"type": "reset", "service": "gantry"})
+    wait_for(lambda: "needs an operator login" in message(browser), 5, "the refusal shown")
+    login(browser, url)
+    for name in ("gantry", "pipette"):
+        browser.execute_script(f'document.querySelector(\'button[data-reset="{name}"]\').click()')
+        alert = browser.switch_to.alert
+        assert "must home again" in alert.text or name != "gantry", alert.text
+        alert.accept()
+        wait_for(lambda n=name: "ready" in row(browser, n), 60, f"{name} reset")
+    assert "stopped" not in browser.find_element("tag name", "body").get_attribute("class")
+    with pytest.raises(Refused, match="not homed"):
+        lab.gantry.move_to(100, 100, 400)
+    wait_for(lambda: any(e["kind"] == "operator" and e["data"]["action"] == "reset" and
+                         e["data"]["user"] == "alice" for e in events), 5, "who reset it, on the bus")
+    assert any(e["kind"] == "operator" and e["data"]["action"] == "estop" and e["data"]["user"] == "viewer"
+               for e in events)
+
+
+@pytest.mark.slow
+def test_bad_input_gets_a_clear_error_and_the_connection_stays(procs, router, lab, browser):
+    url = start_console(procs, router)
+    open_page(browser, url)
+    events: list[dict] = []
+    lab.subscribe("rainbot/bench/console/event", lambda _k, d: events.append(d))
+    for raw, expect in ((json.dumps({"type": "dance"}), "unknown message type 'dance'"),
+                        ("{not json", "message: not JSON"),
+                        (json.dumps({"type": "pause", "x": "y" * 20000}), "more than the console takes"),
+                        (json.dumps({"type": "reset", "service": ""}), "needs an operator login")):
+        browser.execute_script("ws.send(arguments[0])", raw)
+        wait_for(lambda e=expect: e in message(browser), 5, expect)
+    login(browser, url)
+    ws_send(browser, {"type": "reset", "service": "", "extra": 1})
+    wait_for(lambda: "service" in message(browser) and "extra" in message(browser), 5, "fields named")
+    ws_send(browser, {"type": "approve", "version": 3})
+    wait_for(lambda: "ceid is not running" in message(browser), 5, "no campaign")
+    time.sleep(1.5)
+    assert text_of(browser, "banner") == "connected"  # the connection stayed up throughout
+    refused = [e for e in events if e["kind"] == "operator" and e["data"]["action"] in ("dance", "reset")]
+    assert not refused  # nothing refused reached the bus
+    # The edge, without a browser: a WebSocket from another origin and a POST without the CSRF token are refused.
+    req = urllib.request.Request(url + "ws", headers={"Origin": "http://evil.example", "Connection": "Upgrade",
+                                                      "Upgrade": "websocket", "Sec-WebSocket-Version": "13",
+                                                      "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="})
+    with pytest.raises(urllib.error.HTTPError, match="403"):
+        urllib.request.urlopen(req, timeout=5)
+    with pytest.raises(urllib.error.HTTPError, match="403"):
+        urllib.request.urlopen(urllib.request.Request(url + "api/estop", data=b"", method="POST"), timeout=5)
+
+
+@pytest.mark.slow
+def test_an_approve_mode_campaign_is_decided_from_the_page(procs, router, lab, browser, tmp_path):
+    path, _ = router
+    start_bench(procs, path, lab, services=ALL)
+    url = start_console(procs, router)
+    camp = _campaign_file(tmp_path, budget=8, batch=4, n_init=4, mode="approve")
+    procs.rainbot("ceid", "campaign", camp, "-c", str(path), "--out", str(tmp_path / "out"), name="campaign")
+    open_page(browser, url)
+    wait_for(lambda: "candidates (version" in text_of(browser, "proposal-line"), 240, "the proposal")
+    assert len(browser.find_elements("css selector", "#candidates li")) == 4
+    assert not browser.find_element("id", "approve").is_enabled()  # a viewer sees it, and cannot decide
+    version = lab.state("ceid").data["version"]
+    ws_send(browser, {"type": "approve", "version": version})
+    wait_for(lambda: "needs an operator login" in message(browser), 5, "the viewer refused")
+    assert lab.state("ceid").data["pending"] is not None
+    login(browser, url)
+    wait_for(lambda: browser.find_element("id", "approve").is_enabled(), 10, "approve enabled")
+    browser.find_element("id", "edit-candidate").send_keys("9,9,9,9")
+    browser.find_element("id", "edit").click()
+    wait_for(lambda: "args.candidate" in message(browser), 10, "the infeasible edit refused")
+    browser.find_element("id", "edit-candidate").clear()
+    browser.find_element("id", "edit-candidate").send_keys("4,x")
+    browser.find_element("id", "edit").click()
+    wait_for(lambda: "is not comma-separated integers" in message(browser), 5, "the CLI's parse error")
+    ws_send(browser, {"type": "approve", "version": version - 1})  # decided on a proposal that has changed
+    wait_for(lambda: "the proposal changed" in message(browser), 5, "a stale version refused")
+    browser.find_element("id", "approve").click()
+    wait_for(lambda: len(browser.find_elements("css selector", "#plot polyline")) == 2, 240, "the campaign going on")
+    wait_for(lambda: (lab.state("ceid").data or {}).get("observations", 0) >= 1, 60, "an observation")
+
+
+@pytest.mark.slow
+def test_the_page_shows_a_lost_gateway_within_3_s_and_recovers_the_full_state(procs, router, lab, browser):
+    path, _ = router
+    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    url = start_console(procs, router)
+    open_page(browser, url)
+    wait_for(lambda: "ready" in row(browser, "gantry"), 15, "the gantry shown")
+    gw = next(p for p in procs.procs if "console" in p.args)
+    gw.send_signal(signal.SIGKILL)
+    t0 = time.monotonic()
+    wait_for(lambda: "connection lost" in text_of(browser, "banner"), 5, "the loss shown")
+    assert time.monotonic() - t0 <= 3.5
+    browser.execute_script("estop()")  # with nobody to take it, the page says so (and where to stop instead)
+    wait_for(lambda: "use the printer's own stop" in message(browser), 5, "the failed stop shown")
+    gw.wait(timeout=10)
+    start_console(procs, router, name="console-again")
+    wait_for(lambda: text_of(browser, "banner") == "connected", 20, "reconnected")
+    wait_for(lambda: "ready" in row(browser, "gantry") and "ready" in row(browser, "pipette"), 10, "the full state")
+    # With its WebSocket down, the page's E-STOP goes as a plain POST, and every actuator still latches.
+    browser.execute_script("ws.onclose = null; ws.close(); estop();")
+    wait_for(lambda: "every actuator latched" in text_of(browser, "stopped"), 10, "the POSTed stop's acks")
+    assert set(lab.latched()) == {"gantry", "pipette"}
+
+
+def _quiet(fn) -> None:
+    try:
+        fn()
+    except Exception:
+        pass
+
+
+@pytest.mark.slow
+def test_the_console_serves_https_when_a_certificate_and_key_are_configured(procs, router, tmp_path):
+    import http.client
+    import ssl
+    import subprocess
+
+    from rainbot.services.console.config import ConsoleConfig
+    from rainbot.shared.config import load_config
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs openssl to make a certificate")
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=localhost",
+                    "-keyout", str(tmp_path / "console.key"), "-out", str(tmp_path / "console.crt")],
+                   check=True, capture_output=True, timeout=60)
+    path, _ = router
+    cfg = load_config(path)
+    console = ConsoleConfig.of(cfg)
+    console.port, console.tls_cert, console.tls_key = free_port(), "console.crt", "console.key"
+    cfg.save(path)
+    procs.rainbot("console", "-c", str(path), name="console")
+    wait_for(port_open(f"tcp/127.0.0.1:{console.port}"), 30, "the console")
+    ctx = ssl.create_default_context(cafile=str(tmp_path / "console.crt"))
+    ctx.check_hostname = False
+    with urllib.request.urlopen(f"https://127.0.0.1:{console.port}/", context=ctx, timeout=10) as page:
+        assert b"E-STOP" in page.read()
+        cookie = page.headers["Set-Cookie"]
+    assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Secure" in cookie
+    with pytest.raises((OSError, http.client.HTTPException)):  # plain HTTP on the TLS port gets nowhere
+        urllib.request.urlopen(f"http://127.0.0.1:{console.port}/", timeout=5).read()
+
+
+
+@pytest.mark.slow
+def test_view_login_shows_only_the_stop_and_the_login_until_an_operator_logs_in(procs, router, browser):
+    from rainbot.services.console.config import ConsoleConfig
+    from rainbot.shared.config import load_config
+
+    path, _ = router
+    cfg = load_config(path)
+    console = ConsoleConfig.of(cfg)
+    console.port, console.view_login = free_port(), True
+    console.operators = {"alice": hash_password(PASSWORD)}
+    cfg.save(path)
+    url = start_console(procs, router)
+    with pytest.raises(urllib.error.HTTPError, match="401"):
+        urllib.request.urlopen(url + "api/state", timeout=5)
+    browser.get(url)
+    assert browser.find_element("tag name", "body").get_attribute("data-mode") == "login"
+    assert browser.find_element("id", "estop").is_displayed() and browser.find_element("id", "login").is_displayed()
+    assert not browser.find_element("id", "services").is_displayed()
+    browser.execute_script("estop()")  # no socket on the login view: the stop goes as a POST, and is taken
+    wait_for(lambda: "E-STOP:" in text_of(browser, "stopped"), 10, "the stop's outcome shown")
+    login(browser, url)
+    assert browser.find_element("tag name", "body").get_attribute("data-mode") == "console"
+    assert browser.find_element("id", "services").is_displayed()
