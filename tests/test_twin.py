@@ -233,6 +233,7 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
                    "/events"):
         assert entity in rows, (entity, sorted(rows))
     assert any(k.startswith("/plots/sensor/as7341/") for k in rows)
+    assert any(r["Scalars:scalars"][0] == 1.0 for r in rows["/plots/relays/1"])  # the plunger's timed pulses
     events = " ".join(t for r in rows["/events"] for t in r["TextLog:text"])
     for word in ("move_started", "aspirate", "dispense", "eject", "measurement"):
         assert word in events, word

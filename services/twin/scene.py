@@ -18,6 +18,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from ...shared.clock import Clock
 from ...shared.deck import Deck, DeckSpec, LabwareSpec
 from ...shared.errors import RainbotError
 
@@ -72,8 +73,10 @@ def spectrum_rgb(wavelengths: list[float], values: list[float]) -> tuple[int, in
 class Scene:
     """Draws samples into one RecordingStream. `draw(key, t_ns, data)` for every decoded sample."""
 
-    def __init__(self, rec: rr.RecordingStream, cell: str, limits: Any, deck_spec: DeckSpec | None) -> None:
+    def __init__(self, rec: rr.RecordingStream, cell: str, limits: Any, deck_spec: DeckSpec | None,
+                 clock: Clock | None = None) -> None:
         self.rec, self.cell, self.limits = rec, cell, limits
+        self.clock = clock or Clock()  # device seconds in events (a relay's on-time) to the timeline's seconds
         self.deck: Deck | None = None
         self.colors: dict[str, tuple[int, int, int]] = {}
         self.trail: deque[list[float]] = deque(maxlen=TRAIL)
@@ -248,6 +251,16 @@ class Scene:
                 self.relays[ch] = bool(on)
                 self.rec.log(f"plots/relays/{ch}", rr.Scalars(1.0 if on else 0.0))
 
+    def _actuation(self, d: dict[str, Any], t_ns: int) -> None:
+        """A timed relay pulse (too short for the pipette's state to show it), drawn where it happened."""
+        ch = str(d["channel"])
+        start = t_ns - int(self.clock.wall(float(d["actual_s"])) * 1e9)
+        self.rec.set_time(TIMELINE, timestamp=np.datetime64(start, "ns"))
+        self.rec.log(f"plots/relays/{ch}", rr.Scalars(1.0))
+        self.rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
+        self.rec.log(f"plots/relays/{ch}", rr.Scalars(0.0))
+        self.relays[ch] = False
+
     def _reading(self, d: dict[str, Any], t_s: float) -> None:
         name = str(d["sensor"])
         if t_s - self.last_reading.get(name, -1e18) < READING_DRAW_S:
@@ -299,6 +312,8 @@ class Scene:
             elif service == "run":
                 self.rec.log("plots/run/progress", rr.Scalars(float(data["progress"])))
         elif kind == "event":
+            if d["kind"] == "actuation":
+                self._actuation(d["data"], int(t_s * 1e9))
             level = {"estop": "ERROR", "fault": "WARN", "not_a_query": "WARN"}.get(d["kind"], "INFO")
             self._event(d["service"], d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
                         level)

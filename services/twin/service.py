@@ -45,6 +45,7 @@ def open_recording(cell: str, rrd: Path, grpc_url: str | None) -> Any:
 def make_scene(rec: Any, config: BenchConfig) -> Any:
     """The scene with the deck drawn from this host's deck file and state when they are here (a twin on
     another host draws them from the lab's first deck message)."""
+    from ...shared.clock import Clock
     from ...shared.deck import load_deck
     from .scene import Scene
 
@@ -54,7 +55,7 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
     if deck_path.exists():
         deck = load_deck(deck_path, limits, state_path if state_path.exists() else None)
         spec = deck.spec
-    scene = Scene(rec, config.cell, limits, spec)
+    scene = Scene(rec, config.cell, limits, spec, Clock.of(config))
     if spec is not None and state_path.exists():
         snap = deck.snapshot()
         scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
@@ -88,6 +89,7 @@ class TwinService(Service):
         self._lag_ms: deque[float] = deque(maxlen=LAG_WINDOW)
         self.undecodable = 0
         self.write_errors = 0
+        self.draw_errors = 0
         self._renderer: threading.Thread | None = None
 
     # ----------------------------------------------------------------- lifecycle
@@ -132,6 +134,7 @@ class TwinService(Service):
                 "url": self.server.web_url if self.server else None,
                 "grpc": self.server.grpc_url if self.server else None,
                 "unknown": self.scene.unknown, "undecodable": self.undecodable, "write_errors": self.write_errors,
+                "draw_errors": self.draw_errors,
                 "queued": self._queue.qsize(), "draw_lag_ms": {"p50": pct(0.5), "p99": pct(0.99)}}
 
     # ----------------------------------------------------------------- the log (Zenoh's thread)
@@ -169,6 +172,10 @@ class TwinService(Service):
             data = decoded(rec)
             if isinstance(data, dict) and "undecodable" in data:
                 self.undecodable += 1
-            self.scene.draw(rec.key, rec.t_ns, data)
+            try:
+                self.scene.draw(rec.key, rec.t_ns, data)
+            except Exception as exc:  # a drawing bug must not stop the drawing (the log has the sample)
+                self.draw_errors += 1
+                self.fault = f"drawing failed on {rec.key}: {exc}"
             if rec.key.endswith("/gantry/state") and rec.zenoh_ts:
                 self._lag_ms.append((time.time_ns() - rec.t_ns) / 1e6)
