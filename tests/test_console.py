@@ -148,6 +148,7 @@ def test_estop_from_the_page_latches_every_actuator_and_reset_then_needs_a_home(
 def test_bad_input_gets_a_clear_error_and_the_connection_stays(procs, router, lab, browser):
     url = start_console(procs, router)
     open_page(browser, url)
+    assert "lost" in row(browser, "gantry")  # declared, not running: shown, not left out
     events: list[dict] = []
     lab.subscribe("rainbot/bench/console/event", lambda _k, d: events.append(d))
     for raw, expect in ((json.dumps({"type": "dance"}), "unknown message type 'dance'"),

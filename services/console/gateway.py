@@ -108,6 +108,8 @@ class ConsoleService(Service):
         self._declared.append(s.declare_subscriber(self.keys.all_events, self._on_event))
         self._declared.append(s.declare_subscriber(self.keys.observation(), self._on_observation))
         self._declared.append(s.liveliness().declare_subscriber(self.keys.all_alive, self._on_alive, history=True))
+        for name in self.config.services:  # declared: shown lost until it is up (a stopped actuator is news)
+            self._set_service(name, alive=False)
         for name, st in self.lab.status().items():  # what is up already, before the first change
             self._set_service(name, alive=True, state=st)
         print(f"console: open {self.url}", flush=True)
