@@ -49,16 +49,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_router(args: argparse.Namespace) -> int:
     from .shared.bus import open_router
+    from .shared.sdnotify import Watchdog, notify
 
     cfg = load_config(args.config)
     router = cfg.router.model_copy(update={"listen": args.listen}) if args.listen else cfg.router
     session = open_router(router, cfg.zenoh)
     print(f"router listening on {', '.join(router.listen)}", flush=True)
+    notify("READY=1")
+    watchdog = Watchdog()
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     while not done.wait(0.5):
-        pass
+        watchdog.ping()
+    notify("STOPPING=1")
     session.close()
     return 0
 

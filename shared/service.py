@@ -34,6 +34,7 @@ from .config import BenchConfig
 from .errors import BadInput, EStopped, RainbotError
 from .keys import Keys
 from .latch import LatchFile
+from .sdnotify import Watchdog, notify
 
 SWITCH_INTERVAL_S = 0.0002
 
@@ -233,12 +234,14 @@ class Service:
         gc.freeze()
         # Alive last: a peer that sees the token can immediately query state, commands and e-stop.
         self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
+        notify("READY=1")  # systemd's Type=notify: started only now, alive on the bus
         log.info("%s: up on %s", self.name, self.keys.root)
 
     def stop(self) -> None:
         """Abort what runs, drive safe, undeclare, close. Idempotent."""
         if self._stop.is_set():
             return
+        notify("STOPPING=1")
         self._stop.set()
         self._abort.set()
         self._state_dirty.set()  # wake the state loop now, not at its next period
@@ -415,7 +418,9 @@ class Service:
     def _state_loop(self) -> None:
         """At least min_state_hz (state_hz while moving), and whatever ask_publish asks; a state that
         publish_state has just put is not put again."""
+        watchdog = Watchdog()
         while not self._stop.is_set():
+            watchdog.ping()  # this loop runs at >= 1 Hz while the service works: a hang stops the pings
             period = 1.0 / max(self.min_state_hz, self.state_hz())
             self._state_dirty.wait(timeout=max(0.0, period - (time.monotonic() - self._last_put)))
             if self._stop.is_set():

@@ -1,0 +1,86 @@
+"""The systemd units as shipped: every one verifies (systemd-analyze, where systemd is), and the services
+speak systemd's readiness and watchdog protocol over a real datagram socket."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rainbot.up import free_port, port_open
+
+from .conftest import REPO, wait_for
+
+UNITS = REPO / "deploy" / "systemd"
+INSTANCES = [f"{p.name.split('@')[0]}@bench.service" for p in sorted(UNITS.glob("rainbot-*@.service"))]
+
+
+def _verify(tmp: Path) -> subprocess.CompletedProcess:
+    """systemd-analyze verify on every unit, copied with ExecStart pointing at this interpreter's rainbot-svc."""
+    shutil.copytree(UNITS, tmp, dirs_exist_ok=True)
+    svc = Path(sys.executable).with_name("rainbot-svc")
+    for unit in tmp.glob("*.service"):
+        unit.write_text(unit.read_text().replace("/opt/rainbot/.venv/bin/rainbot-svc", str(svc)))
+    env = dict(os.environ, SYSTEMD_UNIT_PATH=f"{tmp}:")
+    return subprocess.run(["systemd-analyze", "verify", "--man=no", *INSTANCES], capture_output=True, text=True,
+                          env=env, cwd=tmp, timeout=60)
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
+def test_every_unit_verifies_and_a_broken_one_would_not(tmp_path):
+    assert {"rainbot-router@bench.service", "rainbot-gantry@bench.service", "rainbot-pipette@bench.service",
+            "rainbot-sensor@bench.service", "rainbot-twin@bench.service", "rainbot-console@bench.service"} <= \
+        set(INSTANCES)
+    ok = _verify(tmp_path / "units")
+    assert ok.returncode == 0 and not ok.stdout.strip() and not ok.stderr.strip(), ok.stdout + ok.stderr
+    (tmp_path / "broken" / "rainbot-.service.d").mkdir(parents=True)
+    (tmp_path / "broken" / "rainbot-.service.d" / "99-typo.conf").write_text("[Service]\nRestartSecs=1\n")
+    bad = _verify(tmp_path / "broken")
+    assert "RestartSecs" in bad.stdout + bad.stderr  # the check above would have seen it
+
+
+@pytest.mark.slow
+def test_services_tell_systemd_they_are_ready_keep_pinging_its_watchdog_and_say_they_stop(tmp_path, procs):
+    from rainbot.services.bench.simconfig import sim_config
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(0.2)
+    got: list[tuple[float, str]] = []
+
+    def drain(until: float) -> None:
+        while time.monotonic() < until:
+            try:
+                got.append((time.monotonic(), sock.recv(4096).decode()))
+            except TimeoutError:
+                pass
+
+    port = free_port()
+    cfg = sim_config(tmp_path / "run", router_port=port, services=[])
+    path = tmp_path / "bench.toml"
+    cfg.save(path)
+    env = {"NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "3000000"}  # WatchdogSec=3
+    router = procs.rainbot("router", "-c", str(path), name="router", **env)
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+    drain(time.monotonic() + 3.5)  # pings at half of WatchdogSec
+    assert got and got[0][1] == "READY=1" and sum(m == "WATCHDOG=1" for _, m in got) >= 2, got
+    got.clear()
+    twin = procs.rainbot("twin", "-c", str(path), "--no-serve", "--out", str(tmp_path / "twin"), name="twin", **env)
+    drain(time.monotonic() + 8.0)
+    assert "READY=1" in [m for _, m in got], got
+    pings = [t for t, m in got if m == "WATCHDOG=1"]
+    assert len(pings) >= 3 and max(b - a for a, b in itertools.pairwise(pings)) < 3.0, pings  # within WatchdogSec
+    got.clear()
+    for p in (twin, router):
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=15)
+    drain(time.monotonic() + 0.5)
+    assert [m for _, m in got].count("STOPPING=1") == 2, got
