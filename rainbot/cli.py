@@ -16,7 +16,7 @@ import sys
 
 from .shared.errors import RainbotError
 
-TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo"]
+TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo", "rainbot.secure"]
 
 
 def command_modules() -> list[str]:

@@ -6,6 +6,7 @@ import argparse
 import signal
 import threading
 import time
+from pathlib import Path
 
 from .services.gantry.config import GantryConfig
 from .shared.config import load_config
@@ -17,6 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("router", help="run a Zenoh router (Python zenoh in router mode)")
     add_config(p)
     p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable); default from config")
+    p.add_argument("--secure", metavar="DIR", help="the TLS router `rainbot-svc secure init DIR` made (its "
+                   "router.toml: TLS only, its users only)")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("status", help="every live service with its state, one line each; exit 1 if a declared "
@@ -51,7 +54,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     from .shared.bus import open_router
     from .shared.sdnotify import Watchdog, notify
 
-    cfg = load_config(args.config)
+    cfg = load_config(Path(args.secure) / "router.toml" if args.secure else args.config)
     router = cfg.router.model_copy(update={"listen": args.listen}) if args.listen else cfg.router
     session = open_router(router, cfg.zenoh)
     print(f"router listening on {', '.join(router.listen)}", flush=True)

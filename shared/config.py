@@ -9,7 +9,7 @@ import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from .errors import from_validation
+from .errors import BadInput, from_validation
 from .keys import check_name
 from .model import Model, read_toml, validate
 from .registry import section_model
@@ -153,11 +153,30 @@ class BenchConfig(Model):
         self.base_dir = str(Path(path).resolve().parent)
 
 
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def load_config(path: str | Path | None) -> BenchConfig:
-    """Read and validate a bench config; None gives the embedded loopback default."""
+    """Read and validate a bench config; None gives the embedded loopback default. A file whose `include`
+    names another bench config is that config with this file's tables laid over it (a role's credentials
+    over the bench's settings: `rainbot-svc secure init`); relative paths keep the included file's meaning."""
     if path is None:
         return BenchConfig()
     p = Path(path).resolve()
     data = read_toml(p)
-    data.setdefault("base_dir", str(p.parent))
+    base_dir = p.parent
+    if "include" in data:
+        inc = data.pop("include")
+        if not isinstance(inc, str):
+            raise BadInput(f"{p}: include: must be the path of a bench config", field="include")
+        q = (p.parent / inc).resolve()
+        included = read_toml(q)
+        if "include" in included:
+            raise BadInput(f"{p}: include: {q} includes another file; one level only", field="include")
+        data, base_dir = _merge(included, data), q.parent
+    data.setdefault("base_dir", str(base_dir))
     return validate(BenchConfig, data, str(p))

@@ -1,0 +1,119 @@
+"""`rainbot-svc secure init DIR`: what a bench needs to be reachable only by whom it should be (Zenoh TLS and
+user/password authentication): a CA, the router's certificate, one user per role with a random password,
+and a bench config per role (the given bench config with its [zenoh] section pointed at the TLS router).
+`rainbot-svc router --secure DIR` then listens on TLS only and admits only those users.
+
+Keys and passwords are written 0600 and never printed; the CA's key stays in DIR (keep it offline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import secrets
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from .shared.config import load_config
+from .shared.errors import BadInput, DeviceError
+
+# Who may connect: each device service as itself, the procedures (runs and campaigns), operators, viewers,
+# the console's gateway and the twin. (Access control by role on the router: see docs/security.md.)
+ROLES = ("gantry", "pipette", "sensor", "bench", "operator", "viewer", "console", "twin")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .cli import add_config
+
+    p = sub.add_parser("secure", help="make the certificates, users and per-role configs of a secured bench")
+    verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
+    init = verbs.add_parser("init", help="a CA, the router's certificate, one user per role, a config per role",
+                            description="Writes into DIR: ca.crt, ca.key, router.crt, router.key, users.txt, "
+                            "router.toml and as-<role>.toml for each role (each includes the --config bench config).")
+    add_config(init)
+    init.add_argument("dir", help="the folder to write (must be empty or absent)")
+    init.add_argument("--host", action="append", default=[],
+                      help="a name or address clients dial for the router (repeatable; localhost is always in)")
+    init.add_argument("--listen", default="tls/127.0.0.1:7447", help="the router's TLS endpoint")
+    init.set_defaults(func=cmd_init)
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    if shutil.which("openssl") is None:
+        raise DeviceError("secure init needs the openssl tool (apt install openssl)")
+    res = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    if res.returncode != 0:
+        raise DeviceError(f"openssl {args[0]} failed: {res.stderr.strip()[:300]}")
+
+
+def _san(hosts: list[str]) -> str:
+    names = ["DNS:localhost", "IP:127.0.0.1"]
+    for h in hosts:
+        try:
+            names.append(f"IP:{ipaddress.ip_address(h)}")
+        except ValueError:
+            names.append(f"DNS:{h}")
+    return ",".join(dict.fromkeys(names))
+
+
+def make_certificates(out: Path, hosts: list[str]) -> None:
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "3650", "-subj", "/CN=rainbot bench CA",
+             "-keyout", "ca.key", "-out", "ca.crt", cwd=out)
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=rainbot router", "-keyout", "router.key",
+             "-out", "router.csr", cwd=out)
+    (out / "router.ext").write_text(f"subjectAltName={_san(hosts)}\n")
+    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+             "-days", "825", "-extfile", "router.ext", "-out", "router.crt", cwd=out)
+    for f in ("router.csr", "router.ext", "ca.srl"):
+        (out / f).unlink(missing_ok=True)
+    for f in ("ca.key", "router.key"):
+        os.chmod(out / f, 0o600)
+
+
+def _private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+
+
+def role_config(bench: Path, zenoh: dict[str, Any], router: dict[str, Any] | None = None) -> str:
+    """A role's config file: the bench config included, its Zenoh (and router) settings laid over it."""
+    data: dict[str, Any] = {"include": str(bench), "zenoh": zenoh}
+    if router is not None:
+        data["router"] = router
+    return tomli_w.dumps(data)
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    out = Path(args.dir).resolve()
+    if out.exists() and any(out.iterdir()):
+        raise BadInput(f"dir: {out} is not empty (secure init never overwrites credentials)", field="dir")
+    if not args.listen.startswith("tls/"):
+        raise BadInput(f"--listen: {args.listen!r} is not a tls/ endpoint", field="listen")
+    if not args.config:
+        raise BadInput("--config: the bench config to secure (each role's config includes it)", field="config")
+    bench = Path(args.config).resolve()
+    load_config(bench)  # a bench config that does not load is refused before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    make_certificates(out, args.host)
+    passwords = {role: secrets.token_urlsafe(18) for role in ROLES}
+    _private(out / "users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
+    _private(out / "router.toml", role_config(
+        bench, {"mode": "router", "tls": {"listen_certificate": str(out / "router.crt"),
+                                          "listen_private_key": str(out / "router.key")}},
+        {"listen": [args.listen], "users_file": str(out / "users.txt")}))
+    endpoint = f"tls/{(args.host or ['localhost'])[0]}:{args.listen.rsplit(':', 1)[1]}"
+    for role, pw in passwords.items():
+        _private(out / f"as-{role}.toml", role_config(bench, {
+            "mode": "client", "connect": [endpoint], "user": role, "password": pw,
+            "tls": {"root_ca_certificate": str(out / "ca.crt")}}))
+    print(f"secure: CA, router certificate and {len(ROLES)} users in {out}")
+    print(f"  router:   rainbot-svc router --secure {out}   (listens on {args.listen})")
+    print(f"  services: rainbot-svc gantry --config {out / 'as-gantry.toml'}   (as-pipette, as-sensor, as-bench, ...)")
+    print(f"  people:   --config {out / 'as-operator.toml'} or {out / 'as-viewer.toml'}; keep ca.key offline")
+    return 0

@@ -1,0 +1,71 @@
+"""A secured bench on loopback: `secure init` makes the CA, the router's certificate, the users and a config
+per role; the TLS router admits those users only, and nothing reaches it in plain TCP or without the CA."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import tomllib
+
+import pytest
+from rainbot.shared.config import load_config
+from rainbot.shared.errors import NotAlive
+
+from rainbot.up import free_port, port_open
+
+from .conftest import wait_for
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl tool")
+
+
+def _svc(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", *args], capture_output=True, text=True, timeout=120,
+                          stdin=subprocess.DEVNULL)
+
+
+@pytest.mark.slow
+def test_the_tls_router_admits_its_users_only(procs, tmp_path):
+    from rainbot.lab import Lab
+    from rainbot.services.bench.simconfig import sim_config
+
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run", router_port=free_port(), services=[]).save(bench)
+    port = free_port()
+    res = _svc("secure", "init", str(tmp_path / "sec"), "-c", str(bench), "--listen", f"tls/127.0.0.1:{port}")
+    assert res.returncode == 0, res.stderr
+    sec = tmp_path / "sec"
+    users = dict(line.split(":", 1) for line in (sec / "users.txt").read_text().split())
+    assert set(users) >= {"gantry", "pipette", "sensor", "operator", "viewer", "console"}
+    assert all(pw not in res.stdout + res.stderr for pw in users.values())  # passwords are never printed
+    for f in ("ca.key", "router.key", "users.txt", "as-operator.toml"):
+        assert stat.S_IMODE(os.stat(sec / f).st_mode) == 0o600, f
+    again = _svc("secure", "init", str(sec), "-c", str(bench))
+    assert again.returncode == 2 and "never overwrites credentials" in again.stderr
+    # A role's config is the bench's, with its own credentials: the deck and devices mean what they meant.
+    op = load_config(sec / "as-operator.toml")
+    assert op.zenoh.user == "operator" and op.path(op.deck) == load_config(bench).path(load_config(bench).deck)
+
+    procs.rainbot("router", "--secure", str(sec), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the TLS router")
+    with Lab.connect(sec / "as-operator.toml") as lab:  # TLS to localhost, checked against the CA, as operator
+        assert lab.alive() == set()
+    bad = sec / "wrong.toml"
+    text = (sec / "as-viewer.toml").read_text()
+    bad.write_text(text.replace(f'password = "{users["viewer"]}"', 'password = "guess"'))
+    with pytest.raises(NotAlive):
+        Lab.connect(bad)
+    no_ca = tomllib.loads(text)
+    no_ca["zenoh"].pop("tls")
+    import tomli_w
+
+    (sec / "no-ca.toml").write_text(tomli_w.dumps(no_ca))
+    with pytest.raises(NotAlive):
+        Lab.connect(sec / "no-ca.toml")
+    plain = tomllib.loads(text)
+    plain["zenoh"]["connect"] = [f"tcp/127.0.0.1:{port}"]
+    (sec / "plain.toml").write_text(tomli_w.dumps(plain))
+    with pytest.raises(NotAlive):
+        Lab.connect(sec / "plain.toml")
