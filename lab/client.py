@@ -24,9 +24,10 @@ from ..shared import messages as m
 from ..shared.bus import open_session
 from ..shared.clock import Clock
 from ..shared.config import BenchConfig, load_config
-from ..shared.errors import CommandTimeout, NotAlive, RainbotError, error_for
+from ..shared.errors import CommandTimeout, NotAlive, RainbotError, Refused, error_for
 from ..shared.keys import Keys
 from ..shared.registry import is_actuator, service_info
+from ..shared.roles import VIEW_ONLY
 
 if TYPE_CHECKING:
     from ..services.gantry.client import GantryClient
@@ -127,6 +128,10 @@ class Lab:
     # ----------------------------------------------------------------- commands
     def call(self, service: str, verb: str, timeout: float = 30.0, **args: Any) -> dict[str, Any]:
         """Run `cmd/<verb>` on a service and wait for its outcome; raises the typed error it replies."""
+        user = self.config.zenoh.user
+        if user in VIEW_ONLY:  # the router would drop it silently: say so now, and why
+            raise Refused(f"{service}/{verb}: the {user!r} role may read and e-stop, not command (log in as "
+                          "an operator)", code="role")
         cmd = m.Command(args=args)
         replies = self.session.get(
             self.keys.cmd(service, verb), payload=m.encode(cmd), encoding=m.MSGPACK, timeout=timeout
@@ -143,7 +148,8 @@ class Lab:
             raise error_for(err.kind, err.code, f"{service}/{verb}: {err.message}", err.field)
         if service not in self.alive():
             raise NotAlive(f"{service} is not running on cell {self.config.cell!r}")
-        raise CommandTimeout(f"{service}/{verb}: no reply within {timeout:g} s")
+        hint = f" (this bench checks access: may user {user!r} command {service}?)" if user else ""
+        raise CommandTimeout(f"{service}/{verb}: no reply within {timeout:g} s{hint}")
 
     def alive(self) -> set[str]:
         out = set()

@@ -21,10 +21,44 @@ import tomli_w
 
 from .shared.config import load_config
 from .shared.errors import BadInput, DeviceError
+from .shared.roles import DEVICES, ROLES
 
-# Who may connect: each device service as itself, the procedures (runs and campaigns), operators, viewers,
-# the console's gateway and the twin. (Access control by role on the router: see docs/security.md.)
-ROLES = ("gantry", "pipette", "sensor", "bench", "operator", "viewer", "console", "twin")
+EVERY_MESSAGE = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                 "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
+
+
+def access_control() -> dict[str, Any]:
+    """The router's rules, deny by default. A device publishes, serves and declares only its own keys;
+    a viewer subscribes, reads state and may e-stop (a stop never waits for a privilege); the console is a
+    viewer that may also send commands (for the operators logged in to it) and serves its own keys, as the
+    twin does; an operator may do anything. A query is allowed into the router from the caller and out of
+    it to each responder, so a device is also reachable by the wildcard queries clients make."""
+    see = [_rule("see-in", "ingress", ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"],
+                 ["rainbot/**"]),
+           _rule("see-out", "egress", ["put", "delete", "reply", "liveliness_token"], ["rainbot/**"]),
+           _rule("read-and-stop", "ingress", ["query"], ["rainbot/*/*/state", "rainbot/*/estop/**"])]
+    rules = [*see, {"id": "everything", "permission": "allow", "messages": EVERY_MESSAGE, "key_exprs": ["rainbot/**"]},
+             _rule("command", "ingress", ["query"], ["rainbot/*/*/cmd/**"])]
+    policies = [{"rules": ["everything"], "subjects": ["operator"]},
+                {"rules": [r["id"] for r in see], "subjects": ["viewer"]},
+                {"rules": [*(r["id"] for r in see), "command", "own-console-in", "own-console-out"],
+                 "subjects": ["console"]},
+                {"rules": [*(r["id"] for r in see), "own-twin-in", "own-twin-out"], "subjects": ["twin"]}]
+    for name in (*DEVICES, "console", "twin"):
+        own = [f"rainbot/*/{name}/**", f"rainbot/*/estop/{name}", f"rainbot/*/alive/{name}"]
+        rules += [_rule(f"own-{name}-in", "ingress", ["put", "delete", "declare_queryable", "declare_subscriber",
+                                                     "liveliness_token", "reply"], own),
+                  _rule(f"own-{name}-out", "egress", ["query", "put"],
+                        [f"rainbot/*/{name}/**", "rainbot/*/*/state", "rainbot/*/estop/**"])]
+        if name in DEVICES:
+            policies.append({"rules": [f"own-{name}-in", f"own-{name}-out"], "subjects": [name]})
+    subjects = [{"id": role, "usernames": [role]} for role in ROLES]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -105,7 +139,8 @@ def cmd_init(args: argparse.Namespace) -> int:
     _private(out / "users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
     _private(out / "router.toml", role_config(
         bench, {"mode": "router", "tls": {"listen_certificate": str(out / "router.crt"),
-                                          "listen_private_key": str(out / "router.key")}},
+                                          "listen_private_key": str(out / "router.key")},
+                "extra": {"access_control": access_control()}},
         {"listen": [args.listen], "users_file": str(out / "users.txt")}))
     endpoint = f"tls/{(args.host or ['localhost'])[0]}:{args.listen.rsplit(':', 1)[1]}"
     for role, pw in passwords.items():

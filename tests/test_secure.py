@@ -69,3 +69,44 @@ def test_the_tls_router_admits_its_users_only(procs, tmp_path):
     (sec / "plain.toml").write_text(tomli_w.dumps(plain))
     with pytest.raises(NotAlive):
         Lab.connect(sec / "plain.toml")
+
+
+@pytest.mark.slow
+def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_path):
+    from rainbot.lab import Lab
+    from rainbot.services.bench.simconfig import sim_config
+    from rainbot.shared.errors import CommandTimeout, Refused
+
+    bench = tmp_path / "bench.toml"
+    sim_config(tmp_path / "run", router_port=free_port(), services=["gantry", "pipette"]).save(bench)
+    port = free_port()
+    assert _svc("secure", "init", str(tmp_path / "sec"), "-c", str(bench), "--listen",
+                f"tls/127.0.0.1:{port}").returncode == 0
+    sec = tmp_path / "sec"
+    procs.rainbot("router", "--secure", str(sec), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the TLS router")
+    with Lab.connect(sec / "as-operator.toml") as op, Lab.connect(sec / "as-viewer.toml") as viewer, \
+            Lab.connect(sec / "as-gantry.toml") as device:
+        procs.rainbot("bench", "--config", str(sec / "as-bench.toml"), name="bench")  # each device as itself
+        wait_for(lambda: "bench" in viewer.alive(), 30, "the simulator, seen by a viewer")
+        for role in ("gantry", "pipette"):
+            procs.rainbot(role, "--config", str(sec / f"as-{role}.toml"), name=role)
+        wait_for(lambda: {"gantry", "pipette"} <= viewer.alive(), 30, "the devices, seen by a viewer")
+        assert viewer.state("gantry").data["homed_axes"] == ""  # a viewer reads state
+        with pytest.raises(Refused, match="may read and e-stop, not command"):
+            viewer.gantry.home()
+        # Sent by hand anyway, the router drops it: the gantry never sees it.
+        assert [r for r in viewer.session.get("rainbot/bench/gantry/cmd/home", timeout=1.0) if r.ok] == []
+        assert op.call("gantry", "describe")["verbs"]  # an operator commands
+        with Lab.connect(sec / "as-console.toml") as gateway:  # the console acts for its logged-in operators
+            assert gateway.call("gantry", "describe")["verbs"] and gateway.state("pipette") is not None
+        seen: list[str] = []
+        op.subscribe("rainbot/bench/pipette/state", lambda k, d: seen.append(d.get("service")))
+        device.session.put("rainbot/bench/pipette/state", b'{"service": "forged"}')  # a device as another
+        with pytest.raises((CommandTimeout, NotAlive)):  # nor does a device command another (or even see it)
+            device.call("pipette", "describe", timeout=1.0)
+        res = viewer.estop()  # a stop never waits for a privilege
+        assert res.ok and set(op.latched()) == {"gantry", "pipette"}, res
+        wait_for(lambda: "pipette" in seen, 5, "the pipette's own states")  # the subscriber does hear states
+        assert "forged" not in seen
+

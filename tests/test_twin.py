@@ -224,8 +224,10 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     client.wait(timeout=20)
     live = rrd_rows(next((tmp_path / "dl").glob("*.rrd")))
     assert len(live["/bench/carriage"]) > 10 and "/bench/deck/plate/liquid" in live
+    assert _servers(web)  # Rerun's server, the twin's child
     twin.send_signal(signal.SIGTERM)
     assert twin.wait(timeout=30) == 0
+    wait_for(lambda: not _servers(web), 10, "the twin's rerun server gone with it")
     rows = rrd_rows(out / "bench.rrd")
     for entity in ("/bench/volume", "/bench/deck/red", "/bench/deck/plate", "/bench/deck/tips/tips",
                    "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette", "/bench/carriage/tip",
@@ -271,3 +273,17 @@ def test_log_files_are_named_by_run_and_rotate_by_size(tmp_path):
     again.for_run("CEID-campaign-20261212T000000Z")
     assert again.path.name not in names
     again.close()
+
+
+def _servers(web_port: int) -> list[int]:
+    """PIDs of rerun servers serving this web port (by their command lines)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"--serve-web" in args and str(web_port).encode() in args:
+            pids.append(int(proc.name))
+    return pids
+

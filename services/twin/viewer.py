@@ -12,7 +12,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +29,17 @@ class ServeOptions:
 
 
 def rerun_tool() -> str:
-    beside = Path(sys.executable).with_name("rerun")
-    found = str(beside) if beside.exists() else shutil.which("rerun")
+    """The rerun binary itself: the `rerun` on PATH is a Python wrapper that runs it as its own child, so
+    stopping (or outliving) the wrapper would leave the server running."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun")
+        if binary.exists():
+            return str(binary)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
     if not found:
         raise DeviceError("the twin needs the rerun tool (pip install 'rainbot[twin]')")
     return found
