@@ -32,7 +32,7 @@ from typing import Any, Protocol
 from ..shared import messages as m
 from ..shared.config import BenchConfig
 from ..shared.errors import BadInput, EStopped, RainbotError, Refused
-from ..shared.jsonlog import JsonLog
+from ..shared.jsonlog import JsonLog, file_part
 from ..shared.service import Context, NoArgs, Service, command
 from .transfer import clear_cone
 
@@ -97,7 +97,7 @@ class Engine(Service):
         self._abort_req = threading.Event()
         self._t0 = time.monotonic()
         # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
-        self.run_id = f"{_slug(plan.name)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+        self.run_id = f"{file_part(plan.name, 40)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
         plan.bind(self)
 
     # ----------------------------------------------------------------- documents
@@ -343,7 +343,3 @@ class Terminal:
             print("\r" + " " * 100 + "\r", end="", file=self.out)
         print(text, flush=True, file=self.out)
 
-
-def _slug(name: str) -> str:
-    """A plan's name as a file-name part: letters, digits, '-' and '_' kept, the rest '-'."""
-    return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)[:40].strip("-") or "run"

@@ -32,6 +32,11 @@ class JsonLog:
         return out
 
 
+def file_part(text: str, limit: int = 64) -> str:
+    """Text as part of a file's name: letters, digits, '-' and '_' kept, anything else '-' (no path escapes)."""
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in text)[:limit].strip("-") or "run"
+
+
 def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:
     """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half."""
     p = Path(path)

@@ -37,12 +37,16 @@ class Session:
     def role(self) -> str:
         return "operator" if self.user else "viewer"
 
+    def csrf_ok(self, given: object) -> bool:
+        return bool(given) and hmac.compare_digest(str(given), self.csrf)
+
 
 class Sessions:
     """Every page gets a session (its CSRF token); a login makes it an operator's."""
 
     def __init__(self, operators: dict[str, str]) -> None:
         self.operators = operators
+        self._unknown = hash_password(secrets.token_urlsafe(16))  # what an unknown name is checked against
         self._by_token: dict[str, Session] = {}
         self._lock = threading.Lock()
 
@@ -62,9 +66,8 @@ class Sessions:
     def login(self, session: Session, user: str, password: str) -> Session | None:
         """A new session (a new token: a token known before the login never becomes an operator's), or None."""
         stored = self.operators.get(user)
-        # Unknown users cost a hash too, so timing does not tell which names exist.
-        ok = verify(password, stored) if stored else (verify(password, hash_password("x")) and False)
-        if not ok:
+        # An unknown name costs the same one check, so timing does not tell which names exist.
+        if not verify(password, stored or self._unknown) or stored is None:
             return None
         fresh = Session(secrets.token_urlsafe(32), user=user)
         with self._lock:

@@ -69,6 +69,11 @@ ACTIONS: dict[str, tuple[str, type[m.Args]]] = {
 }
 
 
+def _own_origin(request: web.Request) -> str:
+    """The origin the page was served from, as a browser names it in Origin."""
+    return f"{request.scheme}://{request.host}"
+
+
 class ConsoleService(Service):
     name = "console"
     actuator = False
@@ -323,15 +328,10 @@ class ConsoleService(Service):
         body = (resources.files(__package__) / "static" / name).read_bytes()
         return web.Response(body=body, content_type="text/javascript" if name.endswith(".js") else "text/css")
 
-    def _csrf_ok(self, s: Session, given: str | None) -> bool:
-        import hmac
-
-        return bool(given) and hmac.compare_digest(str(given), s.csrf)
-
     async def _login(self, request: web.Request) -> web.StreamResponse:
         s = self._session(request)
         form = await request.post()
-        if not self._csrf_ok(s, form.get("csrf")):  # type: ignore[arg-type]
+        if not s.csrf_ok(form.get("csrf")):
             raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
         user, password = str(form.get("user", "")), str(form.get("password", ""))
         assert self.loop is not None
@@ -345,7 +345,7 @@ class ConsoleService(Service):
     async def _logout(self, request: web.Request) -> web.StreamResponse:
         s = self._session(request)
         form = await request.post()
-        if not self._csrf_ok(s, form.get("csrf")):  # type: ignore[arg-type]
+        if not s.csrf_ok(form.get("csrf")):
             raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
         self.sessions.logout(s)
         raise web.HTTPSeeOther("/")
@@ -354,8 +354,8 @@ class ConsoleService(Service):
         """The page's fallback when its WebSocket is down. A stop must not be refused for a token a restarted
         gateway forgot: the page's own origin (which browsers send and other sites cannot forge) also passes."""
         s = self.sessions.get_or_new(request.cookies.get(COOKIE))
-        same_origin = request.headers.get("Origin") == f"{request.scheme}://{request.host}"
-        if not (same_origin or self._csrf_ok(s, request.headers.get("X-CSRF-Token"))):
+        same_origin = request.headers.get("Origin") == _own_origin(request)
+        if not (same_origin or s.csrf_ok(request.headers.get("X-CSRF-Token"))):
             raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
         return web.json_response({"ok": True, "result": await self._dispatch(s, '{"type": "estop"}')})
 
@@ -366,12 +366,9 @@ class ConsoleService(Service):
         with self._snap_lock:
             return web.json_response(self.snapshot, dumps=lambda o: json.dumps(o, default=str))
 
-    def _origin_ok(self, request: web.Request) -> bool:
-        origin = request.headers.get("Origin")
-        return origin is None or origin == f"{request.scheme}://{request.host}"
-
     async def _ws(self, request: web.Request) -> web.StreamResponse:
-        if not self._origin_ok(request):
+        # A browser names the page's origin; it must be this one (clients without a browser send none).
+        if request.headers.get("Origin", _own_origin(request)) != _own_origin(request):
             raise web.HTTPForbidden(text="WebSocket from another origin refused")
         s = self.sessions.get_or_new(request.cookies.get(COOKIE)) if request.cookies.get(COOKIE) else None
         if s is None or (self.cc.view_login and s.role != "operator"):

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import msgpack
 
+from ...shared.jsonlog import file_part
+
 MAGIC = b"rainbot-buslog 1 "  # then the file's creation time (UTC ns, 20 digits) and a newline
 HEADER_LEN = len(MAGIC) + 21
 MARK = b"RBR1"
@@ -182,7 +184,8 @@ class BusLog:
         self.path = self._open()
 
     def for_run(self, run: str) -> None:
-        """Samples from now on belong to this run (its id names the file)."""
+        """Samples from now on belong to this run (its id, as a safe file-name part, names the file)."""
+        run = file_part(run) if run else run
         if run and run != self.run:
             self.run, self.part = run, 0
             self._reopen()

@@ -73,9 +73,9 @@ def spectrum_rgb(wavelengths: list[float], values: list[float]) -> tuple[int, in
 class Scene:
     """Draws samples into one RecordingStream. `draw(key, t_ns, data)` for every decoded sample."""
 
-    def __init__(self, rec: rr.RecordingStream, cell: str, limits: Any, deck_spec: DeckSpec | None,
+    def __init__(self, rec: rr.RecordingStream, limits: Any, deck_spec: DeckSpec | None,
                  clock: Clock | None = None) -> None:
-        self.rec, self.cell, self.limits = rec, cell, limits
+        self.rec, self.limits = rec, limits
         self.clock = clock or Clock()  # device seconds in events (a relay's on-time) to the timeline's seconds
         self.deck: Deck | None = None
         self.colors: dict[str, tuple[int, int, int]] = {}
@@ -122,9 +122,8 @@ class Scene:
         wells = self._wells(lw)
         path = f"bench/deck/{lw.name}"
         if lw.kind == "tiprack":
-            self.rec.log(path, rr.Boxes3D(mins=[[*lw.footprint()[:2], lw.z_bottom - 2]],
-                                          sizes=[[lw.footprint()[2] - lw.footprint()[0],
-                                                  lw.footprint()[3] - lw.footprint()[1], 2]],
+            x0, y0, x1, y1 = lw.footprint()
+            self.rec.log(path, rr.Boxes3D(mins=[[x0, y0, lw.z_bottom - 2]], sizes=[[x1 - x0, y1 - y0, 2]],
                                           colors=[(80, 80, 90)], labels=[lw.name]), static=True)
             self._draw_tips(lw)
             return

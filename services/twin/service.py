@@ -55,7 +55,7 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
     if deck_path.exists():
         deck = load_deck(deck_path, limits, state_path if state_path.exists() else None)
         spec = deck.spec
-    scene = Scene(rec, config.cell, limits, spec, Clock.of(config))
+    scene = Scene(rec, limits, spec, Clock.of(config))
     if spec is not None and state_path.exists():
         snap = deck.snapshot()
         scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
@@ -161,7 +161,7 @@ class TwinService(Service):
             return
         if isinstance(run_id, str) and run_id:
             assert self.buslog is not None
-            self.buslog.for_run("".join(c if c.isalnum() or c in "-_" else "-" for c in run_id))
+            self.buslog.for_run(run_id)
 
     # ----------------------------------------------------------------- the drawing (its own thread)
     def _render(self) -> None:
