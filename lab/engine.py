@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 from ..shared import messages as m
 from ..shared.config import BenchConfig
+from ..shared.deadman import LeaseHolder
 from ..shared.errors import BadInput, EStopped, RainbotError, Refused
 from ..shared.jsonlog import JsonLog, file_part
 from ..shared.service import Context, NoArgs, Service, command
@@ -95,6 +96,7 @@ class Engine(Service):
         self._go = threading.Event()
         self._pause_req = threading.Event()
         self._abort_req = threading.Event()
+        self._pause_why = ""  # who asked for the pause, when a device's fault did
         self._t0 = time.monotonic()
         # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
         self.run_id = f"{file_part(plan.name, 40)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
@@ -209,14 +211,38 @@ class Engine(Service):
 
     # ----------------------------------------------------------------- the run
     def execute(self, resume: bool) -> str:
-        """Run the plan to its end; returns the final state (done or aborted)."""
+        """Run the plan to its end; returns the final state (done or aborted). While it runs, the engine holds
+        the dead-man lease: if this process dies or loses the router, every actuator halts and latches."""
+        assert self.session is not None, "start() the engine first"
         if resume:
             start = next((r for r in self.log.read() if r.get("kind") == "start"), None)
             if start is None:
                 raise BadInput(f"{self.log.path}: not a run log (no start record)", field="resume")
             self.plan.check_log(start)
             self.run_id = str(start.get("run_id") or self.log.path.stem)
-        else:
+        lease = LeaseHolder(self.session, self.keys, self.name, self.run_id, self.config.zenoh.deadman_s)
+        faults = self.session.declare_subscriber(self.keys.all_events, self._on_event)
+        try:
+            return self._execute(resume)
+        finally:
+            faults.undeclare()
+            lease.release()
+
+    def _on_event(self, sample: Any) -> None:
+        """A device's fault that stops runs (the camera: the carriage is not where the gantry says) pauses
+        this one at the next unit boundary, saying why."""
+        try:
+            ev = m.decode(sample.payload.to_bytes(), m.Event, str(sample.encoding))
+        except RainbotError:
+            return
+        if ev.kind == "fault" and ev.data.get("stops_run") is True and not self._pause_req.is_set():
+            self._pause_why = f"{ev.service}: {ev.data.get('message', 'a fault')}"
+            self._pause_req.set()
+            self.emit_doc({"kind": "say", "text": f"  pausing at the next step: {self._pause_why}"})
+            self.ask_publish()
+
+    def _execute(self, resume: bool) -> str:
+        if not resume:
             self.record({"kind": "start", "plan": self.plan.name, "run_id": self.run_id, **self.plan.header()})
         records = self.log.read()
         done = {r["unit"] for r in records if r.get("kind") == "done"}
@@ -225,10 +251,11 @@ class Engine(Service):
         if resume:
             self.say(f"resuming {self.plan.name!r}: {len(done)} of {self.plan.size()} done"
                      + (f", {', '.join(sorted(open_units))} interrupted" if open_units else ""))
-        self.lab.gantry.home()
-        if resume:  # whatever the stop left on the cone goes to the waste first
+        if resume:  # nothing latched, homed, and whatever the stop left on the cone goes to the waste first
             self._recover(min(open_units, default="start"))
             self.plan.recovered(self.log.read())
+        else:
+            self.lab.gantry.home()
         units = self.plan.units()
         index = 0
         while True:
@@ -244,8 +271,10 @@ class Engine(Service):
                 continue
             if self._abort_req.is_set():
                 return self._finish("aborted")
-            if self._pause_req.is_set() and not self.wait_for_operator("paused", f"paused before {unit.key}"):
+            if self._pause_req.is_set() and not self.wait_for_operator(
+                    "paused", f"paused before {unit.key}" + (f" ({self._pause_why})" if self._pause_why else "")):
                 return self._finish("aborted")
+            self._pause_why = ""
             if not self._run_unit(unit):
                 return self._finish("aborted")
             self.record({"kind": "done", "unit": unit.key})

@@ -31,7 +31,7 @@ def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict
     return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
 
 
-def access_control() -> dict[str, Any]:
+def access_control(mtls: bool = False) -> dict[str, Any]:
     """The router's rules, deny by default. A device publishes, serves and declares only its own keys;
     a viewer subscribes, reads state and may e-stop (a stop never waits for a privilege); the console is a
     viewer that may also send commands (for the operators logged in to it) and serves its own keys, as the
@@ -48,6 +48,10 @@ def access_control() -> dict[str, Any]:
                 {"rules": [*(r["id"] for r in see), "command", "own-console-in", "own-console-out"],
                  "subjects": ["console"]},
                 {"rules": [*(r["id"] for r in see), "own-twin-in", "own-twin-out"], "subjects": ["twin"]}]
+    # A device hears the leases of whoever drives a run (its dead-man, shared/deadman.py); only an operator
+    # (a run's process) may put one.
+    rules += [_rule("leases-in", "ingress", ["declare_subscriber"], ["rainbot/*/lease/*"]),
+              _rule("leases-out", "egress", ["put"], ["rainbot/*/lease/*"])]
     for name in (*DEVICES, "console", "twin"):
         own = [f"rainbot/*/{name}/**", f"rainbot/*/estop/{name}", f"rainbot/*/alive/{name}"]
         rules += [_rule(f"own-{name}-in", "ingress", ["put", "delete", "declare_queryable", "declare_subscriber",
@@ -55,8 +59,11 @@ def access_control() -> dict[str, Any]:
                   _rule(f"own-{name}-out", "egress", ["query", "put"],
                         [f"rainbot/*/{name}/**", "rainbot/*/*/state", "rainbot/*/estop/**"])]
         if name in DEVICES:
-            policies.append({"rules": [f"own-{name}-in", f"own-{name}-out"], "subjects": [name]})
-    subjects = [{"id": role, "usernames": [role]} for role in ROLES]
+            policies.append({"rules": [f"own-{name}-in", f"own-{name}-out", "leases-in", "leases-out"],
+                             "subjects": [name]})
+    # With mutual TLS a subject is its user name AND its certificate's common name: a password alone, or a
+    # certificate alone, is not enough.
+    subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if mtls else {})} for role in ROLES]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -74,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     init.add_argument("--host", action="append", default=[],
                       help="a name or address clients dial for the router (repeatable; localhost is always in)")
     init.add_argument("--listen", default="tls/127.0.0.1:7447", help="the router's TLS endpoint")
+    init.add_argument("--mtls", action="store_true",
+                      help="mutual TLS: a client certificate per role (common name = the role), required by the "
+                      "router on top of the role's password")
     init.set_defaults(func=cmd_init)
 
 
@@ -95,18 +105,27 @@ def _san(hosts: list[str]) -> str:
     return ",".join(dict.fromkeys(names))
 
 
-def make_certificates(out: Path, hosts: list[str]) -> None:
+def _signed(out: Path, name: str, common_name: str, extensions: str) -> None:
+    """`name`.key and `name`.crt, signed by the CA in `out`."""
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={common_name}", "-keyout", f"{name}.key",
+             "-out", f"{name}.csr", cwd=out)
+    (out / f"{name}.ext").write_text(extensions)
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+             "-days", "825", "-extfile", f"{name}.ext", "-out", f"{name}.crt", cwd=out)
+    for f in (f"{name}.csr", f"{name}.ext", "ca.srl"):
+        (out / f).unlink(missing_ok=True)
+    os.chmod(out / f"{name}.key", 0o600)
+
+
+def make_certificates(out: Path, hosts: list[str], clients: tuple[str, ...] = ()) -> None:
+    """The CA, the router's certificate (for the names clients dial) and, for mutual TLS, one client
+    certificate per name in `clients` (its common name: the role the router's access control knows it by)."""
     _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "3650", "-subj", "/CN=rainbot bench CA",
              "-keyout", "ca.key", "-out", "ca.crt", cwd=out)
-    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=rainbot router", "-keyout", "router.key",
-             "-out", "router.csr", cwd=out)
-    (out / "router.ext").write_text(f"subjectAltName={_san(hosts)}\n")
-    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
-             "-days", "825", "-extfile", "router.ext", "-out", "router.crt", cwd=out)
-    for f in ("router.csr", "router.ext", "ca.srl"):
-        (out / f).unlink(missing_ok=True)
-    for f in ("ca.key", "router.key"):
-        os.chmod(out / f, 0o600)
+    os.chmod(out / "ca.key", 0o600)
+    _signed(out, "router", "rainbot router", f"subjectAltName={_san(hosts)}\nextendedKeyUsage=serverAuth\n")
+    for name in clients:
+        _signed(out, name, name, "extendedKeyUsage=clientAuth\n")
 
 
 def _private(path: Path, text: str) -> None:
@@ -134,20 +153,23 @@ def cmd_init(args: argparse.Namespace) -> int:
     bench = Path(args.config).resolve()
     load_config(bench)  # a bench config that does not load is refused before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    make_certificates(out, args.host)
+    make_certificates(out, args.host, ROLES if args.mtls else ())
     passwords = {role: secrets.token_urlsafe(18) for role in ROLES}
     _private(out / "users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
+    mtls = {"enable_mtls": True, "root_ca_certificate": str(out / "ca.crt")} if args.mtls else {}
     _private(out / "router.toml", role_config(
         bench, {"mode": "router", "tls": {"listen_certificate": str(out / "router.crt"),
-                                          "listen_private_key": str(out / "router.key")},
-                "extra": {"access_control": access_control()}},
+                                          "listen_private_key": str(out / "router.key"), **mtls},
+                "extra": {"access_control": access_control(args.mtls)}},
         {"listen": [args.listen], "users_file": str(out / "users.txt")}))
     endpoint = f"tls/{(args.host or ['localhost'])[0]}:{args.listen.rsplit(':', 1)[1]}"
     for role, pw in passwords.items():
+        own = {"connect_certificate": str(out / f"{role}.crt"), "connect_private_key": str(out / f"{role}.key")}
         _private(out / f"as-{role}.toml", role_config(bench, {
             "mode": "client", "connect": [endpoint], "user": role, "password": pw,
-            "tls": {"root_ca_certificate": str(out / "ca.crt")}}))
-    print(f"secure: CA, router certificate and {len(ROLES)} users in {out}")
+            "tls": {"root_ca_certificate": str(out / "ca.crt"), **(mtls and {**mtls, **own})}}))
+    print(f"secure: CA, router certificate{', a certificate per role' if args.mtls else ''} and {len(ROLES)} "
+          f"users in {out}")
     print(f"  router:   rainbot-svc router --secure {out}   (listens on {args.listen})")
     print(f"  services: rainbot-svc gantry --config {out / 'as-gantry.toml'}   (as-pipette, as-sensor, as-bench, ...)")
     print(f"  people:   --config {out / 'as-operator.toml'} or {out / 'as-viewer.toml'}; keep ca.key offline")

@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0, 8.0)  # before the 1st, 2nd, ... restart
 START_LIMIT = (5, 60.0)  # at most this many restarts within this many seconds, then give up
 HEALTH_PERIOD_S = 1.0
-HUNG_AFTER = 3  # consecutive unanswered state queries that make a live service "hung"
+HUNG_AFTER = 3  # consecutive unanswered state queries that make a running service "hung"
 
 
 @dataclass
@@ -50,6 +50,7 @@ class Child:
     ready: Callable[[], bool] | None = None
     restarts: list[float] = field(default_factory=list)
     silent: int = 0  # consecutive health checks without an answer
+    answered: bool = False  # it was ready, or has answered a health check, since it was (re)started
     gave_up: bool = False
 
 
@@ -92,6 +93,7 @@ class Supervisor:
         with self._lock:
             self.children.append(child)
         self._wait_ready(child, timeout)
+        child.answered = child.ready is not None  # ready means it was on the bus, answering
         threading.Thread(target=self._watch, args=(child, proc), name=f"watch-{name}", daemon=True).start()
         return child
 
@@ -134,7 +136,7 @@ class Supervisor:
         new, log = self._spawn(child.name, child.argv)
         if child.log is not None:
             child.log.close()
-        child.proc, child.log, child.silent = new, log, 0
+        child.proc, child.log, child.silent, child.answered = new, log, 0, False
         self._note(child.name, "restarted", f"pid {new.pid}")
         threading.Thread(target=self._watch, args=(child, new), name=f"watch-{child.name}", daemon=True).start()
 
@@ -163,13 +165,18 @@ class Supervisor:
                     log.warning("health check failed; trying again in %.1f s", HEALTH_PERIOD_S)
 
         def check() -> None:
+            if not list(lab.session.info.routers_zid()):  # the bus itself is away: nobody can answer, none is hung
+                return
             alive = lab.alive()
             for child in list(self.children):
                 if child.name not in lab.config.services or child.proc.poll() is not None:
                     continue
                 answered = child.name in alive and lab.state(child.name, timeout=HEALTH_PERIOD_S) is not None
                 child.silent = 0 if answered else child.silent + 1
-                if child.silent >= HUNG_AFTER and child.name in alive:
+                child.answered = child.answered or answered
+                # Its process runs, yet it has stopped answering: a hang (a frozen process soon drops off the
+                # bus too, its link silent for the dead-man time; that is no excuse).
+                if child.silent >= HUNG_AFTER and child.answered:
                     self._note(child.name, "hung", f"{child.silent} state queries unanswered: killed")
                     child.silent = 0
                     child.proc.kill()  # the watcher halts its hardware and restarts it
@@ -316,6 +323,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
     p.add_argument("--no-twin", action="store_true", help="with --sim: do not start the live twin")
     p.add_argument("--no-console", action="store_true", help="with --sim: do not start the browser console")
+    p.add_argument("--camera", action="store_true",
+                   help="with --sim and no --config: also the simulated webcam and the camera service")
     p.add_argument("--port", type=int, default=7447,
                    help="with --sim and no --config: the loopback router's port (default 7447, the default config's)")
     p.add_argument("--run-dir", default=None,
@@ -333,7 +342,9 @@ def cmd_up(args: argparse.Namespace) -> int:
 
         run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
         run_dir.mkdir(parents=True, exist_ok=True)
-        cfg = sim_config(run_dir, router_port=args.port)
+        cfg = sim_config(run_dir, router_port=args.port, camera=args.camera)
+        if args.camera:
+            cfg.services.append("camera")
         config_path = run_dir / "bench.toml"
         cfg.save(config_path)
     else:

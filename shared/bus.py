@@ -32,6 +32,9 @@ def zenoh_config(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.C
     put("mode", zc.mode)
     put("scouting/multicast/enabled", zc.multicast_scouting)
     put("timestamping/enabled", True)
+    # The lease a session announces is the time after which its peer drops a silent link: ours is the
+    # dead-man time, so a cut link is noticed on both sides within it (Zenoh's default is 10 s).
+    put("transport/link/tx/lease", int(zc.deadman_s * 1000))
     if zc.mode == "router":
         listen = router.listen if router else zc.listen
         put("listen/endpoints", listen)

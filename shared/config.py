@@ -22,6 +22,9 @@ class ZenohConfig(Model):
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     multicast_scouting: bool = False
     reconnect_max_ms: int = Field(500, ge=50, le=60000)  # the longest wait between attempts to reach the router
+    # The dead-man time: a link silent this long is dropped (Zenoh's lease, on every session and the
+    # router), and an actuator halts and latches when the run's driver or its router is gone this long.
+    deadman_s: float = Field(2.0, ge=0.2, le=60)
     user: str | None = None
     password: str | None = None
     # Passed through to transport/link/tls/<key> (e.g. root_ca_certificate, connect_certificate).

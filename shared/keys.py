@@ -48,6 +48,10 @@ class Keys:
     def alive(self, service: str) -> str:
         return f"{self.root}/alive/{check_name('service', service)}"
 
+    def lease(self, holder: str) -> str:
+        """A run driver's dead-man lease (shared/deadman.py)."""
+        return f"{self.root}/lease/{check_name('holder', holder)}"
+
     def gcode(self) -> str:
         """The gantry's G-code traffic log (every line sent and every response)."""
         return f"{self.root}/gantry/gcode"
@@ -55,6 +59,14 @@ class Keys:
     def sensor_reading(self) -> str:
         """Continuous sensor readings, at the sensor's own rate."""
         return f"{self.root}/sensor/reading"
+
+    def camera_frame(self) -> str:
+        """The camera's JPEG frames (payload: the JPEG itself, encoding image/jpeg), at its frame rate."""
+        return f"{self.root}/camera/frame"
+
+    def camera_position(self) -> str:
+        """The carriage's measured position in each frame, beside the commanded one."""
+        return f"{self.root}/camera/position"
 
     def proposal(self) -> str:
         """Each batch the CEID campaign proposes."""
@@ -84,6 +96,10 @@ class Keys:
     @property
     def all_alive(self) -> str:
         return f"{self.root}/alive/**"
+
+    @property
+    def all_leases(self) -> str:
+        return f"{self.root}/lease/*"
 
     @property
     def all_states(self) -> str:

@@ -101,6 +101,17 @@ class EStopAck(Message):
     halt_ms: float
 
 
+class Lease(Message):
+    """`<cell>/lease/<holder>`: the process driving a run is alive (put every ttl_s/4 while it runs).
+    Every actuator halts and latches when a held lease goes unrenewed for ttl_s (the dead-man);
+    `held: false` lets go of it cleanly (the run ended, or its process was stopped on purpose)."""
+
+    holder: str = Field(min_length=1, max_length=32)
+    run_id: str = Field(min_length=1, max_length=128)
+    ttl_s: float = Field(gt=0, le=60)
+    held: bool = True
+
+
 # Streams (puts), one schema per key: docs/keys.md.
 class GcodeLine(Message):
     """`<cell>/gantry/gcode`: every G-code line sent to the printer and every response line."""
@@ -117,6 +128,17 @@ class SensorReading(Message):
     channels: list[str]
     counts: list[int]
     saturated: list[str]  # the channels at full scale
+
+
+class CameraPosition(Message):
+    """`<cell>/camera/position`: the carriage marker measured in one frame, beside where the gantry says it is."""
+
+    frame: int
+    marker_seen: bool
+    measured: tuple[float, float] | None  # X/Y, mm (None: not seen, or no calibration)
+    commanded: tuple[float, float, float] | None  # the gantry's last reported X/Y/Z at the frame's time
+    residual_mm: float | None  # |measured - commanded| in X/Y
+    at_rest: bool  # the gantry still for the camera's settle time
 
 
 class Observation(Message):

@@ -7,6 +7,7 @@ hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data`. The
 * every command runs off the Zenoh callback thread and is answered when it has finished or failed;
 * the e-stop queryable is answered at once, even while a long command runs: halt, latch, ack;
 * a latched service refuses every motion command until `cmd/reset`;
+* an actuator halts and latches when a run's driver or its router is lost (the dead-man, shared/deadman.py);
 * state is published on change and at least at `min_state_hz`;
 * SIGTERM/SIGINT: abort, safe again, undeclare, exit 0.
 """
@@ -31,6 +32,7 @@ from . import messages as m
 from .bus import open_session
 from .clock import Clock
 from .config import BenchConfig
+from .deadman import Deadman
 from .errors import BadInput, EStopped, RainbotError
 from .keys import Keys
 from .latch import LatchFile
@@ -115,6 +117,7 @@ class Service:
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._reconnecting = False
+        self.deadman: Deadman | None = None
         self.commands: dict[str, CommandSpec] = {}
         for klass in reversed(type(self).__mro__):
             for attr in vars(klass).values():
@@ -223,6 +226,10 @@ class Service:
         self._declared.append(s.declare_subscriber(self.keys.commands(self.name), self._on_command_put))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
+        if self.actuator:
+            self.deadman = Deadman(s, self.keys, via_router=self.config.zenoh.mode == "client",
+                                   busy=lambda: self.busy, trip=self.trip, stop=self._stop)
+            self._declared.append(self.deadman)
         for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state"), (self._monitor, "monitor")):
             t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
             t.start()
@@ -296,7 +303,8 @@ class Service:
         return 0
 
     # ----------------------------------------------------------------- bus callbacks (Zenoh threads)
-    def _on_estop(self, query: zenoh.Query) -> None:
+    def _halt_and_latch(self) -> float:
+        """Latch (an actuator), abort what runs and halt; returns the halt's ms. A failed halt is a fault."""
         t0 = time.perf_counter()
         if self.actuator:  # non-actuators (sensor, bench) confirm but have nothing to latch
             self._latched.set()
@@ -306,7 +314,22 @@ class Service:
         except Exception as exc:  # the ack still goes out; the fault is reported in state
             self.fault = f"halt failed: {exc}"
             log.exception("%s: halt failed", self.name)
-        halt_ms = (time.perf_counter() - t0) * 1000
+        return (time.perf_counter() - t0) * 1000
+
+    def trip(self, why: str) -> None:
+        """The dead-man: halt and latch as for an e-stop, saying why (a service already latched keeps its why)."""
+        if self.estopped:
+            return
+        halt_ms = self._halt_and_latch()
+        self.latched_why = why
+        log.warning("%s: %s", self.name, why)
+        if self.latch_file is not None:
+            self.latch_file.latch(why)
+        self.ask_publish()
+        self.emit("deadman", {"why": why, "halt_ms": halt_ms})
+
+    def _on_estop(self, query: zenoh.Query) -> None:
+        halt_ms = self._halt_and_latch()
         op, enc = "estop", _enc(query)
         try:
             if query.payload is not None and len(query.payload.to_bytes()):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -26,6 +27,13 @@ VOL_REL = 0.25
 TRACK_REL = 0.05
 
 
+def needs_tool(tool: str, package: str) -> pytest.MarkDecorator:
+    """A test that needs a system tool: skipped, with the reason, on a machine without it; under CI (where
+    .ci/run installs `package`) it runs, and fails if the tool is missing."""
+    return pytest.mark.skipif(shutil.which(tool) is None and not os.environ.get("CI"),
+                              reason=f"needs {tool} (apt install {package}; CI installs it)")
+
+
 def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -33,6 +41,14 @@ def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condi
             return
         time.sleep(0.02)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def dead_man_tripped(lab, services: tuple[str, ...], timeout: float = 10.0) -> None:
+    """The run's driver is gone: each of `services` halts and latches, and says it was the dead-man."""
+    wait_for(lambda: all(lab.state(s).estopped for s in services), timeout, f"the dead-man to latch {services}")
+    for s in services:
+        why = lab.state(s).latched_why or ""
+        assert why.startswith("dead-man: the run's driver (run,") and "went silent" in why, (s, why)
 
 
 class Procs:

@@ -11,7 +11,7 @@ import sys
 import pytest
 from rainbot.services.bench.config import SimConfig
 
-from .conftest import TRACK_REL, VOL_REL, wait_for
+from .conftest import TRACK_REL, VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -100,6 +100,10 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
     wait_for(lambda: len(observations()) >= 2, 180, "two observations")
     run.send_signal(signal.SIGKILL)
     run.wait(timeout=10)
+    dead_man_tripped(lab, ("gantry", "pipette"))
+    reset = subprocess.run([sys.executable, "-m", "rainbot", "reset", "all", "-c", str(path)], capture_output=True,
+                           text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert reset.returncode == 0, reset.stdout + reset.stderr
     before = [tuple(o["candidate"]) for o in observations()]
     res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign", camp, "-c", str(path), "--out",
                           str(out), "--resume", str(log)], capture_output=True, text=True, timeout=300,

@@ -17,15 +17,18 @@ import pytest
 
 from rainbot.up import free_port, port_open
 
-from .conftest import REPO, wait_for
+from .conftest import REPO, needs_tool, wait_for
 
 UNITS = REPO / "deploy" / "systemd"
 INSTANCES = [f"{p.name.split('@')[0]}@bench.service" for p in sorted(UNITS.glob("rainbot-*@.service"))]
 
 
-def _verify(tmp: Path) -> subprocess.CompletedProcess:
-    """systemd-analyze verify on every unit, copied with ExecStart pointing at this interpreter's rainbot-svc."""
-    shutil.copytree(UNITS, tmp, dirs_exist_ok=True)
+def _verify(tmp: Path, secured: bool = False) -> subprocess.CompletedProcess:
+    """systemd-analyze verify on every unit, copied with ExecStart pointing at this interpreter's rainbot-svc
+    (`secured`: with the secured bench's drop-ins laid over them)."""
+    shutil.copytree(UNITS, tmp, dirs_exist_ok=True, ignore=shutil.ignore_patterns("secured"))
+    if secured:
+        shutil.copytree(UNITS / "secured", tmp, dirs_exist_ok=True)
     svc = Path(sys.executable).with_name("rainbot-svc")
     for unit in tmp.glob("*.service"):
         unit.write_text(unit.read_text().replace("/opt/rainbot/.venv/bin/rainbot-svc", str(svc)))
@@ -34,17 +37,51 @@ def _verify(tmp: Path) -> subprocess.CompletedProcess:
                           env=env, cwd=tmp, timeout=60)
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
+@needs_tool("systemd-analyze", "systemd")
 def test_every_unit_verifies_and_a_broken_one_would_not(tmp_path):
     assert {"rainbot-router@bench.service", "rainbot-gantry@bench.service", "rainbot-pipette@bench.service",
             "rainbot-sensor@bench.service", "rainbot-twin@bench.service", "rainbot-console@bench.service"} <= \
         set(INSTANCES)
-    ok = _verify(tmp_path / "units")
-    assert ok.returncode == 0 and not ok.stdout.strip() and not ok.stderr.strip(), ok.stdout + ok.stderr
+    for secured in (False, True):
+        ok = _verify(tmp_path / f"units-{secured}", secured)
+        assert ok.returncode == 0 and not ok.stdout.strip() and not ok.stderr.strip(), ok.stdout + ok.stderr
     (tmp_path / "broken" / "rainbot-.service.d").mkdir(parents=True)
     (tmp_path / "broken" / "rainbot-.service.d" / "99-typo.conf").write_text("[Service]\nRestartSecs=1\n")
     bad = _verify(tmp_path / "broken")
     assert "RestartSecs" in bad.stdout + bad.stderr  # the check above would have seen it
+
+
+def _environment(unit: Path, cell: str) -> dict[str, str]:
+    """The unit's Environment= settings, its secured drop-in's laid over them (as systemd does), %i expanded."""
+    env: dict[str, str] = {}
+    for f in (unit, UNITS / "secured" / f"{unit.name}.d" / "20-secured.conf"):
+        for line in f.read_text().splitlines():
+            if line.startswith("Environment="):
+                key, value = line.removeprefix("Environment=").strip('"').split("=", 1)
+                env[key] = value.replace("%i", cell)
+    return env
+
+
+@needs_tool("openssl", "openssl")
+def test_the_secured_drop_ins_name_the_files_secure_init_writes_each_as_its_own_role(tmp_path):
+    from rainbot.shared.config import load_config
+
+    (tmp_path / "bench.toml").write_text('cell = "bench"\nservices = []\n')
+    sec = tmp_path / "bench.secure"  # /etc/rainbot/bench.secure on a host
+    made = subprocess.run([sys.executable, "-m", "rainbot", "secure", "init", str(sec), "-c",
+                           str(tmp_path / "bench.toml")], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    units = sorted(UNITS.glob("rainbot-*@.service"))
+    assert len(units) == len(list((UNITS / "secured").iterdir())) == 6  # a drop-in for every unit
+    for unit in units:
+        role = unit.name.split("@")[0].removeprefix("rainbot-")
+        env = {k: v.replace("/etc/rainbot/bench.secure", str(sec)) for k, v in _environment(unit, "bench").items()}
+        if role == "router":
+            flag, folder = env["RAINBOT_ROUTER"].split()
+            assert flag == "--secure" and (Path(folder) / "router.toml").is_file(), env
+            continue
+        assert "${RAINBOT_CONFIG}" in unit.read_text()
+        assert load_config(env["RAINBOT_CONFIG"]).zenoh.user == role, (unit.name, env)
 
 
 @pytest.mark.slow

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import wait_for
+
 DEVICES = Path(__file__).parent / "support" / "devices"
 
 
@@ -48,7 +50,7 @@ def test_a_new_device_package_is_found_and_runs_on_the_bus_with_no_list_edited(t
     svc = ThermoService(cfg)
     svc.start()
     try:
-        assert "thermo" in lab.alive()
+        wait_for(lambda: "thermo" in lab.alive(), 5, "its liveliness token at the router")
         assert lab.thermo.read() == 22.5  # its frontend, made from what its package declares
         assert lab.thermo is lab.thermo
     finally:

@@ -15,7 +15,7 @@ from rainbot.services.bench.config import SimConfig
 from rainbot.services.bench.simconfig import example_deck, sim_config
 from rainbot.shared.model import read_toml
 
-from .conftest import TRACK_REL, VOL_REL, wait_for
+from .conftest import TRACK_REL, VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -182,6 +182,10 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     run.send_signal(signal.SIGKILL)
     run.wait(timeout=10)
     wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
+    dead_man_tripped(lab, ("gantry", "pipette"))
+    refused = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=120)
+    assert refused.returncode != 0 and "still e-stopped: gantry, pipette" in refused.stdout + refused.stderr, refused
+    assert _svc("reset", "all", "-c", str(path)).returncode == 0  # the operator, having looked at the bench
     out = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "resuming 'test': 1 of 3 done, step 2 interrupted" in out.stdout

@@ -4,7 +4,6 @@ per role; the TLS router admits those users only, and nothing reaches it in plai
 from __future__ import annotations
 
 import os
-import shutil
 import stat
 import subprocess
 import sys
@@ -16,9 +15,9 @@ from rainbot.shared.errors import NotAlive
 
 from rainbot.up import free_port, port_open
 
-from .conftest import wait_for
+from .conftest import needs_tool, wait_for
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl tool")
+pytestmark = needs_tool("openssl", "openssl")
 
 
 def _svc(*args: str) -> subprocess.CompletedProcess:
@@ -110,3 +109,51 @@ def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_p
         wait_for(lambda: "pipette" in seen, 5, "the pipette's own states")  # the subscriber does hear states
         assert "forged" not in seen
 
+
+
+@pytest.mark.slow
+def test_mutual_tls_asks_each_role_for_its_certificate_and_its_password(procs, tmp_path):
+    """`--mtls`: a certificate per role (common name = role); the router admits a client with a certificate of
+    its CA only, and its rules know a role by its user name AND its certificate's common name."""
+    import tomli_w
+    from rainbot.lab import Lab
+
+    bench = tmp_path / "bench.toml"
+    bench.write_text('cell = "bench"\nservices = []\n')
+    port = free_port()
+    sec = tmp_path / "sec"
+    res = _svc("secure", "init", str(sec), "-c", str(bench), "--listen", f"tls/127.0.0.1:{port}", "--mtls")
+    assert res.returncode == 0, res.stderr
+    subject = subprocess.run(["openssl", "x509", "-in", str(sec / "viewer.crt"), "-noout", "-subject"],
+                             capture_output=True, text=True, check=True).stdout
+    assert "CN = viewer" in subject or "CN=viewer" in subject, subject
+    assert stat.S_IMODE(os.stat(sec / "viewer.key").st_mode) == 0o600
+    procs.rainbot("router", "--secure", str(sec), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the mTLS router")
+
+    def variant(name: str, cert_of: str | None) -> str:
+        data = tomllib.loads((sec / "as-operator.toml").read_text())
+        if cert_of is None:
+            del data["zenoh"]["tls"]["connect_certificate"], data["zenoh"]["tls"]["connect_private_key"]
+        else:
+            data["zenoh"]["tls"].update(connect_certificate=str(sec / f"{cert_of}.crt"),
+                                        connect_private_key=str(sec / f"{cert_of}.key"))
+        (sec / name).write_text(tomli_w.dumps(data))
+        return str(sec / name)
+
+    with pytest.raises(NotAlive):  # no client certificate: the TLS handshake is refused
+        Lab.connect(variant("no-cert.toml", None))
+    with Lab.connect(sec / "as-operator.toml") as device, Lab.connect(sec / "as-operator.toml") as op, \
+            Lab.connect(variant("mixed.toml", "viewer")) as mixed:  # the operator's password, a viewer's certificate
+        called: list[str] = []
+
+        def answer(query) -> None:
+            called.append(str(query.key_expr))
+            query.reply(query.key_expr, b"{}")
+
+        q = device.session.declare_queryable("rainbot/bench/gantry/cmd/*", answer)
+        wait_for(lambda: [r for r in op.session.get("rainbot/bench/gantry/cmd/describe", timeout=1.0) if r.ok], 5,
+                 "the operator's query answered")
+        assert [r for r in mixed.session.get("rainbot/bench/gantry/cmd/home", timeout=1.0) if r.ok] == []
+        assert all(k.endswith("/describe") for k in called), called  # the mixed identity's query never arrived
+        q.undeclare()

@@ -23,4 +23,9 @@ class SimConfig(Section):
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
     # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
     printer_cfg: str | None = None
-    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
+    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # A webcam over the deck ([camera] holds its lens and markers): served as MJPEG on this loopback port.
+    camera_port: int | None = Field(None, ge=0, le=65535)
+    camera_at: tuple[float, float, float] = (215.0, 215.0, 900.0)  # its pinhole, printer coordinates (mm)
+    camera_tilt_deg: float = Field(2.0, ge=-20, le=20)  # about X: nobody mounts one perfectly level
+    camera_fps: float = Field(10.0, gt=0, le=30)  # where the carriage is when the bench starts

@@ -17,6 +17,7 @@ import queue
 import re
 import shlex
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -145,6 +146,7 @@ class KlipperSim:
         self.on_broadcast: Callable[[list[str]], None] | None = None  # API commands' output, echoed on the tty
         self.on_line: Callable[[], None] | None = None  # before each line: the world sees every resting position
         self.halted_at: tuple[float, float, float] | None = None
+        self.shutdown_at: float | None = None  # wall time of the last shutdown (a test's stopwatch, across hosts)
         self.restarts = 0
         self.max_queued_s = 0.0  # the most motion ever queued by G1 moves (homing is one move by nature)
         self.homing_log: list[tuple[str, bool]] = []  # (axis, towards +) in the order homed, for tests
@@ -203,6 +205,7 @@ class KlipperSim:
             if self.state == "shutdown":
                 return
             self.halted_at = self.toolhead.stop()  # M114 still reports the commanded end, as klippy does
+            self.shutdown_at = time.time()
             self.state = "shutdown"
             self.state_message = f"Shutdown due to {reason}\n{SHUTDOWN_TAIL}"
             self._cut.set()

@@ -39,6 +39,10 @@ class Inject(m.Args):
     corrupt_lines: int | None = Field(None, ge=0, le=1000, description="next N sensor lines/frames corrupted")
     unplug: Literal["klipper", "relay"] | None = Field(None, description="this device's link vanishes ...")
     unplug_s: float = Field(2.0, gt=0, le=600, description="... and comes back after this many (wall) seconds")
+    camera_dark: bool | None = Field(None, description="the simulated webcam's lens covered (frames, no markers)")
+    belt_slip_mm: list[float] | None = Field(None, min_length=2, max_length=2,
+                                             description="the carriage's true X/Y offset from where the printer "
+                                             "thinks it is (a slipped belt); [0, 0] mends it")
 
 
 class BenchService(Service):
@@ -60,6 +64,7 @@ class BenchService(Service):
         self.ports: dict[str, str] = {}
         self._ticker_stop = threading.Event()
         self.sensors: dict[str, Any] = {}
+        self.slip = (0.0, 0.0)
 
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -67,8 +72,9 @@ class BenchService(Service):
         sc = self.sim
         cfg_path = self.config.path(sc.printer_cfg) if sc.printer_cfg else write_bench_printer(self.run_dir)
         self.printer = KlipperSim(cfg_path, self.clock, position=sc.power_on_position)
-        self.world.position = self.printer.position
-        self.world.position_at = self.printer.toolhead.position_at
+        # Where the carriage truly is: the printer's position, unless a belt has slipped.
+        self.world.position = lambda: self._slipped(self.printer.position())
+        self.world.position_at = lambda t: self._slipped(self.printer.toolhead.position_at(t))
         self.printer.on_line = self.world.tick
         self.terminal = KlipperPty(self.printer, self.run_dir / "klipper")
         self.devices.append(self.terminal)
@@ -83,9 +89,20 @@ class BenchService(Service):
         self.devices.append(self.relay)
         self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
+        if sc.camera_port is not None:
+            from ..camera.config import CameraConfig
+            from .camera_sim import CameraSim
+
+            self.camera = CameraSim(CameraConfig.of(self.config), self.world.position, at=sc.camera_at,
+                                    tilt_deg=sc.camera_tilt_deg, fps=sc.camera_fps, port=sc.camera_port, seed=sc.seed)
+            self.devices.append(self.camera)
+            self.ports["camera"] = self.camera.url
         threading.Thread(target=self._tick, name="bench-world", daemon=True).start()
         for name, path in self.ports.items():
             print(f"bench: {name:9s} {path}", flush=True)
+
+    def _slipped(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        return (p[0] + self.slip[0], p[1] + self.slip[1], p[2])
 
     def _open_sensors(self) -> None:
         from .sensor_sim import open_sensor_sims
@@ -121,7 +138,8 @@ class BenchService(Service):
     def truth(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """The world's true state: every vessel's contents, the tip, the printer's live position."""
         th = self.printer.toolhead
-        return {**self.world.truth(), "printer_state": self.printer.state, "printer_queued_s": th.queued_s(),
+        return {**self.world.truth(), "printer_state": self.printer.state,
+                "printer_shutdown_at": self.printer.shutdown_at, "printer_queued_s": th.queued_s(),
                 "printer_max_queued_s": self.printer.max_queued_s, "printer_late_pieces": th.late_pieces,
                 "relay_frames_lost": self.relay.dropped}
 
@@ -152,5 +170,9 @@ class BenchService(Service):
         elif args.unplug == "relay":
             self.relay.unplug()  # its relays drop with its power
             threading.Timer(args.unplug_s, self.relay.plug).start()
-        return {"tip_blockage": self.world.tip_blockage,
+        if args.camera_dark is not None and hasattr(self, "camera"):
+            self.camera.dark = args.camera_dark
+        if args.belt_slip_mm is not None:
+            self.slip = (float(args.belt_slip_mm[0]), float(args.belt_slip_mm[1]))
+        return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip),
                 "sensors": {n: {"silent": d.silent, "corrupt": d.corrupt} for n, d in self.sensors.items()}}

@@ -16,11 +16,15 @@ def example_deck() -> Path:
 
 def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 20.0, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
-               services: list[str] | None = None, relay_port: int | None = None) -> BenchConfig:
+               services: list[str] | None = None, relay_port: int | None = None,
+               camera: bool = False) -> BenchConfig:
+    """`camera`: the bench also serves a simulated webcam over the deck (and `[camera]` points at it; add
+    "camera" to `services` to run the camera service)."""
     from ...up import free_port
 
     run = Path(run_dir).resolve()
     relay_port = relay_port or free_port()
+    camera_port = free_port() if camera else None
     ep = f"tcp/127.0.0.1:{router_port}"
     gantry = {"port": str(run / "klipper")}
     if moonraker_port is not None:
@@ -37,9 +41,24 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
         "bench": {"time_scale": speed, "run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
-                  "relay_port": relay_port},
+                  "relay_port": relay_port, "camera_port": camera_port},
         "base_dir": str(run),
+        **({"camera": sim_camera(camera_port)} if camera_port else {}),
     })
+
+
+# The simulated webcam: a C270-class lens (about 60 degrees across 640 px) 900 mm above the deck, and the
+# calibration markers: six on the deck, three on a 300 mm stand (two heights pin down the camera's centre).
+SIM_LENS = {"fx": 554.0, "fy": 554.0, "cx": 320.0, "cy": 240.0, "k1": -0.08, "k2": 0.01}
+SIM_MARKERS = [(30, 30, 0), (400, 30, 0), (30, 400, 0), (400, 400, 0), (215, 30, 0), (215, 400, 0),
+               (120, 215, 300), (310, 215, 300), (215, 215, 300)]
+
+
+def sim_camera(port: int) -> dict:
+    """The [camera] section for the bench's simulated webcam (served on `port`)."""
+    return {"source": f"http://127.0.0.1:{port}/stream.mjpg", "lens": SIM_LENS, "marker_mm": 50.0,
+            "carriage_marker_mm": 40.0,
+            "deck_markers": [{"id": i, "x": x, "y": y, "z": z} for i, (x, y, z) in enumerate(SIM_MARKERS)]}
 
 
 def sim_ports(cfg: BenchConfig) -> list[str]:

@@ -35,7 +35,12 @@ def blueprint() -> rrb.Blueprint:
     """What a newcomer sees: the bench in 3D, the plots beside it, the event log below."""
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="bench", name="bench"),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="bench", name="bench"),
+                rrb.Horizontal(rrb.Spatial2DView(origin="camera", name="camera"),
+                               rrb.TimeSeriesView(origin="plots/camera", name="camera: commanded vs measured (mm)")),
+                row_shares=[3, 1],
+            ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="plots/gantry", name="gantry X/Y/Z (mm)"),
                 rrb.TimeSeriesView(origin="plots/sensor", name="sensor channels (counts)"),
@@ -284,6 +289,20 @@ class Scene:
         self._event("ceid", None, "observation", f"trial {d['trial']}: {'/'.join(map(str, d['candidate']))} "
                     f"-> {d['value']:.4f} (best {d['best']:.4f})")
 
+    def _camera(self, d: dict[str, Any]) -> None:
+        """Commanded against measured, per axis, and the measured carriage as a point beside the drawn one."""
+        commanded, measured = d.get("commanded"), d.get("measured")
+        for i, axis in enumerate("xy"):
+            if commanded is not None:
+                self.rec.log(f"plots/camera/{axis}_commanded", rr.Scalars(float(commanded[i])))
+            if measured is not None:
+                self.rec.log(f"plots/camera/{axis}_measured", rr.Scalars(float(measured[i])))
+        if d.get("residual_mm") is not None:
+            self.rec.log("plots/camera/residual", rr.Scalars(float(d["residual_mm"])))
+        if measured is not None and commanded is not None:
+            self.rec.log("bench/camera_measured", rr.Points3D([[measured[0], measured[1], commanded[2]]],
+                                                              radii=3.0, colors=[(255, 60, 200)]))
+
     def _event(self, service: str, op: str | None, kind: str, text: str, level: str = "INFO") -> None:
         self.rec.log("events", rr.TextLog(f"[{service}] {kind}{f' op={op}' if op else ''}: {text}", level=level))
 
@@ -330,6 +349,10 @@ class Scene:
                         + "  ".join("/".join(map(str, c)) for c in d["batch"]))
         elif service == "lab" and kind == "deck":
             self._deck(d)
+        elif service == "camera" and kind == "frame":
+            self.rec.log("camera/image", rr.EncodedImage(contents=d["jpeg"], media_type="image/jpeg"))
+        elif service == "camera" and kind == "position":
+            self._camera(d)
         else:
             raise KeyError(kind)
 

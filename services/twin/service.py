@@ -64,7 +64,10 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
 
 
 def decoded(rec: Record) -> Any:
-    """A logged sample's payload as data; one that is not msgpack or JSON is drawn as its first bytes."""
+    """A logged sample's payload as data (a camera frame: its JPEG); one that is not msgpack or JSON is drawn
+    as its first bytes."""
+    if str(rec.encoding).split(";")[0] == "image/jpeg":
+        return {"jpeg": rec.payload}
     try:
         return m.raw_decode(rec.payload, rec.encoding)
     except RainbotError:

@@ -1,0 +1,138 @@
+"""The simulated webcam over the deck: frames of the deck's markers and the carriage's, as a pinhole camera
+with a distorting lens sees them (blurred, noisy, JPEG), served as MJPEG over HTTP, which OpenCV opens
+as it opens a network camera.
+
+The carriage marker is drawn where the world's carriage truly is (the printer's position plus any injected
+belt slip), so the camera service measures the truth, not what was commanded.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import cv2
+import numpy as np
+
+from ..camera.config import CameraConfig
+from ..camera.geometry import camera_matrix, dictionary, distortion, marker_corners
+
+log = logging.getLogger("rainbot.bench.camera")
+
+DECK_GREY = 150
+BOUNDARY = b"rainbotframe"
+
+
+def look_down(at: tuple[float, float, float], tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """rvec, tvec of a camera at `at` looking straight down (image up = +Y), tilted about X by `tilt_deg`."""
+    down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    a = np.radians(tilt_deg)
+    tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    r = tilt @ down
+    t = -r @ np.asarray(at, dtype=np.float64)
+    rvec, _ = cv2.Rodrigues(r)
+    return rvec, t
+
+
+class CameraSim:
+    """Renders frames on demand and serves them at `fps` to each HTTP client of /stream.mjpg."""
+
+    def __init__(self, cfg: CameraConfig, carriage: Callable[[], tuple[float, float, float]], *,
+                 at: tuple[float, float, float], tilt_deg: float, fps: float, port: int, seed: int = 0) -> None:
+        self.cfg, self.carriage, self.fps = cfg, carriage, fps
+        self.rvec, self.tvec = look_down(at, tilt_deg)
+        self.k, self.dist = camera_matrix(cfg.lens), distortion(cfg.lens)
+        self.rng = np.random.default_rng(seed)
+        self._dict = dictionary(cfg.dictionary)
+        self._sprites: dict[int, np.ndarray] = {}
+        self.frames = 0
+        self.dark = False  # a covered lens: frames keep coming, no marker in them
+        sim = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args) -> None:
+                pass
+
+            def do_GET(self) -> None:
+                if self.path.split("?")[0] != "/stream.mjpg":
+                    self.send_error(404, "the camera is at /stream.mjpg")
+                    return
+                self.send_response(200)
+                self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY.decode()}")
+                self.end_headers()
+                sim._stream(self.wfile)
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+        self._server.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self._server.server_address[1]}/stream.mjpg"
+        self._stop = threading.Event()
+        threading.Thread(target=self._server.serve_forever, name="camera-sim", daemon=True).start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._server.shutdown()
+        self._server.server_close()
+
+    def _stream(self, out) -> None:
+        period = 1.0 / self.fps
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            jpg = self.jpeg()
+            try:
+                out.write(b"--" + BOUNDARY + b"\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                          + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")
+                out.flush()
+            except (BrokenPipeError, ConnectionResetError, OSError):
+                return
+            next_at += period
+            self._stop.wait(max(0.0, next_at - time.monotonic()))
+
+    # ----------------------------------------------------------------- rendering
+    def _sprite(self, marker_id: int) -> np.ndarray:
+        """The marker with a one-cell white margin (what printing it leaves around it), 8x8 cells."""
+        if marker_id not in self._sprites:
+            inner = cv2.aruco.generateImageMarker(self._dict, marker_id, 96)
+            self._sprites[marker_id] = cv2.copyMakeBorder(inner, 16, 16, 16, 16, cv2.BORDER_CONSTANT, value=255)
+        return self._sprites[marker_id]
+
+    def _draw(self, frame: np.ndarray, marker_id: int, x: float, y: float, z: float, side: float) -> None:
+        sprite = self._sprite(marker_id)
+        margin = side * 16 / 96  # the white margin, in mm, around the black square
+        world = marker_corners(x, y, z, side + 2 * margin)
+        img, _ = cv2.projectPoints(world, self.rvec, self.tvec, self.k, self.dist)
+        dst = img.reshape(4, 2).astype(np.float32)
+        h, w = frame.shape
+        x0, y0 = np.floor(dst.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return  # out of view
+        n = sprite.shape[0] - 1
+        src = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
+        m = cv2.getPerspectiveTransform(src, dst - np.array([x0, y0], dtype=np.float32))
+        size = (x1 - x0, y1 - y0)
+        patch = cv2.warpPerspective(sprite, m, size, flags=cv2.INTER_AREA, borderValue=0)
+        mask = cv2.warpPerspective(np.full_like(sprite, 255), m, size, flags=cv2.INTER_AREA, borderValue=0)
+        roi = frame[y0:y1, x0:x1].astype(np.float32)
+        a = mask.astype(np.float32) / 255.0
+        frame[y0:y1, x0:x1] = (roi * (1 - a) + patch.astype(np.float32) * a).astype(np.uint8)
+
+    def render(self) -> np.ndarray:
+        cfg = self.cfg
+        frame = np.full((cfg.height, cfg.width), DECK_GREY, dtype=np.uint8)
+        if not self.dark:
+            for mk in cfg.deck_markers:
+                self._draw(frame, mk.id, mk.x, mk.y, mk.z, cfg.marker_mm)
+            cx, cy, cz = self.carriage()
+            self._draw(frame, cfg.carriage_marker, cx, cy, cz + cfg.carriage_marker_z_mm, cfg.carriage_marker_mm)
+        frame = cv2.GaussianBlur(frame, (0, 0), 0.8)
+        noisy = frame.astype(np.int16) + self.rng.normal(0, 2.0, frame.shape).astype(np.int16)
+        self.frames += 1
+        return np.clip(noisy, 0, 255).astype(np.uint8)
+
+    def jpeg(self) -> bytes:
+        ok, buf = cv2.imencode(".jpg", self.render(), [cv2.IMWRITE_JPEG_QUALITY, 85])
+        return buf.tobytes() if ok else b""

@@ -1,0 +1,118 @@
+"""Where a marker is: ArUco detection, the lens undone, and the image mapped to printer X/Y.
+
+Calibration (`solve`) fits the camera's pose to the deck markers (solvePnP on their corners, the lens
+known), which gives the deck plane's homography (image -> X/Y at Z = 0) and the camera's centre. A marker
+at height z above the deck (the carriage's) is then found exactly, as a pinhole camera sees it: its ray
+meets the deck at P0 = H p, and the point at height z on that ray is C + (P0 - C) (Cz - z) / Cz.
+
+Marker convention (the simulator draws them so; place real ones so): a marker lies flat, its top edge
+toward +Y, so its corners TL, TR, BR, BL are at (x - s/2, y + s/2), (x + s/2, y + s/2), (x + s/2, y - s/2),
+(x - s/2, y - s/2).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ...shared.errors import BadInput, DeviceError
+from .config import Calibration, DeckMarker, Lens
+
+
+def camera_matrix(lens: Lens) -> np.ndarray:
+    return np.array([[lens.fx, 0.0, lens.cx], [0.0, lens.fy, lens.cy], [0.0, 0.0, 1.0]])
+
+
+def distortion(lens: Lens) -> np.ndarray:
+    return np.array([lens.k1, lens.k2, 0.0, 0.0, 0.0])
+
+
+def marker_corners(x: float, y: float, z: float, side: float) -> np.ndarray:
+    """The four corners (TL, TR, BR, BL) of a flat marker centred at (x, y, z): 4x3, mm."""
+    h = side / 2
+    return np.array([[x - h, y + h, z], [x + h, y + h, z], [x + h, y - h, z], [x - h, y - h, z]], dtype=np.float64)
+
+
+def dictionary(name: str) -> cv2.aruco.Dictionary:
+    code = getattr(cv2.aruco, name, None)
+    if not isinstance(code, int) or not name.startswith("DICT_"):
+        raise BadInput(f"camera.dictionary: {name!r} is not an OpenCV ArUco dictionary (e.g. DICT_4X4_50)",
+                       field="camera.dictionary")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+class Detector:
+    """ArUco markers in a frame, their corners refined to a fraction of a pixel and the lens undone."""
+
+    def __init__(self, dictionary_name: str, lens: Lens) -> None:
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._det = cv2.aruco.ArucoDetector(dictionary(dictionary_name), params)
+        self.k, self.dist = camera_matrix(lens), distortion(lens)
+
+    def __call__(self, image: np.ndarray) -> dict[int, np.ndarray]:
+        """{marker id: its 4 corners (TL, TR, BR, BL) in undistorted pixels, 4x2}."""
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _ = self._det.detectMarkers(gray)
+        if ids is None:
+            return {}
+        out: dict[int, np.ndarray] = {}
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            und = cv2.undistortPoints(c.reshape(-1, 1, 2).astype(np.float64), self.k, self.dist, P=self.k)
+            out[int(i)] = und.reshape(4, 2)
+        return out
+
+
+def centre(corners: np.ndarray) -> np.ndarray:
+    """A square's centre in the image: where its diagonals cross (the perspective-true centre)."""
+    p0, p1, p2, p3 = corners
+    d1, d2 = p2 - p0, p3 - p1
+    a = np.array([d1, -d2]).T
+    try:
+        s, _ = np.linalg.solve(a, p1 - p0)
+    except np.linalg.LinAlgError:
+        return corners.mean(axis=0)
+    return p0 + s * d1
+
+
+def to_deck(h: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Image point(s) (undistorted) -> X/Y on the deck plane (Z = 0)."""
+    pts = cv2.perspectiveTransform(np.asarray(px, dtype=np.float64).reshape(-1, 1, 2), h)
+    return pts.reshape(-1, 2)
+
+
+def locate(cal: Calibration, px: np.ndarray, z: float) -> np.ndarray:
+    """The X/Y of the point at height `z` (mm above the deck) seen at undistorted pixel `px`."""
+    c = np.asarray(cal.camera_mm)
+    p0 = to_deck(np.asarray(cal.homography), px)[0]
+    return c[:2] + (p0 - c[:2]) * (c[2] - z) / c[2]
+
+
+def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, lens: Lens) -> Calibration:
+    """The calibration from the deck markers seen (undistorted corners); at least four are needed."""
+    known = {m.id: m for m in markers}
+    used = sorted(i for i in seen if i in known)
+    if len(used) < 4:
+        missing = sorted(set(known) - set(seen))
+        raise DeviceError(f"calibration needs at least 4 deck markers in view; saw {len(used)} "
+                          f"(ids {used}; not seen: {missing})", code="markers")
+    obj = np.vstack([marker_corners(known[i].x, known[i].y, known[i].z, side) for i in used])
+    img = np.vstack([seen[i] for i in used])
+    k = camera_matrix(lens)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise DeviceError("calibration: the camera's pose could not be solved from the deck markers", code="pose")
+    r, _ = cv2.Rodrigues(rvec)
+    t = tvec.ravel()
+    plane_to_img = k @ np.column_stack([r[:, 0], r[:, 1], t])
+    h = np.linalg.inv(plane_to_img)
+    h /= h[2, 2]
+    cam = -r.T @ t
+    if cam[2] <= 0:
+        raise DeviceError("calibration: the solved camera is below the deck (markers misplaced?)", code="pose")
+    cal = Calibration(homography=h.tolist(), camera_mm=(float(cam[0]), float(cam[1]), float(cam[2])),
+                      residual_mm=0.0, markers=len(used))
+    fit = np.array([locate(cal, centre(seen[i]), known[i].z) for i in used])
+    truth = np.array([[known[i].x, known[i].y] for i in used])
+    residual = float(np.sqrt(np.mean(np.sum((fit - truth) ** 2, axis=1))))
+    return cal.model_copy(update={"residual_mm": residual})

@@ -1,0 +1,168 @@
+"""The camera on the simulated bench: the bench's webcam (MJPEG over HTTP, synthetic frames through a
+distorting pinhole) read by the camera service as any network camera; calibration, measurement, the
+belt-slip fault that pauses a run, and a camera that is not there."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rainbot.up import free_port, port_open
+
+from .conftest import wait_for
+from .test_pipette_bench import start_bench
+from .test_runner import _toml
+
+pytest.importorskip("cv2", reason="the camera needs the [camera] extra (opencv-python-headless)")
+
+
+@pytest.fixture
+def bench(procs, tmp_path):
+    """Router, bench (with its webcam), gantry, pipette and camera, x20."""
+    from rainbot.lab import Lab
+    from rainbot.services.bench.simconfig import sim_config
+
+    port = free_port()
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
+    path = tmp_path / "bench.toml"
+    cfg.save(path)
+    procs.rainbot("router", "--config", str(path), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+    with Lab.connect(path) as lab:
+        start_bench(procs, path, lab, services=("gantry", "pipette", "camera"))
+        wait_for(lambda: lab.state("camera").data["camera"] == "ok", 20, "frames from the bench's webcam")
+        yield path, lab
+
+
+def _calibrate(path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rainbot", "camera", "calibrate", "-c", str(path), *extra],
+                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+
+
+def _at_rest(lab, x: float, y: float, z: float) -> dict:
+    """The camera's state once it has measured the carriage at rest at (x, y, z)."""
+    lab.gantry.move_to(x, y, z)
+
+    def measured() -> bool:
+        d = lab.state("camera").data
+        return d["at_rest"] and d["measured"] is not None and d["commanded"][:2] == [x, y]
+
+    wait_for(measured, 10, f"a measurement at rest at {x}, {y}")
+    return lab.state("camera").data
+
+
+def _true_homography(cfg) -> np.ndarray:
+    """The simulated camera's own image -> deck-plane map (its pose and lens as the simulator has them)."""
+    import cv2
+    from rainbot.services.bench.camera_sim import look_down
+    from rainbot.services.bench.config import SimConfig
+    from rainbot.services.camera.config import CameraConfig
+    from rainbot.services.camera.geometry import camera_matrix
+
+    sim = SimConfig.of(cfg)
+    rvec, t = look_down(sim.camera_at, sim.camera_tilt_deg)
+    r, _ = cv2.Rodrigues(rvec)
+    h = np.linalg.inv(camera_matrix(CameraConfig.of(cfg).lens) @ np.column_stack([r[:, 0], r[:, 1], t]))
+    return h / h[2, 2]
+
+
+@pytest.mark.slow
+def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_commanded(bench):
+    from rainbot.services.camera.config import CameraConfig
+    from rainbot.services.camera.geometry import to_deck
+    from rainbot.shared.config import load_config
+
+    path, lab = bench
+    assert lab.state("camera").data["calibrated"] is False
+    lab.gantry.home()  # the carriage parked up and out of the markers' way (at power-on it sits over one)
+    res = _calibrate(path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    cal = CameraConfig.of(load_config(path)).calibration  # saved into the bench config
+    assert cal is not None and cal.markers == 9 and cal.residual_mm < 0.5, cal
+    assert f"residual {cal.residual_mm:.3f} mm RMS" in res.stdout
+    # The fitted deck-plane map against the simulator's true one, over the deck: within half a millimetre.
+    grid = np.array([[u, v] for u in range(40, 640, 80) for v in range(40, 480, 80)], dtype=float)
+    truth = to_deck(_true_homography(load_config(path)), grid)
+    inside = (truth[:, 0] > 0) & (truth[:, 0] < 430) & (truth[:, 1] > 0) & (truth[:, 1] < 430)
+    assert np.abs(to_deck(np.asarray(cal.homography), grid) - truth)[inside].max() < 0.5
+    assert lab.state("camera").data["calibrated"] is True  # the running service uses it at once
+
+    errors = []
+    for x, y, z in ((100.0, 150.0, 250.0), (320.0, 300.0, 150.0), (60.0, 380.0, 50.0)):
+        d = _at_rest(lab, x, y, z)
+        true_xy = lab.call("bench", "truth")["position"][:2]
+        errors.append(float(np.hypot(d["measured"][0] - true_xy[0], d["measured"][1] - true_xy[1])))
+        assert d["residual_mm"] < 1.0, d  # measured against commanded
+    assert max(errors) < 1.0, errors  # and against the simulator's truth
+    assert lab.state("camera").fault is None
+    lab.call("bench", "inject", camera_dark=True)  # the lens covered: frames, and no marker in them
+    wait_for(lambda: not lab.state("camera").data["marker_seen"], 5, "the marker not seen")
+    st = lab.state("camera")
+    assert st.data["measured"] is None and st.data["camera"] == "ok" and st.fault is None  # said, not a fault
+    lab.call("bench", "inject", camera_dark=False)
+    wait_for(lambda: lab.state("camera").data["marker_seen"], 5, "the marker back")
+
+
+@pytest.mark.slow
+def test_a_belt_slip_raises_the_camera_fault_and_pauses_a_running_protocol(bench, procs, tmp_path):
+    path, lab = bench
+    lab.gantry.home()
+    assert _calibrate(path, "--dry-run").returncode == 0
+    faults: list[dict] = []
+    lab.subscribe("rainbot/bench/camera/event", lambda k, d: faults.append(d) if d["kind"] == "fault" else None)
+    proto = tmp_path / "p.toml"
+    steps = []
+    for k in range(1, 4):  # the carriage rests while the vessel stirs: the camera has time to look
+        steps += [{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": 200},
+                  {"kind": "mix", "seconds": 60}]
+    proto.write_text(_toml(steps))
+    log = tmp_path / "run.jsonl"
+    procs.rainbot("run", str(proto), "-c", str(path), "--log", str(log), name="run")
+    wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "running", 60, "the run")
+    wait_for(lambda: log.exists() and any('"done"' in line for line in log.read_text().splitlines()), 120,
+             "a first transfer done")
+    assert faults == []  # a true carriage is no fault
+    lab.call("bench", "inject", belt_slip_mm=[3.0, 0.0])
+    wait_for(lambda: faults, 60, "the camera's fault")
+    assert faults[0]["data"]["kind"] == "position_mismatch" and faults[0]["data"]["stops_run"] is True
+    assert 2.0 < faults[0]["data"]["residual_mm"] < 4.5, faults[0]
+    wait_for(lambda: lab.state("run").data["paused"], 120, "the run paused")
+    run = lab.state("run").data
+    assert "camera:" in run["message"] and "slipped belt" in run["message"], run
+    assert lab.state("camera").fault is not None
+    done = sum(1 for line in log.read_text().splitlines() if json.loads(line)["kind"] == "done")
+    assert done < len(steps)  # it stopped before the end, waiting for the operator
+    lab.call("run", "abort")
+
+
+@pytest.mark.slow
+def test_no_camera_and_a_required_camera(procs, tmp_path):
+    """The service stays up and says what is wrong; only a required camera pauses runs (a stops_run fault)."""
+    from rainbot.lab import Lab
+    from rainbot.services.bench.simconfig import sim_config
+    from rainbot.shared.errors import DeviceError
+
+    port = free_port()
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["camera"], camera=True)
+    cfg.section("camera").source = f"http://127.0.0.1:{free_port()}/stream.mjpg"  # nobody serves it
+    cfg.section("camera").required = True
+    path = tmp_path / "bench.toml"
+    cfg.save(path)
+    procs.rainbot("router", "--config", str(path), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+    with Lab.connect(path) as lab:
+        faults: list[dict] = []
+        lab.subscribe("rainbot/bench/camera/event", lambda k, d: faults.append(d) if d["kind"] == "fault" else None)
+        procs.rainbot("camera", "--config", str(path), name="camera")
+        wait_for(lambda: "camera" in lab.alive(), 20, "the camera service, without a camera")
+        wait_for(lambda: lab.state("camera").data["camera"].startswith("no camera at http://127.0.0.1:"), 10,
+                 "the state saying so")
+        with pytest.raises(DeviceError, match="not delivering frames"):
+            lab.call("camera", "calibrate", frames=2)
+        wait_for(lambda: faults, 10, "the required camera's fault")
+        assert faults[0]["data"]["kind"] == "camera_lost" and faults[0]["data"]["stops_run"] is True
+        assert "camera" in lab.alive()  # still up, still trying

@@ -1,0 +1,124 @@
+"""A secured bench across three hosts (network namespaces on a private LAN: tests/support/netns.py):
+the TLS router on "lab", the device services and the simulated bench on "pi", an operator and a viewer on
+"remote", each as its own role. Needs root: skipped with the reason on a user's machine, failed under CI."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import tomllib
+
+import pytest
+import tomli_w
+
+from .conftest import wait_for
+from .support.netns import Lan, connect, secured_bench, why_not
+from .test_runner import _toml
+
+pytestmark = pytest.mark.slow
+
+DEADMAN_S = 1.0
+DEVICES = ("gantry", "pipette")
+
+
+@pytest.fixture(scope="module")
+def lan(tmp_path_factory):
+    why = why_not()
+    if why:
+        (pytest.fail if os.environ.get("CI") else pytest.skip)(f"no network namespaces here: {why}")
+    net = Lan(tmp_path_factory.mktemp("lan"))
+    try:
+        yield secured_bench(net, deadman_s=DEADMAN_S, devices=DEVICES, speed=10.0)
+    finally:
+        net.close()
+
+
+def _variant(lan, role: str, name: str, change) -> str:
+    data = tomllib.loads((lan.sec / f"as-{role}.toml").read_text())
+    change(data["zenoh"])
+    (lan.sec / name).write_text(tomli_w.dumps(data))
+    return str(lan.sec / name)
+
+
+def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
+    refused = lan.viewer.ask("call", service="gantry", verb="home")["error"]
+    assert refused["type"] == "Refused" and "may read and e-stop, not command" in refused["message"]
+    assert lan.viewer.ask("raw_get", key="rainbot/bench/gantry/cmd/home")["ok_replies"] == 0  # sent anyway: dropped
+    assert lan.viewer.ask("state", service="gantry")["state"]["data"]["homed_axes"] == ""  # nothing happened
+    assert "error" not in lan.op.ask("call", service="gantry", verb="describe")  # an operator commands
+
+    def wrong_password(z):
+        z["password"] = "guess"
+
+    def no_ca(z):
+        z.pop("tls")
+
+    def plain_tcp(z):
+        z["connect"] = [z["connect"][0].replace("tls/", "tcp/")]
+
+    for change in (wrong_password, no_ca, plain_tcp):
+        client = lan.net.client("remote", _variant(lan, "operator", f"{change.__name__}.toml", change), change.__name__)
+        assert client.ready["error"]["type"] == "NotAlive", (change.__name__, client.ready)
+
+    # A device cannot speak for another: the pipette's user puts a gantry state; nobody hears it.
+    lan.op.ask("watch", key="rainbot/bench/gantry/state")
+    forger = connect(lan.net, "pi", lan.sec / "as-pipette.toml", "forger")
+    forger.ask("put", key="rainbot/bench/gantry/state", payload=json.dumps({"service": "forged"}))
+    wait_for(lambda: lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"], 5, "the gantry's own states")
+    time.sleep(1.0)
+    seen = {s.get("service") for s in lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"]}
+    assert seen == {"gantry"}, seen
+
+
+def test_an_operators_estop_from_remote_latches_every_actuator_on_the_pi(lan):
+    res = lan.op.ask("estop")
+    assert res["ok"] and res["latched"] == list(DEVICES), res
+    for role in DEVICES:
+        st = lan.viewer.ask("state", service=role)["state"]
+        assert st["estopped"] and st["latched_why"].startswith("e-stop"), st
+    viewer_stop = lan.viewer.ask("estop")  # a viewer may stop too: a stop never waits for a privilege
+    assert viewer_stop["ok"], viewer_stop
+    for role in DEVICES:
+        assert "error" not in lan.op.ask("call", service=role, verb="reset"), role
+
+
+def test_a_cut_link_to_the_pi_mid_move_halts_and_latches_and_the_run_waits_for_the_operator(lan):
+    op, net = lan.op, lan.net
+    proto = lan.tmp / "cut.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": 300}
+                            for k in (1, 2)], name="cut"))
+    log = lan.tmp / "cut.jsonl"
+    run = net.rainbot("lab", "run", str(proto), "-c", str(lan.sec / "as-operator.toml"), "--log", str(log),
+                      name="run")
+
+    def moving() -> bool:
+        st = op.ask("state", service="gantry")["state"]
+        return bool(st and st["data"]["moving"])
+
+    wait_for(moving, 60, "the gantry moving in the run")
+    cut_at = time.time()
+    net.cut("pi")
+    time.sleep(DEADMAN_S + 2.0)
+    net.mend("pi")
+    wait_for(lambda: set(DEVICES) <= set(op.ask("alive")["alive"]), 20, "the pi back on the router")
+    for role in DEVICES:  # each latched by its own dead-man: the run's lease and the router went silent together
+        st = op.ask("state", service=role)["state"]
+        assert st["estopped"] and st["latched_why"].startswith("dead-man: "), st
+    truth = op.ask("call", service="bench", verb="truth")["result"]
+    assert truth["printer_state"] == "shutdown"
+    halted_after = truth["printer_shutdown_at"] - cut_at
+    assert 0 < halted_after < DEADMAN_S + 0.5, halted_after  # the printer's M112 (benchmarks/multihost.py times it)
+    time.sleep(1.0)
+    assert op.ask("call", service="bench", verb="truth")["result"]["position"] == truth["position"]  # nothing moved
+
+    wait_for(lambda: (op.ask("state", service="run")["state"] or {}).get("data", {}).get("waiting_for_operator"),
+             60, "the run waiting for the operator")
+    early = op.ask("call", service="run", verb="resume")["error"]
+    assert "still latched" in early["message"], early  # the link's return resumed nothing, nor may a resume
+    for role in DEVICES:
+        assert "error" not in op.ask("call", service=role, verb="reset"), role
+    assert "error" not in op.ask("call", service="run", verb="resume")
+    assert run.wait(timeout=180) == 0, net.log("run")[-3000:]
+    records = [json.loads(x) for x in log.read_text().splitlines()]
+    assert sorted(r["unit"] for r in records if r["kind"] == "done") == ["step 1", "step 2"]
