@@ -105,6 +105,12 @@ def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_com
     assert st.data["measured"] is None and st.data["camera"] == "ok" and st.fault is None  # said, not a fault
     lab.call("bench", "inject", camera_dark=False)
     wait_for(lambda: lab.state("camera").data["marker_seen"], 5, "the marker back")
+    lab.call("bench", "inject", camera_garbage=True)  # frames that do not decode: said, and the stream reopened
+    wait_for(lambda: lab.state("camera").data["camera"].startswith("unreadable frames from http://"), 20,
+             "the unreadable frames said")
+    assert "camera" in lab.alive() and lab.state("camera").fault is None
+    lab.call("bench", "inject", camera_garbage=False)
+    wait_for(lambda: lab.state("camera").data["camera"] == "ok", 30, "frames again")
 
 
 @pytest.mark.slow
@@ -166,3 +172,34 @@ def test_no_camera_and_a_required_camera(procs, tmp_path):
         wait_for(lambda: faults, 10, "the required camera's fault")
         assert faults[0]["data"]["kind"] == "camera_lost" and faults[0]["data"]["stops_run"] is True
         assert "camera" in lab.alive()  # still up, still trying
+
+
+def test_the_twin_shows_the_frames_and_plots_commanded_against_measured(tmp_path):
+    """A bus log with the camera's two streams, rendered by the twin: the frames as images, the positions
+    as plots and a point in the scene; none of it of unknown shape."""
+    import cv2
+    from rainbot.services.twin.buslog import BusLog, Record
+    from rainbot.shared import messages as m
+
+    from .test_twin import rrd_rows
+
+    ok, jpg = cv2.imencode(".jpg", np.full((48, 64, 3), 120, np.uint8))
+    assert ok
+    log = BusLog(tmp_path / "buslog", "bench")
+    for i in range(3):
+        t = 1_000_000_000 * (i + 1)
+        log.append(Record("rainbot/bench/camera/frame", None, t, "image/jpeg", jpg.tobytes()))
+        pos = m.CameraPosition(frame=i, marker_seen=True, measured=(100.0 + i, 150.0), commanded=(100.0, 150.0, 250.0),
+                               residual_mm=float(i), at_rest=True)
+        log.append(Record("rainbot/bench/camera/position", None, t + 1, m.MSGPACK, m.encode(pos)))
+    log.close()
+    (tmp_path / "bench.toml").write_text('cell = "bench"\nservices = []\n')
+    out = subprocess.run([sys.executable, "-m", "rainbot", "twin", "-c", str(tmp_path / "bench.toml"),
+                          "--from", str(log.path), "--out", str(tmp_path / "past.rrd")],
+                         capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert out.returncode == 0, out.stderr
+    assert "6 samples rendered" in out.stdout and "(0 of unknown shape" in out.stdout, out.stdout
+    rows = rrd_rows(tmp_path / "past.rrd")
+    assert len(rows["/camera/image"]) == 3
+    assert len(rows["/plots/camera/x_measured"]) == 3 and len(rows["/plots/camera/x_commanded"]) == 3
+    assert "/bench/camera_measured" in rows

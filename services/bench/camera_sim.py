@@ -50,6 +50,7 @@ class CameraSim:
         self._sprites: dict[int, np.ndarray] = {}
         self.frames = 0
         self.dark = False  # a covered lens: frames keep coming, no marker in them
+        self.garbage = False  # a failing camera: its stream goes on, its frames do not decode
         sim = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -80,7 +81,7 @@ class CameraSim:
         period = 1.0 / self.fps
         next_at = time.monotonic()
         while not self._stop.is_set():
-            jpg = self.jpeg()
+            jpg = self.rng.bytes(5000) if self.garbage else self.jpeg()
             try:
                 out.write(b"--" + BOUNDARY + b"\r\nContent-Type: image/jpeg\r\nContent-Length: "
                           + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")

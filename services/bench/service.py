@@ -40,6 +40,7 @@ class Inject(m.Args):
     unplug: Literal["klipper", "relay"] | None = Field(None, description="this device's link vanishes ...")
     unplug_s: float = Field(2.0, gt=0, le=600, description="... and comes back after this many (wall) seconds")
     camera_dark: bool | None = Field(None, description="the simulated webcam's lens covered (frames, no markers)")
+    camera_garbage: bool | None = Field(None, description="the simulated webcam's frames no longer decode")
     belt_slip_mm: list[float] | None = Field(None, min_length=2, max_length=2,
                                              description="the carriage's true X/Y offset from where the printer "
                                              "thinks it is (a slipped belt); [0, 0] mends it")
@@ -172,6 +173,8 @@ class BenchService(Service):
             threading.Timer(args.unplug_s, self.relay.plug).start()
         if args.camera_dark is not None and hasattr(self, "camera"):
             self.camera.dark = args.camera_dark
+        if args.camera_garbage is not None and hasattr(self, "camera"):
+            self.camera.garbage = args.camera_garbage
         if args.belt_slip_mm is not None:
             self.slip = (float(args.belt_slip_mm[0]), float(args.belt_slip_mm[1]))
         return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip),
