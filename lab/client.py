@@ -25,7 +25,7 @@ from ..shared.bus import open_session
 from ..shared.clock import Clock
 from ..shared.config import BenchConfig, load_config
 from ..shared.errors import CommandTimeout, NotAlive, RainbotError, Refused, error_for
-from ..shared.keys import Keys
+from ..shared.keys import ALL_CELLS_ALIVE, ALL_CELLS_ESTOPS, Keys, check_name
 from ..shared.registry import is_actuator, service_info
 from ..shared.roles import VIEW_ONLY
 
@@ -178,13 +178,36 @@ class Lab:
         """The live services an e-stop has latched (only actuators latch), sorted by name."""
         return sorted(n for n, st in self.status().items() if st is not None and st.estopped)
 
+    def for_cell(self, cell: str) -> Lab:
+        """This session's view of another cell, a bench beside this one on the same Zenoh network (the
+        bench config's declared services are this cell's: another cell's are those alive)."""
+        if cell == self.config.cell:
+            return self
+        cfg = self.config.model_copy(update={"cell": check_name("cell", cell), "services": []})
+        return Lab(cfg, self.session, own_session=False)
+
+    def cells(self) -> list[str]:
+        """Every cell with a live service on the network, this one included."""
+        found = {self.config.cell}
+        for reply in self.session.liveliness().get(ALL_CELLS_ALIVE, timeout=1.0):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr).split("/")[1])
+        return sorted(found)
+
     def estop(self, timeout: float = 1.0) -> EStopResult:
         """Fan-out e-stop to every service's e-stop queryable; reports who did not confirm."""
-        res = EStopResult()
+        return self._estop(self.keys.all_estops, timeout)[self.config.cell]
+
+    def estop_all_cells(self, timeout: float = 1.0) -> dict[str, EStopResult]:
+        """One e-stop query to every service of every cell on the network; what each cell confirmed."""
+        return self._estop(ALL_CELLS_ESTOPS, timeout)
+
+    def _estop(self, selector: str, timeout: float) -> dict[str, EStopResult]:
+        results: dict[str, EStopResult] = {self.config.cell: EStopResult()}
         cmd = m.Command()
         t0 = time.perf_counter()
         replies = self.session.get(
-            self.keys.all_estops,
+            selector,
             payload=m.encode(cmd),
             encoding=m.MSGPACK,
             target=zenoh.QueryTarget.ALL,
@@ -198,8 +221,16 @@ class Lab:
                 ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck, reply.ok.encoding)
             except RainbotError:
                 continue  # not an ack: whoever sent it, it confirms nothing
+            res = results.setdefault(str(reply.ok.key_expr).split("/")[1], EStopResult())
             res.acks[ack.service] = ack
             res.latency_ms[ack.service] = (time.perf_counter() - t0) * 1000
+        cells = [self.config.cell] if selector == self.keys.all_estops else self.cells()
+        for cell in cells:
+            self.for_cell(cell)._judge(results.setdefault(cell, EStopResult()))
+        return results
+
+    def _judge(self, res: EStopResult) -> None:
+        """Who had to latch (declared or alive actuators) and who is missing or down, for this cell."""
         alive = self.alive()
         res.missing = alive - set(res.acks)
         declared = {n for n in self.config.services if is_actuator(n)}
@@ -207,7 +238,6 @@ class Lab:
         for n in sorted(declared - alive - set(res.acks)):
             info = service_info(n)
             res.down[n] = info.when_down if info and info.when_down else f"{n} not running"
-        return res
 
     def declared_down(self) -> list[str]:
         """Services the bench config declares that are not running."""

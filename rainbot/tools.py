@@ -27,12 +27,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="first wait up to SECONDS for every declared service to answer (a bench starting up)")
+    _add_cells(p)
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("estop", help="e-stop every service; exit 1 unless every actuator (declared or alive) "
                        "confirmed it latched")
     add_config(p)
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
+    _add_cells(p)
     p.set_defaults(func=cmd_estop)
 
     p = sub.add_parser("reset", help="clear e-stop latches, saying what each reset did (the gantry comes back "
@@ -48,6 +50,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="refill-tips after loading fresh racks; reset after refilling everything as the deck file says")
     p.add_argument("--rack", help="with refill-tips: only this rack")
     p.set_defaults(func=cmd_deck)
+
+
+def _add_cells(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--cell", help="another cell (bench) on the network than the config's")
+    g.add_argument("--all-cells", action="store_true", help="every cell with a live service on the network")
+
+
+def _cells(lab, args: argparse.Namespace) -> list:  # -> list[Lab]
+    """The cells a command acts on: the config's, the one named, or every one alive."""
+    from .shared.errors import BadInput
+    from .shared.keys import check_name
+
+    if args.all_cells:
+        return [lab.for_cell(c) for c in lab.cells()]
+    if args.cell:
+        try:
+            return [lab.for_cell(check_name("cell", args.cell))]
+        except ValueError as exc:
+            raise BadInput(f"--cell: {exc}", field="cell") from None
+    return [lab]
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -98,32 +121,39 @@ def _connect_within(config: str | None, seconds: float):
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from .shared.registry import service_info
-
     deadline = time.monotonic() + max(0.0, args.wait)
     with _connect_within(args.config, args.wait) as lab:
-        while True:
-            states = lab.status()
-            down = [n for n in lab.config.services if states.get(n) is None]
-            if not down or time.monotonic() >= deadline:
-                break
-            time.sleep(0.2)
-        down = [n for n in lab.config.services if n not in states]
-        if not states and not down:
-            print(f"no live services on cell {lab.config.cell!r}")
-            return 1
-        for name, st in states.items():
-            if st is None:
-                print(f"{name:10s} alive, state not answering")
-                continue
-            flags = "ESTOPPED" if st.estopped else ("busy" if st.busy else "idle")
-            why = f" ({st.latched_why})" if st.estopped and st.latched_why else ""
-            fault = f" FAULT: {st.fault}" if st.fault else ""
-            print(f"{name:10s} {flags:8s}{why}{fault} {_summary(st.data)}")
-        for name in down:
-            info = service_info(name)
-            meaning = f": {info.when_down}" if info and info.when_down else ""
-            print(f"{name:10s} DOWN     declared in the bench config, not running{meaning}")
+        cells = _cells(lab, args)
+        codes = [_status(cell, deadline, f"{cell.config.cell}/" if args.all_cells else "") for cell in cells]
+    return max(codes)
+
+
+def _status(lab, deadline: float, prefix: str) -> int:  # lab: Lab
+    from .shared.registry import service_info
+
+    while True:
+        states = lab.status()
+        down = [n for n in lab.config.services if states.get(n) is None]
+        if not down or time.monotonic() >= deadline:
+            break
+        time.sleep(0.2)
+    down = [n for n in lab.config.services if n not in states]
+    if not states and not down:
+        print(f"no live services on cell {lab.config.cell!r}")
+        return 1
+    for name, st in states.items():
+        label = f"{prefix}{name}"
+        if st is None:
+            print(f"{label:10s} alive, state not answering")
+            continue
+        flags = "ESTOPPED" if st.estopped else ("busy" if st.busy else "idle")
+        why = f" ({st.latched_why})" if st.estopped and st.latched_why else ""
+        fault = f" FAULT: {st.fault}" if st.fault else ""
+        print(f"{label:10s} {flags:8s}{why}{fault} {_summary(st.data)}")
+    for name in down:
+        info = service_info(name)
+        meaning = f": {info.when_down}" if info and info.when_down else ""
+        print(f"{prefix + name:10s} DOWN     declared in the bench config, not running{meaning}")
     return 1 if down else 0
 
 
@@ -131,25 +161,34 @@ def cmd_estop(args: argparse.Namespace) -> int:
     from .lab import Lab
 
     with Lab.connect(args.config) as lab:
-        res = lab.estop(timeout=args.timeout)
-        for name in sorted(res.acks):
-            ack = res.acks[name]
-            timing = f"ack in {res.latency_ms[name]:6.1f} ms (halt {ack.halt_ms:.2f} ms)"
-            if ack.latched:
-                print(f"{name:10s} latched    {timing}")
-            elif name in res.actuators:
-                print(f"{name:10s} NOT LATCHED {timing}: it answered but did not latch")
-            else:
-                print(f"{name:10s} confirmed  {timing} (not an actuator: nothing to latch)")
-        for name in sorted(res.missing):  # alive but silent: whatever it drives, assume it still runs
-            print(f"{name:10s} NOT CONFIRMED: alive but no ack within {args.timeout:g} s")
-        for name, meaning in sorted(res.down.items()):
-            print(f"{name:10s} NOT CONFIRMED: {meaning}")
-        if not res.acks and not res.missing and not res.down:
-            print("no service answered, and the bench config declares no actuator")
-        if not res.ok:
-            print(f"E-STOP NOT CONFIRMED by: {', '.join(sorted(res.unconfirmed | res.missing))}")
-    return 0 if res.ok else 1
+        if args.all_cells:  # one query reaches every actuator of every cell
+            results = lab.estop_all_cells(timeout=args.timeout)
+        else:
+            cell = _cells(lab, args)[0]
+            results = {cell.config.cell: cell.estop(timeout=args.timeout)}
+        for cell, res in sorted(results.items()):
+            _print_estop(res, args.timeout, f"{cell}/" if args.all_cells else "")
+    return 0 if all(r.ok for r in results.values()) else 1
+
+
+def _print_estop(res, timeout: float, prefix: str) -> None:  # res: EStopResult
+    for name in sorted(res.acks):
+        ack, label = res.acks[name], f"{prefix}{name}"
+        timing = f"ack in {res.latency_ms[name]:6.1f} ms (halt {ack.halt_ms:.2f} ms)"
+        if ack.latched:
+            print(f"{label:10s} latched    {timing}")
+        elif name in res.actuators:
+            print(f"{label:10s} NOT LATCHED {timing}: it answered but did not latch")
+        else:
+            print(f"{label:10s} confirmed  {timing} (not an actuator: nothing to latch)")
+    for name in sorted(res.missing):  # alive but silent: whatever it drives, assume it still runs
+        print(f"{prefix + name:10s} NOT CONFIRMED: alive but no ack within {timeout:g} s")
+    for name, meaning in sorted(res.down.items()):
+        print(f"{prefix + name:10s} NOT CONFIRMED: {meaning}")
+    if not res.acks and not res.missing and not res.down:
+        print(f"{prefix}no service answered, and the bench config declares no actuator")
+    if not res.ok:
+        print(f"E-STOP NOT CONFIRMED by: {', '.join(prefix + n for n in sorted(res.unconfirmed | res.missing))}")
 
 
 def cmd_reset(args: argparse.Namespace) -> int:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 from .shared.config import BenchConfig, load_config
-from .shared.errors import RainbotError
+from .shared.errors import BadInput, RainbotError
 
 if TYPE_CHECKING:
     from .lab import Lab
@@ -323,6 +323,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
     p.add_argument("--no-twin", action="store_true", help="with --sim: do not start the live twin")
     p.add_argument("--no-console", action="store_true", help="with --sim: do not start the browser console")
+    p.add_argument("--cells", type=int, default=1, metavar="N",
+                   help="with --sim and no --config: N benches side by side on one router (cells bench1..benchN, "
+                        "each its own seed, pipette bias and LED), without the twin and the console")
     p.add_argument("--camera", action="store_true",
                    help="with --sim and no --config: also the simulated webcam and the camera service")
     p.add_argument("--port", type=int, default=7447,
@@ -333,22 +336,49 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_up)
 
 
+def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False) -> list[BenchConfig]:
+    """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
+    error (+-2 % steps) and LED shift (+-3 nm steps): cells that are not identical, as real ones are not."""
+    from .services.bench.simconfig import sim_config
+
+    if cells == 1:
+        return [sim_config(run_dir, router_port=router_port, camera=camera)]
+    out = []
+    for k in range(1, cells + 1):
+        cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera)
+        sim = cfg.section("bench")
+        i = k - 1  # bench1 as designed, then +1 step, -1 step, +2 steps, ...
+        step = (1 if i % 2 else -1) * ((i + 1) // 2)
+        sim.plunger_speed_error = round(0.02 * step, 4)
+        sim.led_shift_nm = 3.0 * step
+        out.append(cfg)
+    return out
+
+
 def cmd_up(args: argparse.Namespace) -> int:
+    if args.cells < 1 or args.cells > 16:
+        raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
+    if args.cells > 1 and (args.config or not args.sim):
+        raise BadInput("--cells: with --sim only (a real fleet is one `up --config` per bench)", field="cells")
     if args.config:
         config_path = Path(args.config)
-        cfg = load_config(config_path)
+        cfgs = [load_config(config_path)]
+        paths = [config_path]
     elif args.sim:
-        from .services.bench.simconfig import sim_config
-
         run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
         run_dir.mkdir(parents=True, exist_ok=True)
-        cfg = sim_config(run_dir, router_port=args.port, camera=args.camera)
-        if args.camera:
-            cfg.services.append("camera")
-        config_path = run_dir / "bench.toml"
-        cfg.save(config_path)
+        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera)
+        paths = []
+        for cfg in cfgs:
+            if args.camera:
+                cfg.services.append("camera")
+            paths.append(cfg.path("bench.toml") if args.cells > 1 else run_dir / "bench.toml")
+            cfg.save(paths[-1])
     else:
         raise RainbotError("give --config BENCH.toml, or --sim for a simulated bench")
+    if len(cfgs) > 1:
+        return _up_fleet(cfgs, paths, args)
+    cfg, config_path = cfgs[0], paths[0]
     sup = Supervisor(config_path, on_event=lambda ev: print(f"up: {ev.name} {ev.kind} {ev.detail}",
                                                              file=sys.stderr, flush=True))
     done = threading.Event()
@@ -376,4 +406,35 @@ def cmd_up(args: argparse.Namespace) -> int:
     finally:
         with signals_held():
             sup.stop_all()
+    return 0
+
+
+def _up_fleet(cfgs: list[BenchConfig], paths: list[Path], args: argparse.Namespace) -> int:
+    """Each cell its own supervisor (its bench and services, watched); the first also runs the router."""
+    from .lab import Lab
+
+    sups = [Supervisor(p, on_event=lambda ev, c=c.cell: print(f"up: {c}/{ev.name} {ev.kind} {ev.detail}",
+                                                               file=sys.stderr, flush=True))
+            for c, p in zip(cfgs, paths, strict=True)]
+    done = threading.Event()
+    stop_on_signals(done)
+    labs: list[Lab] = []
+    try:
+        for k, (cfg, path, sup) in enumerate(zip(cfgs, paths, sups, strict=True)):
+            bring_up(cfg, path, sup, sim=True, router=k == 0 and not args.no_router)
+            labs.append(Lab.connect(cfg))
+            sup.watch_health(labs[-1])
+        print(f"{len(cfgs)} benches up on one router:", flush=True)
+        for cfg, path, sup in zip(cfgs, paths, sups, strict=True):
+            print(f"  {cfg.cell}: {', '.join(c.name for c in sup.children)} (config {path})", flush=True)
+        print(f"try: rainbot-svc status --all-cells -c {paths[0]}", flush=True)
+        print("Ctrl-C stops every process.", flush=True)
+        while not done.wait(0.5):
+            pass
+    finally:
+        with signals_held():
+            for lab in labs:
+                lab.close()
+            for sup in reversed(sups):
+                sup.stop_all()
     return 0

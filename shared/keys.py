@@ -6,6 +6,9 @@ import re
 from dataclasses import dataclass
 
 PREFIX = "rainbot"
+# Every cell on the network at once (a fleet of benches: `estop --all-cells`).
+ALL_CELLS_ESTOPS = f"{PREFIX}/*/estop/**"
+ALL_CELLS_ALIVE = f"{PREFIX}/*/alive/**"
 _NAME = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
 
 

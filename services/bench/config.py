@@ -21,6 +21,7 @@ class SimConfig(Section):
     dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
     tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
+    led_shift_nm: float = Field(0.0, ge=-30, le=30)  # this bench's LED spectrum shifted (another LED batch)
     # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
     printer_cfg: str | None = None
     power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)

@@ -123,7 +123,11 @@ def vessel_transmission(world: World, optics: Optics) -> np.ndarray:
 def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
     """The sensors the bench config names: an AS7341 bridge and a GY-33, each on its own pty."""
     sim, sensors = SimConfig.of(config), SensorConfig.of(config)
-    optics = Optics(load_optics(config.path(sim.dyes) if sim.dyes else None))
+    spec = load_optics(config.path(sim.dyes) if sim.dyes else None)
+    if sim.led_shift_nm:  # benches differ: this one's LED peaks elsewhere
+        bands = [b.model_copy(update={"center": b.center + sim.led_shift_nm}) for b in spec.led.bands]
+        spec = spec.model_copy(update={"led": spec.led.model_copy(update={"bands": bands})})
+    optics = Optics(spec)
     run = config.path(sim.run_dir)
     out: dict[str, Any] = {}
     if sensors.as7341_port:
