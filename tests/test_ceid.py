@@ -125,6 +125,7 @@ def test_the_optimistic_gain_says_when_no_candidate_left_can_beat_the_best():
     assert opt.optimistic_gain() < 0.01  # found: nothing left can beat it by more than a few noise SDs
 
 
+@pytest.mark.slow  # a CLI process per step (the fast tier keeps the in-process suggest tests)
 def test_suggest_cli_initial_design_then_resume(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "rainbot", "ceid", "suggest", *a],  # noqa: E731
                                     capture_output=True, text=True, timeout=60)

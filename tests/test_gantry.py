@@ -226,6 +226,7 @@ def test_moonraker_driver_over_http_decides_shutdown_from_printer_info(tmp_path)
         sim.close()
 
 
+@pytest.mark.slow  # a bench, a homing and real moves at x20
 def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, lab):
     path, _ = router
     start_bench(procs, path, lab, services=("gantry",))

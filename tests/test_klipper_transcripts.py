@@ -92,6 +92,7 @@ def _same_body(ours: dict, theirs: dict) -> None:
         assert res == exp
 
 
+@pytest.mark.slow  # an HTTP server and every exchange (the klippy transcripts stay in the fast tier)
 def test_moonraker_simulator_answers_every_exchange_as_real_moonraker(tmp_path):
     import json
     import time
