@@ -9,6 +9,14 @@ averaged, normalised by a blank):
 - `nonlinear`: what the physics-informed surrogate does not assume: scattering that grows with the dye
   load and falls with wavelength, 3 % stray light, and a detector that saturates (counts compress
   towards full scale), so absorbance is no longer additive in the dye fractions.
+Six more, each written to break one assumption of the model (the optimiser was not tuned to any):
+- `interacting`: yellow and blue form a complex absorbing at 470 nm in proportion to f_yellow * f_blue,
+  while each loses a third of its own band to it: a band is not the sum of its parts.
+- `shifted`: the chip's channels 9 nm redder and 30 % wider than the datasheet's (another filter lot).
+- `drift`: the LED dims 0.3 % per measurement as it warms; the blank is the one taken at the start.
+- `aggregating`: red aggregates as it concentrates: its absorbance grows as A / (1 + A) of the linear one.
+- `stocks`: the stocks are not what their labels say: yellow 35 % weaker, blue 25 % stronger.
+- `fluorescent`: red re-emits a quarter of the light it absorbs at 500-560 nm as a band at 615 nm.
 
 Per strategy, over the same targets (drawn from the feasible set; the target's spectrum is measured
 once, as a user would): the rate of having evaluated the exact optimum (the target or an optical twin
@@ -26,12 +34,22 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rainbot.services.bench.optics import WL, Optics, SimSensor, as7341_responses, load_optics
+from rainbot.services.bench.optics import (
+    AS7341_CENTERS,
+    AS7341_FWHM,
+    WL,
+    Optics,
+    SimSensor,
+    as7341_responses,
+    gauss,
+    load_optics,
+)
 from rainbot.services.ceid.objectives import frechet_many_same_grid, spectral_distance
 from rainbot.services.ceid.optimiser import WAVELENGTHS, Optimiser
 from rainbot.services.ceid.space import Space
@@ -65,6 +83,9 @@ class Physics:
         t = np.ones_like(WL) if c is None else self.transmission(c)
         return self.sensor.expected(t)[:8]
 
+    def begin(self) -> None:
+        """A new campaign (a physics that drifts starts again)."""
+
     def true_spectrum(self, c: tuple[int, ...]) -> np.ndarray:
         return np.clip(self.signal(c) / self.signal(None), 0, 1)
 
@@ -96,7 +117,86 @@ class NonlinearPhysics(Physics):
         return 30000.0 * self.KNEE * (1 - np.exp(-lin / self.KNEE))  # a saturating detector
 
 
-VARIANTS: dict[str, Callable[[np.random.Generator], Physics]] = {"bench": Physics, "nonlinear": NonlinearPhysics}
+def _fractions(c: tuple[int, ...]) -> np.ndarray:
+    return np.asarray(c, dtype=float) / max(1, sum(c))
+
+
+class InteractingPhysics(Physics):
+    name = "interacting"
+    COMPLEX = 2.0  # absorbance of the yellow-blue complex at 470 nm per unit f_yellow * f_blue
+
+    def transmission(self, c: tuple[int, ...]) -> np.ndarray:
+        f = _fractions(c)
+        bound = f[1] * f[2]
+        own = (self.optics.absorb["yellow"] * f[1] + self.optics.absorb["blue"] * f[2]) * bound / max(f[1] + f[2], 1e-9)
+        a = -np.log10(np.maximum(super().transmission(c), 1e-12)) / self.optics.spec.path_cm
+        a = a - own / 3 + self.COMPLEX * bound * gauss(470, 60)
+        return 10.0 ** (-self.optics.spec.path_cm * np.maximum(a, 0))
+
+
+class ShiftedPhysics(Physics):
+    name = "shifted"
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        super().__init__(rng)
+        responses = as7341_responses()
+        responses[:8] = [gauss(ctr + 9, w * 1.3) for ctr, w in zip(AS7341_CENTERS, AS7341_FWHM, strict=True)]
+        self.sensor = SimSensor(self.optics, responses, rng)
+
+
+class DriftPhysics(Physics):
+    name = "drift"
+    DIM = 0.003  # of the LED's output per measurement
+
+    def begin(self) -> None:
+        self.n = 0
+
+    def measure(self, c: tuple[int, ...]) -> np.ndarray:
+        self.n = getattr(self, "n", 0) + 1
+        mean = self.signal(c) * (1 - self.DIM * self.n)
+        reads = [self.sensor.observe(mean, 1.0, 1.0, self.full_scale) - self.dark for _ in range(READINGS)]
+        return np.clip(np.mean(reads, axis=0) / self.signal(None), 0, 1)
+
+
+class AggregatingPhysics(Physics):
+    name = "aggregating"
+
+    def transmission(self, c: tuple[int, ...]) -> np.ndarray:
+        f = _fractions(c)
+        path = self.optics.spec.path_cm
+        a_red = self.optics.absorb["red"] * f[0] * path
+        t_rest = super().transmission(c) * 10.0 ** a_red  # everything but red, linear
+        return t_rest * 10.0 ** (-a_red / (1 + a_red))
+
+
+class StocksPhysics(Physics):
+    name = "stocks"
+    STOCKS: ClassVar[dict[str, tuple[str, float]]] = {
+        "red": ("red", 1.0), "yellow": ("yellow", 0.65), "blue": ("blue", 1.25), "water": ("water", 0.0)}
+
+    def transmission(self, c: tuple[int, ...]) -> np.ndarray:
+        return self.optics.transmission({q: u * UNIT_UL for q, u in zip(LIQUIDS, c, strict=True)}, self.STOCKS)
+
+
+class FluorescentPhysics(Physics):
+    name = "fluorescent"
+    YIELD = 0.25
+
+    def signal(self, c: tuple[int, ...] | None) -> np.ndarray:
+        base = super().signal(c)
+        if c is None:
+            return base
+        f = _fractions(c)
+        red_t = 10.0 ** (-self.optics.spec.path_cm * self.optics.absorb["red"] * f[0])
+        absorbed = float(((1 - red_t) * self.optics.led * gauss(530, 60)).sum())
+        emitted = self.YIELD * absorbed * gauss(615, 35) / gauss(615, 35).sum()
+        return base + (self.sensor.responses[:8] * emitted).sum(axis=1) * self.sensor.k[:8]
+
+
+VARIANTS: dict[str, Callable[[np.random.Generator], Physics]] = {
+    "bench": Physics, "nonlinear": NonlinearPhysics, "interacting": InteractingPhysics, "shifted": ShiftedPhysics,
+    "drift": DriftPhysics, "aggregating": AggregatingPhysics, "stocks": StocksPhysics,
+    "fluorescent": FluorescentPhysics}
 
 
 # ----------------------------------------------------------------- strategies
@@ -177,6 +277,7 @@ class Result:
 
 def campaign(space: Space, physics: Physics, target_c: tuple[int, ...], strategy: Callable, seed: int,
              true_all: np.ndarray, res: Result) -> None:
+    physics.begin()
     target = physics.measure(target_c)  # the user's one measurement of the colour to match
     true_d = frechet_many_same_grid(true_all, true_all[space.index[target_c]])
     best_true = true_d.min()
@@ -295,8 +396,12 @@ def plot(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), sharey=True)
-    for ax, (vname, per) in zip(np.atleast_1d(axes), results.items(), strict=True):
+    ncols = min(4, len(results))
+    nrows = -(-len(results) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5 * ncols, 3.6 * nrows), sharey=True, squeeze=False)
+    for ax in axes.ravel()[len(results):]:
+        ax.set_visible(False)
+    for ax, (vname, per) in zip(axes.ravel(), results.items(), strict=False):
         for sname, r in per.items():
             reg = np.maximum(np.array(r["median_regret"]), 1e-4)
             ax.plot(np.arange(1, len(reg) + 1), reg, label=sname)
@@ -305,8 +410,9 @@ def plot(results: dict, path: Path) -> None:
         ax.set_title(f"{vname} physics: median best-so-far regret")
         ax.set_xlabel("experiments")
         ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].set_ylabel("Frechet distance above the optimum (floor 1e-4)")
-    np.atleast_1d(axes)[0].legend()
+    for row in axes:
+        row[0].set_ylabel("Frechet above the optimum (floor 1e-4)")
+    axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
