@@ -26,6 +26,7 @@ from rainbot.services.bench.simconfig import sim_config
 
 from rainbot.up import free_port, port_open
 from tests.conftest import Procs, wait_for
+from tests.test_camera import measured_at_rest
 from tests.test_pipette_bench import start_bench
 
 
@@ -68,9 +69,7 @@ def main() -> int:
             for _ in range(a.points):
                 x, y = (float(v) for v in rng.uniform(30, 400, 2).round(1))
                 z = round(float(rng.uniform(50, 300)), 1)
-                lab.gantry.move_to(x, y, z)
-                wait_for(lambda x=x, y=y: (d := lab.state("camera").data)["at_rest"] and d["measured"] is not None
-                         and d["commanded"][:2] == [x, y], 10, "a measurement at rest")
+                measured_at_rest(lab, x, y, z)
                 time.sleep(0.15)  # a fresh frame or two at rest
                 measured = lab.state("camera").data["measured"]
                 true_xy = lab.call("bench", "truth")["position"][:2]

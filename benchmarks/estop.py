@@ -15,7 +15,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
 
 from rainbot.up import free_port
-from tests.conftest import Procs, wait_for
+from tests.conftest import Procs, in_background, wait_for
 
 
 def main() -> int:
@@ -49,10 +48,7 @@ def main() -> int:
             wait_for(lambda: set(names) <= lab.alive(), 20, "actuators")
             lat = []
             for _ in range(a.trials):
-                ths = [threading.Thread(target=lambda n=n: _quiet(lambda: lab.call(n, "spin", seconds=30.0)))
-                       for n in names]
-                for t in ths:
-                    t.start()
+                ths = [in_background(lambda n=n: lab.call(n, "spin", seconds=30.0)) for n in names]
                 wait_for(lambda: all(lab.state(n).busy for n in names), 10, "busy")
                 t0 = time.perf_counter()
                 res = lab.estop()
@@ -129,13 +125,6 @@ def relay_all_off(trials: int, tmp: Path) -> None:
               f"p99 {done[min(len(done) - 1, int(0.99 * len(done)))]:.1f} ms, max {done[-1]:.1f} ms (goal <= 100 ms)")
     finally:
         procs.stop_all()
-
-
-def _quiet(fn):
-    try:
-        fn()
-    except Exception:
-        pass
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ import argparse
 import math
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -43,7 +42,7 @@ from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.shared.errors import EStopped
 
 from rainbot.up import free_port, port_open
-from tests.conftest import Procs, wait_for
+from tests.conftest import Procs, start_long_move, wait_for
 
 SCALE = 20.0
 
@@ -85,10 +84,8 @@ def estop_trials(driver: str, trials: int, tmp: Path, scale: float = SCALE) -> d
             out["rate"] = _state_rate(lab)
             out["smooth"] = _smoothness(lab, cfg)
             for i in range(trials):
-                lab.gantry.home()  # at (0, 0, 505): the move below takes 30 s of simulated time
-                th = threading.Thread(target=_quiet, args=(lambda: lab.gantry.move_to(420, 420, 500, speed=20.0),))
-                th.start()
-                wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
+                # From home (0, 0, 505): the move takes 30 s of simulated time.
+                th = start_long_move(lab, 20.0, expected=(EStopped,))
                 t0 = time.perf_counter()
                 res = lab.estop()
                 out["rtt"].append((time.perf_counter() - t0) * 1000)
@@ -131,13 +128,6 @@ def _smoothness(lab: Lab, cfg) -> tuple[float, float]:
     lab.gantry.move_to(420, 420, 500, speed=50.0, direct=True)
     ratio = (time.perf_counter() - t0) * SimConfig.of(cfg).time_scale / mv.duration
     return ratio, mv.duration, lab.call("bench", "truth")["printer_late_pieces"] - late0
-
-
-def _quiet(fn) -> None:
-    try:
-        fn()
-    except EStopped:
-        pass
 
 
 def _pct(xs: list[float], q: float) -> float:

@@ -17,7 +17,6 @@ import os
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
 
 from rainbot.up import Supervisor, free_port, simulated_bench
+from tests.conftest import in_background
 
 SERVICES = {"gantry", "pipette", "sensor", "bench"}
 
@@ -45,17 +45,9 @@ def until(cond, timeout: float, what: str) -> float:
     raise TimeoutError(what)
 
 
-def _quiet(fn) -> None:
-    try:
-        fn()
-    except Exception:
-        pass
-
-
 def kill_gantry(sup: Supervisor, lab: Lab) -> tuple[float, float]:
     lab.gantry.home()
-    th = threading.Thread(target=lambda: _quiet(lambda: lab.gantry.move_to(420, 420, 500, speed=5.0)), daemon=True)
-    th.start()
+    th = in_background(lambda: lab.gantry.move_to(420, 420, 500, speed=5.0))
     until(lambda: lab.state("gantry").data["moving"], 5, "moving")
     child = next(c for c in sup.children if c.name == "gantry")
     old = child.proc

@@ -11,11 +11,12 @@
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -23,10 +24,6 @@ from tests.conftest import wait_for
 from tests.support.netns import Lan, connect, secured_bench, why_not
 
 DEVICES = ("gantry", "pipette")
-
-
-def pct(xs: list[float], q: float) -> float:
-    return statistics.quantiles(xs, n=100, method="inclusive")[q - 1] if len(xs) > 1 else xs[0]
 
 
 def main() -> int:
@@ -49,8 +46,8 @@ def main() -> int:
             lat.append(max(r["latency_ms"][d] for d in DEVICES) if r["ok"] else float("inf"))
             for d in DEVICES:
                 op.ask("call", service=d, verb="reset")
-        print(f"e-stop remote -> TLS router -> last ack on pi, {a.trials} trials: p50 {pct(lat, 50):.2f} ms, "
-              f"p99 {pct(lat, 99):.2f} ms, max {max(lat):.2f} ms")
+        print(f"e-stop remote -> TLS router -> last ack on pi, {a.trials} trials: p50 {np.percentile(lat, 50):.2f} ms, "
+              f"p99 {np.percentile(lat, 99):.2f} ms, max {max(lat):.2f} ms")
 
 
         driver = connect(net, "lab", b.sec / "as-operator.toml", "driver")
@@ -75,8 +72,8 @@ def main() -> int:
             for d in DEVICES:
                 op.ask("call", service=d, verb="reset")
         ms = [x * 1000 for x in dm]
-        print(f"dead-man ({a.deadman:g} s): pi's link cut -> printer M112, {a.cuts} cuts: p50 {pct(ms, 50):.0f} ms, "
-              f"max {max(ms):.0f} ms (goal <= {a.deadman * 1000 + 100:.0f} ms)")
+        print(f"dead-man ({a.deadman:g} s): pi's link cut -> printer M112, {a.cuts} cuts: "
+              f"p50 {np.percentile(ms, 50):.0f} ms, max {max(ms):.0f} ms (goal <= {a.deadman * 1000 + 100:.0f} ms)")
     finally:
         net.close()
     return 0

@@ -196,14 +196,20 @@ class Lab:
 
     def estop(self, timeout: float = 1.0) -> EStopResult:
         """Fan-out e-stop to every service's e-stop queryable; reports who did not confirm."""
-        return self._estop(self.keys.all_estops, timeout)[self.config.cell]
+        res = self._acks(self.keys.all_estops, timeout).get(self.config.cell, EStopResult())
+        self._judge(res)
+        return res
 
     def estop_all_cells(self, timeout: float = 1.0) -> dict[str, EStopResult]:
         """One e-stop query to every service of every cell on the network; what each cell confirmed."""
-        return self._estop(ALL_CELLS_ESTOPS, timeout)
+        results = self._acks(ALL_CELLS_ESTOPS, timeout)
+        for cell in self.cells():  # asked after the stop went out: nothing delays it
+            self.for_cell(cell)._judge(results.setdefault(cell, EStopResult()))
+        return results
 
-    def _estop(self, selector: str, timeout: float) -> dict[str, EStopResult]:
-        results: dict[str, EStopResult] = {self.config.cell: EStopResult()}
+    def _acks(self, selector: str, timeout: float) -> dict[str, EStopResult]:
+        """One e-stop query on `selector`: the acks, grouped by the cell their keys name."""
+        results: dict[str, EStopResult] = {}
         cmd = m.Command()
         t0 = time.perf_counter()
         replies = self.session.get(
@@ -224,9 +230,6 @@ class Lab:
             res = results.setdefault(str(reply.ok.key_expr).split("/")[1], EStopResult())
             res.acks[ack.service] = ack
             res.latency_ms[ack.service] = (time.perf_counter() - t0) * 1000
-        cells = [self.config.cell] if selector == self.keys.all_estops else self.cells()
-        for cell in cells:
-            self.for_cell(cell)._judge(results.setdefault(cell, EStopResult()))
         return results
 
     def _judge(self, res: EStopResult) -> None:

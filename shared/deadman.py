@@ -84,10 +84,6 @@ class Deadman:
     def undeclare(self) -> None:
         self._sub.undeclare()
 
-    def leases(self) -> list[m.Lease]:
-        with self._lock:
-            return [h.lease for h in self._held.values()]
-
     def _on_lease(self, sample: zenoh.Sample) -> None:
         try:
             lease = m.decode(sample.payload.to_bytes(), m.Lease, str(sample.encoding))

@@ -117,7 +117,6 @@ class Service:
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._reconnecting = False
-        self.deadman: Deadman | None = None
         self.commands: dict[str, CommandSpec] = {}
         for klass in reversed(type(self).__mro__):
             for attr in vars(klass).values():
@@ -227,9 +226,8 @@ class Service:
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.state(self.name), self._on_state_query))
         if self.actuator:
-            self.deadman = Deadman(s, self.keys, via_router=self.config.zenoh.mode == "client",
-                                   busy=lambda: self.busy, trip=self.trip, stop=self._stop)
-            self._declared.append(self.deadman)
+            self._declared.append(Deadman(s, self.keys, via_router=self.config.zenoh.mode == "client",
+                                          busy=lambda: self.busy, trip=self.trip, stop=self._stop))
         for target, nm in ((self._motion_worker, "motion"), (self._state_loop, "state"), (self._monitor, "monitor")):
             t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
             t.start()
@@ -321,12 +319,16 @@ class Service:
         if self.estopped:
             return
         halt_ms = self._halt_and_latch()
-        self.latched_why = why
         log.warning("%s: %s", self.name, why)
-        if self.latch_file is not None:
-            self.latch_file.latch(why)
+        self._record_latch(why)
         self.ask_publish()
         self.emit("deadman", {"why": why, "halt_ms": halt_ms})
+
+    def _record_latch(self, why: str) -> None:
+        """Say why the latch is set, in the state and in the latch file that outlives a crash."""
+        self.latched_why = why
+        if self.latch_file is not None:
+            self.latch_file.latch(why)
 
     def _on_estop(self, query: zenoh.Query) -> None:
         halt_ms = self._halt_and_latch()
@@ -338,10 +340,8 @@ class Service:
             pass  # a stop is a stop, whatever came with it
         ack = m.EStopAck(service=self.name, op=op, latched=self.estopped, halt_ms=halt_ms)
         query.reply(self.keys.estop(self.name), m.encode(ack, enc), encoding=enc)
-        if self.actuator:
-            self.latched_why = f"e-stop (op {op})"
-            if self.latch_file is not None:  # after the ack: the fsync must not delay it
-                self.latch_file.latch(self.latched_why)
+        if self.actuator:  # after the ack: the latch file's fsync must not delay it
+            self._record_latch(f"e-stop (op {op})")
         self.ask_publish()
         self.emit("estop", {"halt_ms": halt_ms}, op=op)
 
@@ -465,9 +465,7 @@ class Service:
         if self.actuator:
             self._latched.set()
             self._abort.set()
-            self.latched_why = "the device link was lost"
-            if self.latch_file is not None:
-                self.latch_file.latch(self.latched_why)
+            self._record_latch("the device link was lost")
         self.emit("fault", {"kind": "link_lost", "message": exc.message})
         self.publish_state()
         threading.Thread(target=self._reconnect, name=f"{self.name}-reconnect", daemon=True).start()

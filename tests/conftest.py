@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -49,6 +50,33 @@ def dead_man_tripped(lab, services: tuple[str, ...], timeout: float = 10.0) -> N
     for s in services:
         why = lab.state(s).latched_why or ""
         assert why.startswith("dead-man: the run's driver (run,") and "went silent" in why, (s, why)
+
+
+def in_background(fn: Callable[[], object], *expected: type[BaseException]) -> threading.Thread:
+    """Run `fn`, a long command an e-stop, a kill or a cut link will end, on a started daemon thread; the
+    errors it is expected to end with (default: any) are swallowed."""
+
+    swallowed = expected or (Exception,)
+
+    def run() -> None:
+        try:
+            fn()
+        except swallowed:
+            pass
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def start_long_move(lab, speed: float, to: tuple[float, float, float] = (420.0, 420.0, 500.0),
+                    timeout: float = 5.0, expected: tuple[type[BaseException], ...] = ()) -> threading.Thread:
+    """Home, then a corner-to-corner move in the background (for a stop to cut short); returns its thread
+    once the gantry reports moving."""
+    lab.gantry.home()
+    th = in_background(lambda: lab.gantry.move_to(*to, speed=speed), *expected)
+    wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], timeout, "the gantry moving")
+    return th
 
 
 class Procs:

@@ -43,7 +43,7 @@ def _calibrate(path, *extra: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
 
 
-def _at_rest(lab, x: float, y: float, z: float) -> dict:
+def measured_at_rest(lab, x: float, y: float, z: float) -> dict:
     """The camera's state once it has measured the carriage at rest at (x, y, z)."""
     lab.gantry.move_to(x, y, z)
 
@@ -57,17 +57,13 @@ def _at_rest(lab, x: float, y: float, z: float) -> dict:
 
 def _true_homography(cfg) -> np.ndarray:
     """The simulated camera's own image -> deck-plane map (its pose and lens as the simulator has them)."""
-    import cv2
     from rainbot.services.bench.camera_sim import look_down
     from rainbot.services.bench.config import SimConfig
     from rainbot.services.camera.config import CameraConfig
-    from rainbot.services.camera.geometry import camera_matrix
+    from rainbot.services.camera.geometry import deck_map
 
     sim = SimConfig.of(cfg)
-    rvec, t = look_down(sim.camera_at, sim.camera_tilt_deg)
-    r, _ = cv2.Rodrigues(rvec)
-    h = np.linalg.inv(camera_matrix(CameraConfig.of(cfg).lens) @ np.column_stack([r[:, 0], r[:, 1], t]))
-    return h / h[2, 2]
+    return deck_map(CameraConfig.of(cfg).lens, *look_down(sim.camera_at, sim.camera_tilt_deg))[0]
 
 
 @pytest.mark.slow
@@ -93,7 +89,7 @@ def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_com
 
     errors = []
     for x, y, z in ((100.0, 150.0, 250.0), (320.0, 300.0, 150.0), (60.0, 380.0, 50.0)):
-        d = _at_rest(lab, x, y, z)
+        d = measured_at_rest(lab, x, y, z)
         true_xy = lab.call("bench", "truth")["position"][:2]
         errors.append(float(np.hypot(d["measured"][0] - true_xy[0], d["measured"][1] - true_xy[1])))
         assert d["residual_mm"] < 1.0, d  # measured against commanded

@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import signal
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -18,7 +17,7 @@ from rainbot.shared.errors import EStopped, Refused
 
 from rainbot.up import free_port, port_open
 
-from .conftest import wait_for
+from .conftest import start_long_move, wait_for
 from .test_campaign import _campaign_file
 from .test_pipette_bench import start_bench
 
@@ -109,10 +108,7 @@ def test_estop_from_the_page_latches_every_actuator_and_reset_then_needs_a_home(
     wait_for(lambda: "ready" in row(browser, "gantry") and "ready" in row(browser, "pipette"), 15, "services shown")
     events: list[dict] = []
     lab.subscribe("rainbot/bench/console/event", lambda _k, d: events.append(d))
-    lab.gantry.home()
-    mover = threading.Thread(target=lambda: _quiet(lambda: lab.gantry.move_to(400, 400, 450, speed=20)), daemon=True)
-    mover.start()
-    wait_for(lambda: lab.state("gantry").data["moving"], 10, "the gantry moving")
+    start_long_move(lab, 20, (400, 400, 450), timeout=10)
     from selenium.webdriver.common.action_chains import ActionChains
 
     ActionChains(browser).click(browser.find_element("id", "estop")).perform()
@@ -229,13 +225,6 @@ def test_the_page_shows_a_lost_gateway_within_3_s_and_recovers_the_full_state(pr
     browser.execute_script("ws.onclose = null; ws.close(); estop();")
     wait_for(lambda: "every actuator latched" in text_of(browser, "stopped"), 10, "the POSTed stop's acks")
     assert set(lab.latched()) == {"gantry", "pipette"}
-
-
-def _quiet(fn) -> None:
-    try:
-        fn()
-    except Exception:
-        pass
 
 
 @pytest.mark.slow

@@ -9,7 +9,6 @@ import os
 import signal
 import sys
 import textwrap
-import threading
 import time
 
 import pytest
@@ -17,7 +16,7 @@ from rainbot.shared.errors import EStopped, RainbotError
 
 from rainbot.up import free_port, port_open
 
-from .conftest import dead_man_tripped, wait_for
+from .conftest import dead_man_tripped, start_long_move, wait_for
 from .test_pipette_bench import start_bench
 
 DEADMAN_S = 0.5
@@ -90,10 +89,7 @@ def test_a_killed_driver_halts_and_latches_every_actuator_and_nothing_moves_afte
 @pytest.mark.slow
 def test_a_lost_router_stops_a_move_and_its_return_resumes_nothing(procs, bench):
     _path, lab, router = bench
-    lab.gantry.home()
-    mover = threading.Thread(target=lambda: _swallow(lambda: lab.gantry.move_to(420, 420, 500, speed=5)))
-    mover.start()
-    wait_for(lambda: lab.state("gantry").data["moving"], 10, "the gantry moving")
+    mover = start_long_move(lab, 5, timeout=10, expected=(RainbotError,))
     os.kill(router.pid, signal.SIGSTOP)  # silent, as a cut cable is: no FIN, no RST, just nothing
     time.sleep(DEADMAN_S + 1.0)
     os.kill(router.pid, signal.SIGCONT)
@@ -122,9 +118,3 @@ def test_a_released_lease_and_a_bad_one_trip_nothing(procs, bench):
     assert lab.latched() == []
     lab.gantry.move_to(100, 100, 400)  # still free to move
 
-
-def _swallow(fn) -> None:
-    try:
-        fn()
-    except RainbotError:
-        pass

@@ -7,14 +7,13 @@ from __future__ import annotations
 import json
 import os
 import time
-import tomllib
 
 import pytest
-import tomli_w
 
 from .conftest import wait_for
 from .support.netns import Lan, connect, secured_bench, why_not
 from .test_runner import _toml
+from .test_secure import REFUSED, role_variant
 
 pytestmark = pytest.mark.slow
 
@@ -34,13 +33,6 @@ def lan(tmp_path_factory):
         net.close()
 
 
-def _variant(lan, role: str, name: str, change) -> str:
-    data = tomllib.loads((lan.sec / f"as-{role}.toml").read_text())
-    change(data["zenoh"])
-    (lan.sec / name).write_text(tomli_w.dumps(data))
-    return str(lan.sec / name)
-
-
 def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
     refused = lan.viewer.ask("call", service="gantry", verb="home")["error"]
     assert refused["type"] == "Refused" and "may read and e-stop, not command" in refused["message"]
@@ -48,17 +40,9 @@ def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
     assert lan.viewer.ask("state", service="gantry")["state"]["data"]["homed_axes"] == ""  # nothing happened
     assert "error" not in lan.op.ask("call", service="gantry", verb="describe")  # an operator commands
 
-    def wrong_password(z):
-        z["password"] = "guess"
-
-    def no_ca(z):
-        z.pop("tls")
-
-    def plain_tcp(z):
-        z["connect"] = [z["connect"][0].replace("tls/", "tcp/")]
-
-    for change in (wrong_password, no_ca, plain_tcp):
-        client = lan.net.client("remote", _variant(lan, "operator", f"{change.__name__}.toml", change), change.__name__)
+    for change in REFUSED:
+        client = lan.net.client("remote", role_variant(lan.sec, "operator", f"{change.__name__}.toml", change),
+                                change.__name__)
         assert client.ready["error"]["type"] == "NotAlive", (change.__name__, client.ready)
 
     # A device cannot speak for another: the pipette's user puts a gantry state; nobody hears it.

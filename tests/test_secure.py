@@ -8,8 +8,11 @@ import stat
 import subprocess
 import sys
 import tomllib
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
+import tomli_w
 from rainbot.shared.config import load_config
 from rainbot.shared.errors import NotAlive
 
@@ -18,6 +21,30 @@ from rainbot.up import free_port, port_open
 from .conftest import needs_tool, wait_for
 
 pytestmark = needs_tool("openssl", "openssl")
+
+
+def role_variant(sec: Path, role: str, name: str, change: Callable[[dict], None]) -> Path:
+    """A copy of a role's config with its [zenoh] table changed, as someone trying their luck would."""
+    data = tomllib.loads((sec / f"as-{role}.toml").read_text())
+    change(data["zenoh"])
+    (sec / name).write_text(tomli_w.dumps(data))
+    return sec / name
+
+
+def wrong_password(z: dict) -> None:
+    z["password"] = "guess"
+
+
+def no_ca(z: dict) -> None:
+    z.pop("tls")
+
+
+def plain_tcp(z: dict) -> None:
+    """The router's own address and port, in plain TCP."""
+    z["connect"] = [z["connect"][0].replace("tls/", "tcp/").replace("/localhost:", "/127.0.0.1:")]
+
+
+REFUSED = (wrong_password, no_ca, plain_tcp)  # each must be refused by the router
 
 
 def _svc(*args: str) -> subprocess.CompletedProcess:
@@ -51,23 +78,9 @@ def test_the_tls_router_admits_its_users_only(procs, tmp_path):
     wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the TLS router")
     with Lab.connect(sec / "as-operator.toml") as lab:  # TLS to localhost, checked against the CA, as operator
         assert lab.alive() == set()
-    bad = sec / "wrong.toml"
-    text = (sec / "as-viewer.toml").read_text()
-    bad.write_text(text.replace(f'password = "{users["viewer"]}"', 'password = "guess"'))
-    with pytest.raises(NotAlive):
-        Lab.connect(bad)
-    no_ca = tomllib.loads(text)
-    no_ca["zenoh"].pop("tls")
-    import tomli_w
-
-    (sec / "no-ca.toml").write_text(tomli_w.dumps(no_ca))
-    with pytest.raises(NotAlive):
-        Lab.connect(sec / "no-ca.toml")
-    plain = tomllib.loads(text)
-    plain["zenoh"]["connect"] = [f"tcp/127.0.0.1:{port}"]
-    (sec / "plain.toml").write_text(tomli_w.dumps(plain))
-    with pytest.raises(NotAlive):
-        Lab.connect(sec / "plain.toml")
+    for change in REFUSED:
+        with pytest.raises(NotAlive):
+            Lab.connect(role_variant(sec, "viewer", f"{change.__name__}.toml", change))
 
 
 @pytest.mark.slow
@@ -115,7 +128,6 @@ def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_p
 def test_mutual_tls_asks_each_role_for_its_certificate_and_its_password(procs, tmp_path):
     """`--mtls`: a certificate per role (common name = role); the router admits a client with a certificate of
     its CA only, and its rules know a role by its user name AND its certificate's common name."""
-    import tomli_w
     from rainbot.lab import Lab
 
     bench = tmp_path / "bench.toml"
@@ -131,15 +143,15 @@ def test_mutual_tls_asks_each_role_for_its_certificate_and_its_password(procs, t
     procs.rainbot("router", "--secure", str(sec), name="router")
     wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the mTLS router")
 
-    def variant(name: str, cert_of: str | None) -> str:
-        data = tomllib.loads((sec / "as-operator.toml").read_text())
-        if cert_of is None:
-            del data["zenoh"]["tls"]["connect_certificate"], data["zenoh"]["tls"]["connect_private_key"]
-        else:
-            data["zenoh"]["tls"].update(connect_certificate=str(sec / f"{cert_of}.crt"),
-                                        connect_private_key=str(sec / f"{cert_of}.key"))
-        (sec / name).write_text(tomli_w.dumps(data))
-        return str(sec / name)
+    def variant(name: str, cert_of: str | None) -> Path:
+        def change(z: dict) -> None:
+            if cert_of is None:
+                del z["tls"]["connect_certificate"], z["tls"]["connect_private_key"]
+            else:
+                z["tls"].update(connect_certificate=str(sec / f"{cert_of}.crt"),
+                                connect_private_key=str(sec / f"{cert_of}.key"))
+
+        return role_variant(sec, "operator", name, change)
 
     with pytest.raises(NotAlive):  # no client certificate: the TLS handshake is refused
         Lab.connect(variant("no-cert.toml", None))

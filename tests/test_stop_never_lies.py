@@ -8,13 +8,12 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 from rainbot.shared.errors import EStopped, Refused
 
-from .conftest import TRACK_REL, VOL_REL, wait_for
+from .conftest import TRACK_REL, VOL_REL, start_long_move, wait_for
 from .test_pipette_bench import start_bench
 
 
@@ -90,15 +89,6 @@ def supervised(tmp_path):
         yield bench
 
 
-def _start_long_move(lab, speed: float) -> threading.Thread:
-    """Home, then a corner-to-corner move in the background; returns once the gantry reports moving."""
-    lab.gantry.home()
-    th = threading.Thread(target=lambda: _quiet(lambda: lab.gantry.move_to(420, 420, 500, speed=speed)))
-    th.start()
-    wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
-    return th
-
-
 def _events(sup, name: str, kind: str) -> list:
     return [e for e in sup.events if e.name == name and e.kind == kind]
 
@@ -106,7 +96,7 @@ def _events(sup, name: str, kind: str) -> list:
 @pytest.mark.slow
 def test_a_killed_gantry_leaves_no_printer_moving_and_comes_back_latched(supervised):
     sup, lab, _path = supervised
-    th = _start_long_move(lab, speed=5.0)
+    th = start_long_move(lab, speed=5.0)
     gantry = next(c for c in sup.children if c.name == "gantry")
     t_kill = time.monotonic()
     gantry.proc.kill()
@@ -161,7 +151,7 @@ def test_a_crashed_router_is_restarted_and_every_service_reconnects(supervised):
 @pytest.mark.slow
 def test_an_unplugged_printer_and_relay_board_fault_are_made_safe_and_need_a_reset(supervised):
     _sup, lab, _ = supervised
-    th = _start_long_move(lab, speed=20.0)
+    th = start_long_move(lab, speed=20.0)
     lab.call("bench", "inject", unplug="klipper", unplug_s=1.5)
     wait_for(lambda: (st := lab.state("gantry")).estopped and "link" in (st.fault or ""), 5, "link lost")
     wait_for(lambda: "back" in (lab.state("gantry").fault or ""), 15, "reconnected")
@@ -178,13 +168,6 @@ def test_an_unplugged_printer_and_relay_board_fault_are_made_safe_and_need_a_res
     wait_for(lambda: "back" in (lab.state("pipette").fault or ""), 15, "relay board back")
     lab.reset("pipette")
     lab.pipette.stir("off")
-
-
-def _quiet(fn) -> None:
-    try:
-        fn()
-    except Exception:
-        pass
 
 
 def _toml(steps: list[dict]) -> str:

@@ -88,6 +88,15 @@ def locate(cal: Calibration, px: np.ndarray, z: float) -> np.ndarray:
     return c[:2] + (p0 - c[:2]) * (c[2] - z) / c[2]
 
 
+def deck_map(lens: Lens, rvec: np.ndarray, tvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For a camera at pose (rvec, tvec), world -> camera: the deck plane's homography (undistorted image ->
+    X/Y at Z = 0) and the camera's centre in printer coordinates."""
+    r, _ = cv2.Rodrigues(rvec)
+    t = np.asarray(tvec, dtype=np.float64).ravel()
+    h = np.linalg.inv(camera_matrix(lens) @ np.column_stack([r[:, 0], r[:, 1], t]))
+    return h / h[2, 2], -r.T @ t
+
+
 def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, lens: Lens) -> Calibration:
     """The calibration from the deck markers seen (undistorted corners); at least four are needed."""
     known = {m.id: m for m in markers}
@@ -102,12 +111,7 @@ def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, l
     ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         raise DeviceError("calibration: the camera's pose could not be solved from the deck markers", code="pose")
-    r, _ = cv2.Rodrigues(rvec)
-    t = tvec.ravel()
-    plane_to_img = k @ np.column_stack([r[:, 0], r[:, 1], t])
-    h = np.linalg.inv(plane_to_img)
-    h /= h[2, 2]
-    cam = -r.T @ t
+    h, cam = deck_map(lens, rvec, tvec)
     if cam[2] <= 0:
         raise DeviceError("calibration: the solved camera is below the deck (markers misplaced?)", code="pose")
     cal = Calibration(homography=h.tolist(), camera_mm=(float(cam[0]), float(cam[1]), float(cam[2])),

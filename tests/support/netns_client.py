@@ -11,13 +11,14 @@ from __future__ import annotations
 import json
 import os
 import sys
-import threading
 import time
 from typing import Any
 
 from rainbot.lab import Lab
 from rainbot.shared.deadman import LeaseHolder
 from rainbot.shared.errors import RainbotError
+
+from ..conftest import in_background
 
 
 def _error(exc: BaseException) -> dict[str, Any]:
@@ -32,8 +33,7 @@ def answer(lab: Lab, req: dict[str, Any], seen: dict[str, list], held: dict[str,
         st = lab.state(req["service"])
         return {"state": None if st is None else st.model_dump(mode="json")}
     if act == "call" and req.get("background"):  # a long command, while this client does other things
-        threading.Thread(target=_quiet, args=(lambda: answer(lab, {**req, "background": False}, seen, held),),
-                         daemon=True).start()
+        in_background(lambda: answer(lab, {**req, "background": False}, seen, held), RainbotError)
         return {"started": True}
     if act == "call":
         timeout = req.get("timeout", 30.0)
@@ -64,12 +64,6 @@ def answer(lab: Lab, req: dict[str, Any], seen: dict[str, list], held: dict[str,
         return {"released": True}
     raise ValueError(f"unknown action {act!r}")
 
-
-def _quiet(fn) -> None:
-    try:
-        fn()
-    except RainbotError:
-        pass
 
 
 def main() -> int:
