@@ -197,6 +197,11 @@ class Engine(Service):
         if not self.wait_for_operator("waiting", message):
             raise Aborted
 
+    def request_abort(self) -> None:
+        """Stop at the next unit boundary (a coordinator's say: a fleet campaign giving up a cell)."""
+        self._abort_req.set()
+        self._go.set()
+
     def abort_requested(self) -> bool:
         """For a plan that waits between units (an approval): has the operator aborted?"""
         return self._abort_req.is_set() or self._stop.is_set()

@@ -338,7 +338,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False) -> list[BenchConfig]:
     """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
-    error (+-2 % steps) and LED shift (+-3 nm steps): cells that are not identical, as real ones are not."""
+    error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
+    cells that are not identical, as real ones are not."""
     from .services.bench.simconfig import sim_config
 
     if cells == 1:
@@ -351,6 +352,7 @@ def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = Fa
         step = (1 if i % 2 else -1) * ((i + 1) // 2)
         sim.plunger_speed_error = round(0.02 * step, 4)
         sim.led_shift_nm = 3.0 * step
+        sim.stock_error = {"red": round(0.03 * step, 4), "blue": round(-0.03 * step, 4)} if step else {}
         out.append(cfg)
     return out
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Annotated, ClassVar
 
 from pydantic import Field
 
 from ...shared.config import Section
+from ...shared.vocab import DyeName
 
 
 class SimConfig(Section):
@@ -22,6 +23,8 @@ class SimConfig(Section):
     tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)
     led_shift_nm: float = Field(0.0, ge=-30, le=30)  # this bench's LED spectrum shifted (another LED batch)
+    # This bench's dye stocks vs their labels (its own bottles): dye -> fraction, e.g. {red = 0.03}.
+    stock_error: dict[DyeName, Annotated[float, Field(gt=-0.5, lt=0.5)]] = Field(default_factory=dict)
     # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
     printer_cfg: str | None = None
     power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)

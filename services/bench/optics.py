@@ -63,6 +63,7 @@ class Optics:
     spec: OpticsSpec
     absorb: dict[str, np.ndarray] = field(default_factory=dict)
     led: np.ndarray = field(default_factory=lambda: np.zeros_like(WL))
+    strength: dict[str, float] = field(default_factory=dict)  # dye -> this bench's bottle vs its label (1.03)
 
     def __post_init__(self) -> None:
         for name, d in self.spec.dyes.items():
@@ -77,7 +78,7 @@ class Optics:
             for liq, vol in contents.items():
                 dye, stock = dyes.get(liq, ("water", 0.0))
                 if dye in self.absorb:
-                    a = a + self.absorb[dye] * stock * vol / total
+                    a = a + self.absorb[dye] * stock * self.strength.get(dye, 1.0) * vol / total
         return 10.0 ** (-self.spec.path_cm * a)
 
     def channel_signal(self, transmission: np.ndarray, responses: np.ndarray) -> np.ndarray:

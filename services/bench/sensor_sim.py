@@ -127,7 +127,7 @@ def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
     if sim.led_shift_nm:  # benches differ: this one's LED peaks elsewhere
         bands = [b.model_copy(update={"center": b.center + sim.led_shift_nm}) for b in spec.led.bands]
         spec = spec.model_copy(update={"led": spec.led.model_copy(update={"bands": bands})})
-    optics = Optics(spec)
+    optics = Optics(spec, strength={dye: 1.0 + err for dye, err in sim.stock_error.items()})
     run = config.path(sim.run_dir)
     out: dict[str, Any] = {}
     if sensors.as7341_port:

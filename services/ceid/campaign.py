@@ -17,24 +17,25 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from ...lab import vessel
 from ...lab.engine import Document, Engine, Unit
 from ...shared import messages as m
-from ...shared.deck import Well
-from ...shared.errors import BadInput, Refused
+from ...shared.errors import BadInput
 from ...shared.model import Model, read_toml, validate
 from ...shared.vocab import SensorName
 from .objectives import spectral_distance
 from .optimiser import WAVELENGTHS, Observation, Optimiser
+from .preparation import Preparation
 from .space import Space
 
 UNIT_UL = 100.0
-BLANK_UL = 1300.0  # water for the blank: the largest formulation's volume
 
 
 class CampaignSpec(Model):
     target_formulation: list[int] | None = Field(None, description="prepare and measure this first")
     target_spectrum: list[float] | None = None
+    # A fleet campaign's common reference, measured on every cell to correct each one's bias (bias.py);
+    # default: the target formulation.
+    reference: list[int] | None = None
     space: str | None = None  # default: the published space
     liquids: list[str] = Field(default_factory=lambda: ["red", "yellow", "blue", "water"])
     unit_ul: float = Field(UNIT_UL, gt=0)
@@ -65,6 +66,11 @@ class CampaignSpec(Model):
     def _one_target(self) -> CampaignSpec:
         if (self.target_formulation is None) == (self.target_spectrum is None):
             raise ValueError("give exactly one of target_formulation or target_spectrum")
+        for name in ("target_formulation", "reference"):
+            units = getattr(self, name)
+            if units is not None and (len(units) != len(self.liquids) or min(units) < 0):
+                raise ValueError(f"{name}: {len(self.liquids)} non-negative unit counts, one per liquid "
+                                 f"({', '.join(self.liquids)})")
         return self
 
 
@@ -79,6 +85,51 @@ class Trial:
     value: float
     best: float
     spectrum: list[float]
+    cell: str | None = None  # which cell measured it (a fleet campaign)
+
+
+def stop_reason(spec: CampaignSpec, opt: Optimiser) -> str | None:
+    """Why a campaign may stop before its budget, or None."""
+    if not opt.history:
+        return None
+    best = min(o.value for o in opt.history)
+    if spec.stop_at is not None and best <= spec.stop_at:
+        return f"the best distance {best:.4f} is within stop_at {spec.stop_at:g}"
+    if spec.stop_noise is not None:
+        gain = opt.optimistic_gain()
+        if gain is not None and gain <= spec.stop_noise:
+            return (f"no candidate left may beat the best ({best:.4f}) by more than the noise "
+                    f"{spec.stop_noise:g} (the model's optimistic bound: {max(gain, 0.0):.4f} better)")
+    return None
+
+
+def write_results(out: Path, space: Space, objective: str, trials: list[Trial]) -> tuple[Path, Path | None]:
+    """trajectory.csv (with the measuring cell, in a fleet) and best_so_far.png (when matplotlib is here)."""
+    fleet = any(t.cell for t in trials)
+    csv_path = out / "trajectory.csv"
+    with csv_path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["trial", *space.names, "value", "best_so_far", *(["cell"] if fleet else [])])
+        for t in trials:
+            w.writerow([t.trial, *t.candidate, f"{t.value:.6f}", f"{t.best:.6f}", *([t.cell] if fleet else [])])
+    png = out / "best_so_far.png"
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return csv_path, None
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([t.trial for t in trials], [t.value for t in trials], "o", alpha=0.5, label="trial")
+    ax.step([t.trial for t in trials], [t.best for t in trials], where="post", label="best so far")
+    ax.set_xlabel("experiment")
+    ax.set_ylabel(f"{objective} distance to target")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return csv_path, png
 
 
 class CampaignPlan:
@@ -95,18 +146,11 @@ class CampaignPlan:
         self.engine: Engine | None = None
         self.target: list[float] | None = spec.target_spectrum
         self.stopped_early: str | None = None  # why the campaign ended before its budget
-        self._used_wells: set[str] = set()
-        self.wavelengths: list[float] = list(WAVELENGTHS)  # replaced by the sensor's, once it has measured
-        if spec.prepare == "wells":
-            deck = lab.deck
-            if deck.spec.carriage_sensor is None:
-                raise BadInput("prepare: 'wells' needs a carriage-mounted sensor to read each well (the deck has "
-                               "no carriage_sensor)", field="prepare")
-            deck.well(spec.plate)  # names the plate or raises
+        self.prep = Preparation(lab, spec)
 
     # ----------------------------------------------------------------- the plan protocol
     def bind(self, engine: Engine) -> None:
-        self.engine = engine
+        self.engine = self.prep.engine = engine
 
     def header(self) -> Document:
         return {"campaign": self.spec.model_dump(mode="json")}
@@ -121,10 +165,10 @@ class CampaignPlan:
     def resume(self, records: list[Document]) -> None:
         """The optimiser, the target and the trials so far, from the log."""
         prior: list[Observation] = []
-        self._used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
+        self.prep.used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
         for r in records:
             if r["kind"] in ("references", "target") and "wavelengths" in r:
-                self.wavelengths = r["wavelengths"]
+                self.prep.wavelengths = r["wavelengths"]
             if r["kind"] == "target":
                 self.target = r["spectrum"]
             elif r["kind"] == "observation":
@@ -154,7 +198,7 @@ class CampaignPlan:
         self.lab.put(self.lab.keys.target(), m.Target(spectrum=list(self.target), wavelengths=list(self.wavelengths),
                                                       candidate=self.spec.target_formulation))
         while len(opt.history) < self.spec.budget:
-            self.stopped_early = self._stop_reason(opt)
+            self.stopped_early = stop_reason(self.spec, opt)
             if self.stopped_early:
                 self._record({"kind": "stopped_early", "reason": self.stopped_early, "trials": len(opt.history)})
                 self._say(f"stopped early after {len(opt.history)} experiments: {self.stopped_early}")
@@ -166,20 +210,6 @@ class CampaignPlan:
                 trial = len(opt.history) + 1
                 yield Unit(f"trial {trial}", "experiment", functools.partial(self._experiment, trial, cand))
 
-    def _stop_reason(self, opt: Optimiser) -> str | None:
-        """Why the campaign may stop before its budget, or None."""
-        if not opt.history:
-            return None
-        best = min(o.value for o in opt.history)
-        if self.spec.stop_at is not None and best <= self.spec.stop_at:
-            return f"the best distance {best:.4f} is within stop_at {self.spec.stop_at:g}"
-        if self.spec.stop_noise is not None:
-            gain = opt.optimistic_gain()
-            if gain is not None and gain <= self.spec.stop_noise:
-                return (f"no candidate left may beat the best ({best:.4f}) by more than the noise "
-                        f"{self.spec.stop_noise:g} (the model's optimistic bound: {max(gain, 0.0):.4f} better)")
-        return None
-
     # ----------------------------------------------------------------- bench steps
     def _say(self, text: str) -> None:
         if self.engine is not None:
@@ -189,59 +219,17 @@ class CampaignPlan:
         assert self.engine is not None
         self.engine.record(doc)
 
-    def _rinse(self) -> None:
-        vessel.rinse(self.lab, self.spec.vessel, self.spec.rinse_ul)
-
-    def _next_well(self) -> Well:
-        for w in self.lab.deck.wells[self.spec.plate].values():
-            if not w.contents and w.ref not in self._used_wells:
-                self._used_wells.add(w.ref)
-                return w
-        raise Refused(f"{self.spec.plate} has no empty well left for the next formulation", code="plate_full")
-
-    def _sensor_over(self, well: Well) -> None:
-        deck = self.lab.deck
-        cs = deck.spec.carriage_sensor
-        self.lab.gantry.move_to(well.x - cs.dx, well.y - cs.dy, deck.safe_z)
-
-    def _where(self) -> str:
-        """The vessel to prepare the next formulation in (rinsed, or a fresh well)."""
-        if self.spec.prepare == "wells":
-            return self._next_well().ref
-        self._rinse()
-        return self.spec.vessel
-
-    def _measure(self, where: str, mixed: bool) -> list[float]:
-        if self.spec.prepare == "wells":
-            if mixed:
-                self.engine.sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out (abortable)
-            self._sensor_over(self.lab.deck.well(where))
-        elif mixed:
-            self.lab.pipette.stir("seconds", self.spec.stir_s)
-        res = self.lab.sensor.measure(n=self.spec.readings, sensor=self.spec.sensor)
-        self.wavelengths = list(res["wavelengths"])  # the sensor's channels (8 for the AS7341, 3 for RGB)
-        return res["normalised"]
+    @property
+    def wavelengths(self) -> list[float]:
+        """The sensor's channels (the published ones until it has measured)."""
+        return self.prep.wavelengths or list(WAVELENGTHS)
 
     def prepare_and_measure(self, candidate: tuple[int, ...]) -> tuple[list[float], str]:
-        where = self._where()
-        for liquid, units in zip(self.spec.liquids, candidate, strict=True):
-            if units > 0:
-                self.lab.transfer(liquid, where, units * self.spec.unit_ul)
-        return self._measure(where, mixed=True), where
+        return self.prep.prepare_and_measure(candidate)
 
     def references(self) -> None:
-        """Dark and blank (clear water where formulations are made) before the first experiment."""
-        if self.spec.prepare == "wells":
-            where = self._next_well().ref
-            self.lab.transfer("water", where, BLANK_UL)
-            self._sensor_over(self.lab.deck.well(where))
-        else:
-            where = self.spec.vessel
-            vessel.drain(self.lab, where)
-            vessel.fill(self.lab, where, BLANK_UL)
-        self.lab.sensor.dark(n=self.spec.readings, sensor=self.spec.sensor)
-        blank = self.lab.sensor.blank(n=self.spec.readings, sensor=self.spec.sensor)
-        self.wavelengths = list(blank["wavelengths"])
+        """Dark and blank before the first experiment."""
+        where = self.prep.references()
         self._record({"kind": "references", "where": where, "wavelengths": self.wavelengths})
 
     def _prepare_target(self) -> None:
@@ -304,30 +292,7 @@ class CampaignPlan:
         return min(self.trials, key=lambda t: t.value)
 
     def write_results(self) -> tuple[Path, Path | None]:
-        csv_path = self.out / "trajectory.csv"
-        with csv_path.open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["trial", *self.space.names, "value", "best_so_far"])
-            for t in self.trials:
-                w.writerow([t.trial, *t.candidate, f"{t.value:.6f}", f"{t.best:.6f}"])
-        png = self.out / "best_so_far.png"
-        try:
-            import matplotlib
-
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-        except ImportError:
-            return csv_path, None
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot([t.trial for t in self.trials], [t.value for t in self.trials], "o", alpha=0.5, label="trial")
-        ax.step([t.trial for t in self.trials], [t.best for t in self.trials], where="post", label="best so far")
-        ax.set_xlabel("experiment")
-        ax.set_ylabel(f"{self.spec.objective} distance to target")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(png, dpi=120)
-        plt.close(fig)
-        return csv_path, png
+        return write_results(self.out, self.space, self.spec.objective, self.trials)
 
 
 HEADER = "trial  vR  vY  vB  vW   value    best"

@@ -30,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("campaign")
     c.add_argument("--out", default="campaign-out", help="output folder (log, CSV, PNG)")
     c.add_argument("--resume", help="campaign log to continue (observations kept, none repeated)")
+    c.add_argument("--cells", help="run across these cells, comma-separated (a fleet: each cell's config is the "
+                                   "one given, or CELL.toml or CELL/bench.toml beside its folder)")
     c.set_defaults(func=cmd_campaign)
 
     for verb, hlp in (("approve", "run the pending batch of an approve-mode campaign"),
@@ -70,6 +72,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
     spec = load_campaign(args.campaign)
     log_path = Path(args.resume) if args.resume else Path(args.out) / "campaign.jsonl"
+    if args.cells:
+        return cmd_fleet_campaign(args, spec, log_path)
     with Lab.connect(args.config) as lab:
         plan = CampaignPlan(lab, spec, args.out)
         if spec.mode == "approve":
@@ -91,6 +95,64 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         return 3
     best = plan.best
     print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
+    return 0
+
+
+def cell_configs(config: str | None, cells: str) -> list:  # -> list[BenchConfig]
+    """Each named cell's bench config: the one given (its cell), or CELL.toml / CELL/bench.toml beside it."""
+    from ...shared.config import load_config
+    from ...shared.errors import BadInput
+    from ...shared.keys import check_name
+
+    base = load_config(config)
+    names = [c.strip() for c in cells.split(",") if c.strip()]
+    if not names or len(set(names)) != len(names):
+        raise BadInput(f"--cells: {cells!r} must name distinct cells, comma-separated", field="cells")
+    here = Path(base.base_dir)
+    out = []
+    for name in names:
+        try:
+            check_name("cell", name)
+        except ValueError as exc:
+            raise BadInput(f"--cells: {exc}", field="cells") from None
+        if name == base.cell:
+            out.append(base)
+            continue
+        tried = [here / f"{name}.toml", here / name / "bench.toml", here.parent / name / "bench.toml"]
+        found = next((p for p in tried if p.is_file()), None)
+        if found is None:
+            raise BadInput(f"--cells: no config for cell {name!r} (looked for {', '.join(map(str, tried))})",
+                           field="cells")
+        cfg = load_config(found)
+        if cfg.cell != name:
+            raise BadInput(f"--cells: {found} is cell {cfg.cell!r}, not {name!r}", field="cells")
+        out.append(cfg)
+    return out
+
+
+def cmd_fleet_campaign(args: argparse.Namespace, spec, log_path: Path) -> int:
+    from ...lab import Lab
+    from .campaign import HEADER
+    from .fleet import FleetCampaign
+
+    labs = {cfg.cell: Lab.connect(cfg) for cfg in cell_configs(args.config, args.cells)}
+    try:
+        fleet = FleetCampaign(labs, spec, args.out, log_path)
+        print(HEADER + "  cell", flush=True)
+        state = fleet.run(resume=bool(args.resume))
+        csv_path, png = fleet.write_results() if fleet.trials else (None, None)
+    finally:
+        for lab in labs.values():
+            lab.close()
+    for cell, why in fleet.lost.items():
+        print(f"{cell}: given up ({why})", flush=True)
+    if state != "done":
+        print(f"campaign {state} after {len(fleet.trials)} observations; continue with: rainbot-svc ceid campaign "
+              f"{args.campaign} --cells {args.cells} --resume {log_path}", flush=True)
+        return 3
+    best = fleet.best
+    print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}, on {best.cell}); table {csv_path}; "
+          f"plot {png}")
     return 0
 
 

@@ -1,0 +1,384 @@
+"""One CEID campaign across several cells (benches on one Zenoh network): each candidate of a batch goes to
+an idle cell, the cells prepare and measure in parallel, observations come back as they complete.
+
+    coordinator (this thread)            cell workers (a thread and an engine each)
+    ask a batch -> queue ------------->  take a job, prepare, measure
+                 <---------------------  observation (corrected into the frame cell's terms), or
+                                         the cell lost: its job goes back to the front of the queue
+
+- Each cell runs its part on its own procedure engine (`rainbot/<cell>/run`: its state, pause and abort,
+  its dead-man lease, so a dead coordinator halts every cell), unattended: a failed unit ends that
+  cell's part. A cell that fails, is e-stopped or whose declared services leave the bus gets no more
+  work; its job is rerun by another cell. An observation arriving from a cell already given up is
+  logged as late and not used: every trial is observed exactly once.
+- Every cell measures its dark, blank and the common reference (bias.py); the first to finish is the
+  frame cell, whose reading of the target formulation is the target.
+- The campaign log (one, fsynced, under a lock) says which cell measured what; each cell's engine
+  keeps its own run log beside it. `--resume LOG` keeps every observation, reruns the trials that
+  were dispatched and never observed, and has every cell measure its references again.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from ...lab.engine import Document, Engine, Unit
+from ...shared import messages as m
+from ...shared.errors import BadInput, RainbotError
+from ...shared.jsonlog import JsonLog
+from .bias import Correction
+from .campaign import CampaignSpec, Trial, stop_reason, write_results
+from .objectives import spectral_distance
+from .optimiser import Observation, Optimiser
+from .preparation import Preparation
+from .space import Space
+
+JOIN_S = 30.0  # how long the end waits for a cell still finishing a command
+
+
+@dataclass(frozen=True)
+class Job:
+    trial: int
+    candidate: tuple[int, ...]
+
+
+class CellPlan:
+    """One cell's part, as a plan for its engine: references, the common reference, then jobs."""
+
+    def __init__(self, fleet: FleetCampaign, cell: str, lab: Any) -> None:
+        self.fleet, self.cell, self.lab = fleet, cell, lab
+        self.name = f"CEID campaign on {cell}"
+        self.prep = Preparation(lab, fleet.spec)
+        self.engine: Engine | None = None
+
+    def bind(self, engine: Engine) -> None:
+        self.engine = self.prep.engine = engine
+
+    def header(self) -> Document:
+        return {"fleet_log": str(self.fleet.log.path), "cell": self.cell}
+
+    def check_log(self, start: Document) -> None:
+        """Each start is a fresh run of the cell's part (the campaign log is what resumes)."""
+
+    def resume(self, records: list[Document]) -> None:
+        pass
+
+    def recovered(self, records: list[Document]) -> None:
+        pass
+
+    def size(self) -> int:
+        return self.fleet.spec.budget + 2
+
+    def units(self) -> Iterator[Unit]:
+        yield Unit("references", "references", self._references)
+        if self.fleet.reference is not None:
+            yield Unit("common reference", "reference", self._common_reference)
+        if self.fleet.must_prepare_target(self.cell):
+            yield Unit("target", "target", self._target)
+        assert self.engine is not None
+        while (job := self.fleet.next_job(self.cell, self.engine.abort_requested)) is not None:
+            yield Unit(f"trial {job.trial}", "experiment", functools.partial(self._experiment, job))
+
+    def _references(self) -> None:
+        where = self.prep.references()
+        self.fleet.record({"kind": "references", "cell": self.cell, "where": where,
+                           "wavelengths": self.prep.wavelengths})
+
+    def _common_reference(self) -> None:
+        assert self.fleet.reference is not None
+        spectrum, where = self.prep.prepare_and_measure(self.fleet.reference)
+        self.fleet.reference_measured(self.cell, spectrum, where, self.prep.wavelengths)
+
+    def _target(self) -> None:
+        assert self.fleet.spec.target_formulation is not None
+        spectrum, where = self.prep.prepare_and_measure(tuple(self.fleet.spec.target_formulation))
+        self.fleet.target_measured(self.cell, spectrum, where, self.prep.wavelengths)
+
+    def _experiment(self, job: Job) -> None:
+        spectrum, where = self.prep.prepare_and_measure(job.candidate)
+        self.fleet.observed(self.cell, job, spectrum, where)
+
+
+class FleetCampaign:
+    def __init__(self, labs: dict[str, Any], spec: CampaignSpec, out_dir: str | Path, log_path: str | Path,
+                 say: Callable[[str], None] = print) -> None:
+        if not labs:
+            raise BadInput("--cells: name at least one cell", field="cells")
+        if spec.mode == "approve":
+            raise BadInput("mode: 'approve' runs on one bench (a fleet campaign runs its batches unattended)",
+                           field="mode")
+        self.labs, self.spec, self.say = labs, spec, say
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.space = Space.load(spec.space)
+        self.log = JsonLog(log_path)
+        self.reference: tuple[int, ...] | None = (
+            tuple(spec.reference) if spec.reference is not None
+            else tuple(spec.target_formulation) if spec.target_formulation is not None else None)
+        self.opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init)
+        self.target: list[float] | None = spec.target_spectrum
+        self.wavelengths: list[float] | None = None
+        self.frame: tuple[str, list[float]] | None = None  # the frame cell and its reading of the reference
+        self.corrections: dict[str, Correction] = {}
+        self.trials: list[Trial] = []
+        self.stopped_early: str | None = None
+        self._lock = threading.Condition()
+        self._queue: deque[Job] = deque()
+        self._running: dict[str, Job] = {}
+        self._lost: dict[str, str] = {}
+        self._finished = False
+        self._next_trial = 1
+        self._engines: dict[str, Engine] = {}
+        self._workers: list[threading.Thread] = []
+        self._watches: list[Any] = []
+
+    # ----------------------------------------------------------------- the log
+    def record(self, doc: Document) -> None:
+        with self._lock:
+            self.log.append({**doc, "ts": m.utcnow()})
+
+    def resume(self) -> None:
+        """The observations, the target and the frame from the log; dispatched, unobserved trials queued."""
+        records = self.log.read()
+        start = next((r for r in records if r.get("kind") == "start"), None)
+        if start is None or "fleet" not in start:
+            raise BadInput(f"{self.log.path}: not a fleet campaign's log (resume a one-bench campaign without "
+                           "--cells)", field="resume")
+        prior: list[Observation] = []
+        observed: set[int] = set()
+        dispatched: dict[int, tuple[int, ...]] = {}
+        for r in records:
+            kind = r.get("kind")
+            if kind == "frame":
+                self.frame = (r["cell"], r["spectrum"])
+            elif kind == "target":
+                self.target, self.wavelengths = r["spectrum"], r["wavelengths"]
+            elif kind == "batch":
+                dispatched.update({int(t): tuple(c) for t, c in r["trials"]})
+            elif kind == "observation":
+                prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
+                observed.add(int(r["trial"]))
+                best = min([t.value for t in self.trials] + [r["value"]])
+                self.trials.append(Trial(r["trial"], tuple(r["candidate"]), r["value"], best, r["spectrum"],
+                                         r["cell"]))
+        self.opt.resume(prior)
+        self._queue.extend(Job(t, c) for t, c in sorted(dispatched.items()) if t not in observed)
+        self._next_trial = max([*dispatched, 0]) + 1
+        self.say(f"resumed with {len(prior)} observations" +
+                 (f"; trials {', '.join(str(j.trial) for j in self._queue)} to run again" if self._queue else ""))
+
+    # ----------------------------------------------------------------- what cells call
+    def must_prepare_target(self, cell: str) -> bool:
+        """The frame cell prepares the target, when it is a formulation other than the common reference."""
+        with self._lock:
+            return (self.target is None and self.frame is not None and self.frame[0] == cell
+                    and self.spec.target_formulation is not None
+                    and tuple(self.spec.target_formulation) != self.reference)
+
+    def reference_measured(self, cell: str, spectrum: list[float], where: str, wavelengths: list[float]) -> None:
+        with self._lock:
+            if self.frame is None:
+                self.frame = (cell, list(spectrum))
+                self.log.append({"kind": "frame", "cell": cell, "spectrum": spectrum, "ts": m.utcnow()})
+            corr = Correction.between(self.frame[1], spectrum, cell)  # refuses a cell too far off
+            self.corrections[cell] = corr
+            self.log.append({"kind": "reference", "cell": cell, "candidate": list(self.reference or ()),
+                             "spectrum": spectrum, "gains": list(corr.gains), "where": where, "ts": m.utcnow()})
+            if (self.target is None and self.frame[0] == cell and self.spec.target_formulation is not None
+                    and tuple(self.spec.target_formulation) == self.reference):
+                self._set_target(cell, spectrum, where, wavelengths)
+            self._lock.notify_all()
+        self.say(f"  {cell}: common reference measured; absorbance gains "
+                 + " ".join(f"{g:.3f}" for g in corr.gains))
+
+    def target_measured(self, cell: str, spectrum: list[float], where: str, wavelengths: list[float]) -> None:
+        with self._lock:
+            self._set_target(cell, spectrum, where, wavelengths)
+            self._lock.notify_all()
+
+    def _set_target(self, cell: str, spectrum: list[float], where: str, wavelengths: list[float]) -> None:
+        self.target, self.wavelengths = list(spectrum), list(wavelengths)
+        self.log.append({"kind": "target", "cell": cell, "candidate": self.spec.target_formulation,
+                         "spectrum": spectrum, "wavelengths": wavelengths, "where": where, "ts": m.utcnow()})
+
+    def next_job(self, cell: str, cancelled: Callable[[], bool]) -> Job | None:
+        """The next candidate for an idle cell (blocks); None once the campaign is over for it."""
+        with self._lock:
+            while True:
+                if self._finished or cell in self._lost or cancelled():
+                    return None
+                if self._queue and (cell in self.corrections or self.reference is None) and self.target:
+                    job = self._queue.popleft()
+                    self._running[cell] = job
+                    self.log.append({"kind": "dispatch", "trial": job.trial, "cell": cell,
+                                     "candidate": list(job.candidate), "ts": m.utcnow()})
+                    return job
+                self._lock.wait(0.2)
+
+    def observed(self, cell: str, job: Job, raw: list[float], where: str) -> None:
+        corr = self.corrections.get(cell) or Correction.identity(len(raw))
+        spectrum = corr.apply(raw)
+        assert self.target is not None and self.wavelengths is not None
+        value = spectral_distance(self.spec.objective, self.wavelengths, spectrum, self.target)
+        with self._lock:
+            if self._running.get(cell) != job or cell in self._lost:
+                self.log.append({"kind": "late", "trial": job.trial, "cell": cell, "candidate": list(job.candidate),
+                                 "raw": raw, "ts": m.utcnow()})
+                return
+            del self._running[cell]
+            best = min([t.value for t in self.trials] + [value])
+            self.trials.append(Trial(job.trial, job.candidate, value, best, spectrum, cell))
+            self.log.append({"kind": "observation", "trial": job.trial, "cell": cell,
+                             "candidate": list(job.candidate), "value": value, "spectrum": spectrum, "raw": raw,
+                             "where": where, "ts": m.utcnow()})
+            self.opt.tell(job.candidate, value, spectrum)
+            self._lock.notify_all()
+        self.labs[cell].put(self.labs[cell].keys.observation(), m.Observation(
+            trial=job.trial, candidate=list(job.candidate), value=value, best=best, spectrum=spectrum))
+        self.say(f"{job.trial:5d}  {'  '.join(f'{c:2d}' for c in job.candidate)}   {value:.4f}   {best:.4f}   {cell}")
+
+    def cell_lost(self, cell: str, why: str) -> None:
+        """No more work for `cell`; the job it had goes to the front of the queue for another."""
+        with self._lock:
+            if cell in self._lost or self._finished:
+                return
+            self._lost[cell] = why
+            job = self._running.pop(cell, None)
+            if job is not None:
+                self._queue.appendleft(job)
+            self.log.append({"kind": "cell_lost", "cell": cell, "why": why,
+                             "requeued": job.trial if job else None, "ts": m.utcnow()})
+            self._lock.notify_all()
+        engine = self._engines.get(cell)
+        if engine is not None:
+            engine.request_abort()
+        self.say(f"  {cell} gets no more work: {why}" + (f"; trial {job.trial} goes to another cell" if job else ""))
+
+    # ----------------------------------------------------------------- the run
+    def run(self, resume: bool = False) -> str:
+        """The campaign to its end: 'done', 'stopped' (no cell left; the log resumes) or 'interrupted'."""
+        if resume:
+            self.resume()
+        else:
+            self.record({"kind": "start", "fleet": list(self.labs), "campaign": self.spec.model_dump(mode="json")})
+        for cell, lab in self.labs.items():
+            self._start_cell(cell, lab)
+        try:
+            state = self._coordinate()
+        except KeyboardInterrupt:
+            state = "interrupted"
+        self._finish()
+        self.record({"kind": "summary", "state": state, "trials": len(self.trials), "lost": dict(self._lost),
+                     "stopped_early": self.stopped_early})
+        return state
+
+    def _start_cell(self, cell: str, lab: Any) -> None:
+        engine = Engine(lab.config, lab, CellPlan(self, cell, lab),
+                        self.out / "cells" / f"{cell}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.jsonl",
+                        wait_on_failure=False)
+        engine.start()
+        self._engines[cell] = engine
+        declared = set(lab.config.services)
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.DELETE:
+                return
+            try:
+                name = lab.keys.service_of(str(sample.key_expr))
+            except ValueError:
+                return
+            if name in declared:
+                self.cell_lost(cell, f"{name} left the bus")
+
+        self._watches.append(lab.session.liveliness().declare_subscriber(lab.keys.all_alive, on_alive))
+        missing = sorted(declared - lab.alive())
+        if missing:
+            self.cell_lost(cell, f"not running: {', '.join(missing)}")
+
+        def work() -> None:
+            try:
+                state = engine.execute(resume=False)
+                if state != "done":
+                    self.cell_lost(cell, f"its run {state}")
+            except RainbotError as exc:
+                self.cell_lost(cell, str(exc))
+            except Exception as exc:  # a bug in one cell's part must not hang the others
+                self.cell_lost(cell, f"{type(exc).__name__}: {exc}")
+
+        t = threading.Thread(target=work, name=f"cell-{cell}", daemon=True)
+        self._workers.append(t)
+        t.start()
+
+    def _usable(self) -> int:
+        return sum(1 for c in self.labs if c not in self._lost)
+
+    def _coordinate(self) -> str:
+        with self._lock:
+            while self.target is None or (self.reference is not None and not self.corrections):
+                if not self._usable():
+                    return "stopped"
+                self._lock.wait(0.2)
+        assert self.wavelengths is not None or self.spec.target_spectrum is not None
+        self.opt.wavelengths = list(self.wavelengths or self.opt.wavelengths)
+        self.opt.set_target(self.target)
+        for lab in self.labs.values():
+            lab.put(lab.keys.target(), m.Target(spectrum=list(self.target), wavelengths=list(self.opt.wavelengths),
+                                                candidate=self.spec.target_formulation))
+        while True:
+            with self._lock:  # the batch in hand (a resumed run's unobserved trials first) all observed
+                while self._queue or self._running:
+                    if not self._usable():
+                        return "stopped"
+                    self._lock.wait(0.2)
+                if len(self.opt.history) >= self.spec.budget:
+                    return "done"
+                self.stopped_early = stop_reason(self.spec, self.opt)
+                if self.stopped_early:
+                    self.log.append({"kind": "stopped_early", "reason": self.stopped_early,
+                                     "trials": len(self.opt.history), "ts": m.utcnow()})
+                    self.say(f"stopped early after {len(self.opt.history)} experiments: {self.stopped_early}")
+                    return "done"
+                batch = self.opt.ask(min(self.spec.batch, self.spec.budget - len(self.opt.history)))
+                if not batch:
+                    return "done"
+                jobs = [Job(self._next_trial + i, c) for i, c in enumerate(batch)]
+                self._next_trial += len(jobs)
+                self.log.append({"kind": "batch", "trials": [[j.trial, list(j.candidate)] for j in jobs],
+                                 "ts": m.utcnow()})
+                self._queue.extend(jobs)
+                self._lock.notify_all()
+
+    def _finish(self) -> None:
+        with self._lock:
+            self._finished = True
+            self._lock.notify_all()
+        for engine in self._engines.values():
+            engine.request_abort()
+        deadline = time.monotonic() + JOIN_S
+        for t in self._workers:
+            t.join(max(0.0, deadline - time.monotonic()))
+        for w in self._watches:
+            w.undeclare()
+        for engine in self._engines.values():
+            engine.stop()
+
+    # ----------------------------------------------------------------- results
+    @property
+    def best(self) -> Trial:
+        return min(self.trials, key=lambda t: t.value)
+
+    @property
+    def lost(self) -> dict[str, str]:
+        return dict(self._lost)
+
+    def write_results(self) -> tuple[Path, Path | None]:
+        return write_results(self.out, self.space, self.spec.objective, sorted(self.trials, key=lambda t: t.trial))
