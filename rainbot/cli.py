@@ -36,6 +36,20 @@ def add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def cell_names(text: str) -> list[str]:
+    """`--cells a,b,c` as a list of distinct, valid cell names."""
+    from .shared.errors import BadInput
+    from .shared.keys import check_name
+
+    names = [c.strip() for c in str(text).split(",") if c.strip()]
+    if not names or len(set(names)) != len(names):
+        raise BadInput(f"--cells: {text!r} must name distinct cells, comma-separated", field="cells")
+    try:
+        return [check_name("cell", n) for n in names]
+    except ValueError as exc:
+        raise BadInput(f"--cells: {exc}", field="cells") from None
+
+
 def add_service(sub: argparse._SubParsersAction, name: str) -> None:
     """`rainbot-svc <name> [--config]`: run the service its package declares (imported lazily)."""
     from .shared.registry import service_info

@@ -16,7 +16,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
     p.add_argument("--stop-noise", type=float, default=0.002,
                    help="stop early once no candidate left may beat the best by more than this (0: spend the budget)")
-    p.add_argument("--speed", type=float, default=40.0, help="the simulated bench runs this many times real time")
+    p.add_argument("--speed", type=float, default=None,
+                   help="the simulated bench runs this many times real time (default 40; 20 for several cells, "
+                        "whose pipettes' timing 2 cores cannot keep at 40)")
+    p.add_argument("--cells", type=int, default=1, metavar="N",
+                   help="run the campaign across N simulated benches (1-16), each its own optics and pipette")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=cmd_demo)
 
@@ -27,6 +31,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .services.ceid.campaign import HEADER, CampaignPlan, CampaignSpec
     from .up import free_port, simulated_bench, start_console, start_twin
 
+    if not 1 <= args.cells <= 16:
+        from .shared.errors import BadInput
+
+        raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
+    if args.speed is None:
+        args.speed = 40.0 if args.cells == 1 else 20.0
+    if args.cells > 1:
+        return _fleet_demo(args)
     t0 = time.monotonic()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -63,6 +75,52 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"       services' logs {out / 'logs'}")
     print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
     return 0
+
+
+def _fleet_demo(args: argparse.Namespace) -> int:
+    """The same campaign across N simulated cells on one router, one twin and one console for all."""
+    from .services.ceid.campaign import HEADER, CampaignSpec
+    from .services.ceid.fleet import FleetCampaign
+    from .up import fleet_configs, free_port, simulated_fleet, start_console, start_twin
+
+    t0 = time.monotonic()
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "campaign.jsonl"
+    log.unlink(missing_ok=True)
+    shutil.rmtree(out / "run", ignore_errors=True)  # fresh simulated benches: no latches or deck state kept
+    shutil.rmtree(out / "twin", ignore_errors=True)
+    cfgs = fleet_configs(out / "run", args.cells, free_port(), speed=args.speed)
+    cells = [c.cell for c in cfgs]
+    print(f"rainbot demo: {args.cells} simulated benches at x{args.speed:g} time, logs in {out}/<cell>/logs",
+          flush=True)
+    with simulated_fleet(cfgs, out) as benches:
+        sup, lab, _path = benches[0]
+        url = start_twin(sup, lab, out / "twin", cells=cells)
+        if url:
+            print(f"  twin: open {url}   (an overview and a tab per cell)", flush=True)
+        console = start_console(sup, cells=cells)
+        if console:
+            print(f"  console: open {console}   (a panel per cell; E-STOP stops every cell)", flush=True)
+        spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
+                            seed=args.seed, strategy=args.strategy, stop_noise=args.stop_noise or None)
+        fleet = FleetCampaign({b[1].config.cell: b[1] for b in benches}, spec, out, log)
+        print(HEADER + "  cell", flush=True)
+        state = fleet.run()
+        csv_path, png = fleet.write_results() if fleet.trials else (None, None)
+    if not fleet.trials:
+        print(f"\nthe campaign {state} before any observation; log {log}")
+        return 3
+    best = fleet.best
+    print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
+          f"found at trial {best.trial} of {len(fleet.trials)} on {best.cell}")
+    for cell, why in fleet.lost.items():
+        print(f"  {cell} was given up: {why}")
+    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {log} (which cell measured what)")
+    if url:
+        print(f"       twin recording {out / 'twin' / 'bench.rrd'}; each cell's bus log in {out / 'twin' / 'buslog'}")
+    print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
+    return 0 if state == "done" else 3
 
 
 def _print_said(doc: dict) -> None:

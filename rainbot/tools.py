@@ -18,6 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("router", help="run a Zenoh router (Python zenoh in router mode)")
     add_config(p)
     p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable); default from config")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to link with (repeatable; a site's router to another's); default from config")
     p.add_argument("--secure", metavar="DIR", help="the TLS router `rainbot-svc secure init DIR` made (its "
                    "router.toml: TLS only, its users only)")
     p.set_defaults(func=cmd_router)
@@ -78,9 +80,11 @@ def cmd_router(args: argparse.Namespace) -> int:
     from .shared.sdnotify import Watchdog, notify
 
     cfg = load_config(Path(args.secure) / "router.toml" if args.secure else args.config)
-    router = cfg.router.model_copy(update={"listen": args.listen}) if args.listen else cfg.router
+    router = cfg.router.model_copy(update={k: v for k, v in (("listen", args.listen), ("connect", args.connect))
+                                           if v})
     session = open_router(router, cfg.zenoh)
-    print(f"router listening on {', '.join(router.listen)}", flush=True)
+    print(f"router listening on {', '.join(router.listen)}"
+          + (f", linked with {', '.join(router.connect)}" if router.connect else ""), flush=True)
     notify("READY=1")
     watchdog = Watchdog()
     done = threading.Event()

@@ -245,9 +245,11 @@ def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool,
             sup.start(name, [name], ready=lambda n=name: n in lab.alive(), timeout=30)
 
 
-def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc_port: int = 0) -> str | None:
+def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc_port: int = 0,
+               cells: list[str] | None = None) -> str | None:
     """The live twin (recording out_dir/bench.rrd and out_dir/buslog), serving its viewer on loopback; its
-    page's URL, or None when rerun-sdk is not installed (everything else runs without it)."""
+    page's URL, or None when rerun-sdk is not installed (everything else runs without it). `cells`: a
+    fleet's twin, a tab per cell and an overview."""
     import importlib.util
 
     if importlib.util.find_spec("rerun") is None:
@@ -256,23 +258,28 @@ def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc
 
     opts = ServeOptions(grpc_port=grpc_port or free_port(), web_port=web_port or free_port())
     sup.start("twin", ["twin", "--out", str(out_dir), "--web-port", str(opts.web_port), "--grpc-port",
-                       str(opts.grpc_port)], ready=lambda: "twin" in lab.alive(), timeout=60)
+                       str(opts.grpc_port), *fleet_args(cells)], ready=lambda: "twin" in lab.alive(), timeout=60)
     return urls(opts)[0]
 
 
-def start_console(sup: Supervisor, port: int = 0) -> str | None:
-    """The browser console on loopback; its URL, or None when aiohttp is not installed."""
+def fleet_args(cells: list[str] | None) -> list[str]:
+    return ["--cells", ",".join(cells)] if cells else []
+
+
+def start_console(sup: Supervisor, port: int = 0, cells: list[str] | None = None) -> str | None:
+    """The browser console on loopback (`cells`: a panel each); its URL, or None when aiohttp is not installed."""
     import importlib.util
 
     if importlib.util.find_spec("aiohttp") is None:
         return None
     port = port or free_port()
-    sup.start("console", ["console", "--port", str(port)], ready=port_open(f"tcp/127.0.0.1:{port}"), timeout=30)
+    sup.start("console", ["console", "--port", str(port), *fleet_args(cells)],
+              ready=port_open(f"tcp/127.0.0.1:{port}"), timeout=30)
     return f"http://127.0.0.1:{port}/"
 
 
 @contextlib.contextmanager
-def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
+def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False, router: bool = True,
                     **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
     """A whole simulated bench for a job (the demo, calibration, a test): cfg saved to out_dir/bench.toml,
     every process up and ready, logs in out_dir/logs; every process stopped by PID on the way out."""
@@ -282,7 +289,7 @@ def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
     cfg.save(path)
     sup = Supervisor(path, log_dir=out_dir / "logs", **supervisor_kw)
     try:
-        bring_up(cfg, path, sup, sim=True)
+        bring_up(cfg, path, sup, sim=True, router=router)
         with Lab.connect(cfg) as lab:
             if watch:
                 sup.watch_health(lab)
@@ -290,6 +297,14 @@ def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False,
     finally:
         with signals_held():
             sup.stop_all()
+
+
+@contextlib.contextmanager
+def simulated_fleet(cfgs: list[BenchConfig], out_dir: Path) -> Iterator[list[tuple[Supervisor, Lab, Path]]]:
+    """Several simulated benches on one router (the first cell's), each in out_dir/<cell>."""
+    with contextlib.ExitStack() as stack:
+        yield [stack.enter_context(simulated_bench(cfg, out_dir / cfg.cell, router=k == 0))
+               for k, cfg in enumerate(cfgs)]
 
 
 @contextlib.contextmanager
@@ -325,7 +340,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-console", action="store_true", help="with --sim: do not start the browser console")
     p.add_argument("--cells", type=int, default=1, metavar="N",
                    help="with --sim and no --config: N benches side by side on one router (cells bench1..benchN, "
-                        "each its own seed, pipette bias and LED), without the twin and the console")
+                        "each its own seed, pipette bias, LED and dye bottles), one twin and one console for all")
     p.add_argument("--camera", action="store_true",
                    help="with --sim and no --config: also the simulated webcam and the camera service")
     p.add_argument("--port", type=int, default=7447,
@@ -336,17 +351,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_up)
 
 
-def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False) -> list[BenchConfig]:
+def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
+                  speed: float = 20.0) -> list[BenchConfig]:
     """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
     error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
     cells that are not identical, as real ones are not."""
     from .services.bench.simconfig import sim_config
 
     if cells == 1:
-        return [sim_config(run_dir, router_port=router_port, camera=camera)]
+        return [sim_config(run_dir, router_port=router_port, camera=camera, speed=speed)]
     out = []
     for k in range(1, cells + 1):
-        cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera)
+        cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera,
+                         speed=speed)
         sim = cfg.section("bench")
         i = k - 1  # bench1 as designed, then +1 step, -1 step, +2 steps, ...
         step = (1 if i % 2 else -1) * ((i + 1) // 2)
@@ -426,9 +443,16 @@ def _up_fleet(cfgs: list[BenchConfig], paths: list[Path], args: argparse.Namespa
             bring_up(cfg, path, sup, sim=True, router=k == 0 and not args.no_router)
             labs.append(Lab.connect(cfg))
             sup.watch_health(labs[-1])
+        cells = [c.cell for c in cfgs]
+        url = None if args.no_twin else start_twin(sups[0], labs[0], paths[0].parent.parent / "twin", cells=cells)
+        console = None if args.no_console else start_console(sups[0], cells=cells)
         print(f"{len(cfgs)} benches up on one router:", flush=True)
         for cfg, path, sup in zip(cfgs, paths, sups, strict=True):
             print(f"  {cfg.cell}: {', '.join(c.name for c in sup.children)} (config {path})", flush=True)
+        if url:
+            print(f"twin: open {url}   (an overview and a tab per cell)", flush=True)
+        if console:
+            print(f"console: open {console}   (a panel per cell; its E-STOP stops every cell)", flush=True)
         print(f"try: rainbot-svc status --all-cells -c {paths[0]}", flush=True)
         print("Ctrl-C stops every process.", flush=True)
         while not done.wait(0.5):

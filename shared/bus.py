@@ -40,13 +40,14 @@ def zenoh_config(zc: ZenohConfig, router: RouterConfig | None = None) -> zenoh.C
         put("listen/endpoints", listen)
         if router and router.users_file:
             put("transport/auth/usrpwd/dictionary_file", router.users_file)
-        put("connect/endpoints", [])
+        put("connect/endpoints", router.connect if router else [])
     else:
         put("listen/endpoints", zc.listen)
         put("connect/endpoints", zc.connect)
-        # Back to a restarted router within half a second (zenoh's default backs off to 4 s).
-        put("connect/retry", {"period_init_ms": 100, "period_max_ms": zc.reconnect_max_ms,
-                              "period_increase_factor": 1.5})
+    # Back to a restarted router (or a mended link between routers) within half a second (zenoh's default
+    # backs off to 4 s).
+    put("connect/retry", {"period_init_ms": 100, "period_max_ms": zc.reconnect_max_ms,
+                          "period_increase_factor": 1.5})
     if zc.user is not None:
         put("transport/auth/usrpwd/user", zc.user)
         put("transport/auth/usrpwd/password", zc.password or "")

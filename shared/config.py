@@ -35,6 +35,9 @@ class ZenohConfig(Model):
 
 class RouterConfig(Model):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    # Other routers this one links with (a site's router to another's): one Zenoh network, each cell
+    # still its own key space; a link that drops is retried.
+    connect: list[str] = Field(default_factory=list)
     users_file: str | None = None  # lines user:password; enables transport/auth/usrpwd
 
 

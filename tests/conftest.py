@@ -144,6 +144,21 @@ def bare_router(router):
 
 
 @pytest.fixture
+def two_cells(procs: Procs, bare_router, lab, tmp_path: Path):
+    """An actuator in the router's cell (act1) and one in cell "b" (act2), each its own process; returns the
+    configs' paths and cell b's Lab view."""
+    path_a, cfg = bare_router
+    cfg.cell = "b"
+    path_b = tmp_path / "b.toml"
+    cfg.save(path_b)
+    for name, path in (("act1", path_a), ("act2", path_b)):
+        procs.start([sys.executable, "-m", "tests.support.actuator", "--config", str(path), "--name", name], name)
+    b = lab.for_cell("b")
+    wait_for(lambda: "act1" in lab.alive() and "act2" in b.alive(), 20, "an actuator in each cell")
+    return path_a, path_b, b
+
+
+@pytest.fixture
 def lab(router):
     from rainbot.lab import Lab
 

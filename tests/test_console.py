@@ -45,7 +45,7 @@ def browser():
     drv.quit()
 
 
-def start_console(procs, router, name="console"):
+def start_console(procs, router, name="console", *extra: str):
     """The bench config given a [console] section (an operator, a free port); the gateway started on it."""
     from rainbot.services.console.config import ConsoleConfig
     from rainbot.shared.config import load_config
@@ -56,7 +56,7 @@ def start_console(procs, router, name="console"):
     if not console.operators:
         console.port, console.operators = free_port(), {"alice": hash_password(PASSWORD)}
         cfg.save(path)
-    procs.rainbot("console", "-c", str(path), name=name)
+    procs.rainbot("console", "-c", str(path), *extra, name=name)
     wait_for(port_open(f"tcp/127.0.0.1:{console.port}"), 30, "the console")
     return f"http://127.0.0.1:{console.port}/"
 
@@ -282,3 +282,34 @@ def test_view_login_shows_only_the_stop_and_the_login_until_an_operator_logs_in(
     login(browser, url)
     assert browser.find_element("tag name", "body").get_attribute("data-mode") == "console"
     assert browser.find_element("id", "services").is_displayed()
+
+
+@pytest.mark.slow
+def test_a_fleet_console_has_a_panel_per_cell_and_its_estop_latches_every_cell(procs, bare_router, lab, two_cells,
+                                                                               browser):
+    _path_a, _path_b, b = two_cells  # act1 in the console's cell, act2 in cell b
+    url = start_console(procs, bare_router, "console", "--all-cells")
+    open_page(browser, url)
+
+    def panel(cell: str) -> str:
+        return browser.execute_script(f'const p = document.querySelector(\'.cell-panel[data-cell="{cell}"]\'); '
+                                      'return p ? p.innerText : "";')
+
+    wait_for(lambda: "act1: ready" in panel(lab.config.cell) and "act2: ready" in panel("b"), 15, "a panel per cell")
+    assert "act2" not in panel(lab.config.cell)  # each cell's own services
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    ActionChains(browser).click(browser.find_element("id", "estop")).perform()
+    wait_for(lambda: "every actuator latched" in text_of(browser, "stopped"), 5, "acks shown")
+    acks = {p.get_attribute("data-ack") for p in browser.find_elements("css selector", "[data-ack]")}
+    assert {f"{lab.config.cell}/act1", "b/act2"} <= acks, acks
+    assert lab.state("act1").estopped and b.state("act2").estopped
+    wait_for(lambda: "act1: LATCHED" in panel(lab.config.cell) and "act2: LATCHED" in panel("b"), 5, "panels latched")
+    table = text_of(browser, "fleet-table")
+    assert "act2" in table and "act1" in table, table
+    # A viewer's reset from a cell's panel is refused by the gateway too (the button is disabled).
+    ws_send(browser, {"type": "reset", "cell": "b", "service": "act2"})
+    wait_for(lambda: "needs an operator login" in message(browser), 5, "the refusal shown")
+    ws_send(browser, {"type": "pause", "cell": "B/x"})
+    wait_for(lambda: "cell" in message(browser) and "pattern" in message(browser), 5, "a bad cell named")
+    assert b.state("act2").estopped

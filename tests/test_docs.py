@@ -75,7 +75,7 @@ def run_document(path: Path, tmp: Path, timeout: float) -> subprocess.CompletedP
 def test_every_document_with_commands_has_a_runnable_block():
     docs = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
     runnable = {p.name for p in docs if any(lang == "sh" for lang, _ in blocks(p))}
-    assert {"README.md", "ceid.md", "zenoh-cli.md"} <= runnable
+    assert {"README.md", "ceid.md", "zenoh-cli.md", "fleet.md"} <= runnable
     for p in docs:  # a command in an unmarked block would escape this test: every block says what it holds
         assert all(lang for lang, _ in blocks(p)), f"{p.name}: a fenced block without a language"
 
@@ -104,6 +104,16 @@ def test_ceid_commands_run_as_written(tmp_path):
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     rows = [line for line in r.stdout.splitlines() if re.fullmatch(r"\d,\d,\d,\d", line)]
     assert len(rows) == 8 and len(set(rows)) == 8  # two batches of 4, none proposed twice
+
+
+@pytest.mark.slow
+def test_fleet_commands_run_as_written(tmp_path):
+    r = run_document(REPO / "docs" / "fleet.md", tmp_path, timeout=400)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    for cell in ("bench1", "bench2"):
+        assert re.search(rf"^{cell}/gantry +idle", r.stdout, re.M), r.stdout[-2000:]
+    assert re.search(r"^best \(\d+, \d+, \d+, \d+\) value [\d.]+ \(trial \d, on bench[12]\)", r.stdout, re.M)
+    assert re.search(r"^4$", r.stdout, re.M)  # four dispatches, one per trial
 
 
 @pytest.mark.slow

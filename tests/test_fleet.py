@@ -19,15 +19,8 @@ def _svc(*args: str) -> subprocess.CompletedProcess:
                           stdin=subprocess.DEVNULL)
 
 
-def test_status_and_estop_for_one_named_cell_or_every_cell(procs, bare_router, lab, tmp_path):
-    path_a, cfg = bare_router
-    cfg.cell = "b"
-    path_b = tmp_path / "b.toml"
-    cfg.save(path_b)
-    for name, path in (("act1", path_a), ("act2", path_b)):  # act1 in the config's cell, act2 in cell b
-        procs.start([sys.executable, "-m", "tests.support.actuator", "--config", str(path), "--name", name], name)
-    b = lab.for_cell("b")
-    wait_for(lambda: "act1" in lab.alive() and "act2" in b.alive(), 20, "an actuator in each cell")
+def test_status_and_estop_for_one_named_cell_or_every_cell(lab, two_cells):
+    path_a, _path_b, b = two_cells
     assert "act2" not in lab.alive() and lab.cells() == ["b", load_config(path_a).cell]
 
     everywhere = _svc("status", "--all-cells", "-c", str(path_a))

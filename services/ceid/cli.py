@@ -100,21 +100,14 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 def cell_configs(config: str | None, cells: str) -> list:  # -> list[BenchConfig]
     """Each named cell's bench config: the one given (its cell), or CELL.toml / CELL/bench.toml beside it."""
+    from ...cli import cell_names
     from ...shared.config import load_config
     from ...shared.errors import BadInput
-    from ...shared.keys import check_name
 
     base = load_config(config)
-    names = [c.strip() for c in cells.split(",") if c.strip()]
-    if not names or len(set(names)) != len(names):
-        raise BadInput(f"--cells: {cells!r} must name distinct cells, comma-separated", field="cells")
     here = Path(base.base_dir)
     out = []
-    for name in names:
-        try:
-            check_name("cell", name)
-        except ValueError as exc:
-            raise BadInput(f"--cells: {exc}", field="cells") from None
+    for name in cell_names(cells):
         if name == base.cell:
             out.append(base)
             continue

@@ -138,7 +138,7 @@ class FleetCampaign:
         self._finished = False
         self._next_trial = 1
         self._engines: dict[str, Engine] = {}
-        self._workers: list[threading.Thread] = []
+        self._workers: dict[str, threading.Thread] = {}
         self._watches: list[Any] = []
 
     # ----------------------------------------------------------------- the log
@@ -170,6 +170,8 @@ class FleetCampaign:
                 best = min([t.value for t in self.trials] + [r["value"]])
                 self.trials.append(Trial(r["trial"], tuple(r["candidate"]), r["value"], best, r["spectrum"],
                                          r["cell"]))
+        if self.target is None:  # no target yet: every cell measures its reference again, the first is the frame
+            self.frame = None
         self.opt.resume(prior)
         self._queue.extend(Job(t, c) for t, c in sorted(dispatched.items()) if t not in observed)
         self._next_trial = max([*dispatched, 0]) + 1
@@ -315,7 +317,7 @@ class FleetCampaign:
                 self.cell_lost(cell, f"{type(exc).__name__}: {exc}")
 
         t = threading.Thread(target=work, name=f"cell-{cell}", daemon=True)
-        self._workers.append(t)
+        self._workers[cell] = t
         t.start()
 
     def _usable(self) -> int:
@@ -325,6 +327,10 @@ class FleetCampaign:
         with self._lock:
             while self.target is None or (self.reference is not None and not self.corrections):
                 if not self._usable():
+                    return "stopped"
+                if self.target is None and self.frame is not None and self.frame[0] in self._lost:
+                    self.say(f"  the frame cell {self.frame[0]} was lost before it measured the target: resume "
+                             "to start again with the cells left")
                     return "stopped"
                 self._lock.wait(0.2)
         assert self.wavelengths is not None or self.spec.target_spectrum is not None
@@ -363,9 +369,9 @@ class FleetCampaign:
             self._lock.notify_all()
         for engine in self._engines.values():
             engine.request_abort()
-        deadline = time.monotonic() + JOIN_S
-        for t in self._workers:
-            t.join(max(0.0, deadline - time.monotonic()))
+        deadline = time.monotonic() + JOIN_S  # a cell given up may be stuck in a call to a host gone silent
+        for cell, t in self._workers.items():
+            t.join(max(0.0, deadline - time.monotonic()) if cell not in self._lost else 0.5)
         for w in self._watches:
             w.undeclare()
         for engine in self._engines.values():

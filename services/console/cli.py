@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--bind", help="address to serve on (default [console] bind, 127.0.0.1)")
     p.add_argument("--port", type=int, help="HTTP port (default [console] port, 8080)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--cells", help="a fleet: a panel for each of these cells, comma-separated (E-STOP stops all)")
+    g.add_argument("--all-cells", action="store_true", help="a fleet: a panel for every cell on the network")
     p.set_defaults(func=cmd_console)
     h = sub.add_parser("console-password", help="hash an operator's password for [console] operators",
                        description="Reads the password from standard input (one line); prints the salted hash.")
@@ -30,9 +33,11 @@ def cmd_console(args: argparse.Namespace) -> int:
         import aiohttp  # noqa: F401
     except ImportError as exc:
         raise DeviceError("the console needs aiohttp: pip install 'rainbot[console]'") from exc
+    from ...cli import cell_names
     from .gateway import ConsoleService
 
-    return ConsoleService(load_config(args.config), bind=args.bind, port=args.port).run()
+    cells = [] if args.all_cells else cell_names(args.cells) if args.cells else None
+    return ConsoleService(load_config(args.config), bind=args.bind, port=args.port, cells=cells).run()
 
 
 def cmd_password(args: argparse.Namespace) -> int:

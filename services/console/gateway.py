@@ -28,6 +28,7 @@ from ...shared.service import Service
 from ..ceid.cli import parse_candidate
 from .auth import COOKIE, Session, Sessions
 from .config import ConsoleConfig
+from .fleet import FleetView
 
 OBSERVATIONS_KEPT = 500
 HEARTBEAT_S = 1.0
@@ -35,11 +36,18 @@ LIVE_RUN = ("starting", "running", "paused", "waiting", "resuming")
 
 
 # ----------------------------------------------------------------- what a page may send
-class Reset(m.Args):
+CELL = r"^[a-z][a-z0-9_-]{0,31}$"  # as shared/keys.py names cells
+
+
+class OnCell(m.Args):
+    cell: str | None = Field(None, pattern=CELL)  # a fleet's panel: that cell (default: the console's own)
+
+
+class Reset(OnCell):
     service: str = Field(min_length=1, max_length=64)
 
 
-class RunVerb(m.Args):
+class RunVerb(OnCell):
     verb: Literal["pause", "resume", "abort"]
 
 
@@ -64,7 +72,7 @@ class NoArgs(m.Args):
 # type -> (who may, argument model). Pausing is a stop, so anyone may; the rest needs an operator.
 ACTIONS: dict[str, tuple[str, type[m.Args]]] = {
     "estop": ("viewer", NoArgs), "reset": ("operator", Reset), "run": ("operator", RunVerb),
-    "pause": ("viewer", NoArgs), "approve": ("operator", Decide), "reject": ("operator", Decide),
+    "pause": ("viewer", OnCell), "approve": ("operator", Decide), "reject": ("operator", Decide),
     "edit": ("operator", EditCandidate), "home": ("operator", NoArgs), "to_well": ("operator", ToWell),
 }
 
@@ -78,8 +86,12 @@ class ConsoleService(Service):
     name = "console"
     actuator = False
 
-    def __init__(self, config: BenchConfig, bind: str | None = None, port: int | None = None) -> None:
+    def __init__(self, config: BenchConfig, bind: str | None = None, port: int | None = None,
+                 cells: list[str] | None = None) -> None:
         super().__init__(config)
+        # A fleet's console (cells: those named, or [] for every cell): a panel per cell, and its E-STOP
+        # stops every cell on the network.
+        self.fleet = FleetView(cells, self._push) if cells is not None else None
         cc = ConsoleConfig.of(config)
         self.cc = cc.model_copy(update={k: v for k, v in (("bind", bind), ("port", port)) if v is not None})
         self.sessions = Sessions(self.cc.operators)
@@ -113,6 +125,8 @@ class ConsoleService(Service):
         self._declared.append(s.declare_subscriber(self.keys.all_events, self._on_event))
         self._declared.append(s.declare_subscriber(self.keys.observation(), self._on_observation))
         self._declared.append(s.liveliness().declare_subscriber(self.keys.all_alive, self._on_alive, history=True))
+        if self.fleet is not None:
+            self._declared.extend(self.fleet.declare(s))
         for name in self.config.services:  # declared: shown lost until it is up (a stopped actuator is news)
             self._set_service(name, alive=False)
         for name, st in self.lab.status().items():  # what is up already, before the first change
@@ -194,20 +208,33 @@ class ConsoleService(Service):
         task.add_done_callback(self._tasks.discard)
 
     # ----------------------------------------------------------------- actions (worker threads)
+    def _estop_round(self) -> tuple[dict[str, Any], set[str], dict[str, str]]:
+        """One fan-out e-stop (a fleet's: every cell's): acks, actuators that had to latch, those down; named
+        `cell/service` in a fleet."""
+        assert self.lab is not None
+        results = self.lab.estop_all_cells(timeout=0.5) if self.fleet else {self.config.cell: self.lab.estop(0.5)}
+        acks: dict[str, Any] = {}
+        actuators: set[str] = set()
+        down: dict[str, str] = {}
+        for cell, res in results.items():
+            name = (lambda n, c=cell: f"{c}/{n}") if self.fleet else (lambda n: n)
+            acks.update({name(n): {"latched": a.latched, "halt_ms": a.halt_ms, "ms": round(res.latency_ms[n], 2)}
+                         for n, a in res.acks.items()})
+            actuators |= {name(n) for n in res.actuators}
+            down.update({name(n): why for n, why in res.down.items()})
+        return acks, actuators, down
+
     def _estop(self) -> dict[str, Any]:
         """The fan-out get on estop/**, repeated until every live actuator acked or estop_retry_s passed."""
-        assert self.lab is not None
         t0 = time.perf_counter()
         acks: dict[str, dict[str, Any]] = {}
         while True:
-            res = self.lab.estop(timeout=0.5)
-            for name, ack in res.acks.items():
-                acks[name] = {"latched": ack.latched, "halt_ms": ack.halt_ms,
-                              "ms": round(res.latency_ms[name], 2)}
-            waiting = {n for n in res.actuators if not acks.get(n, {}).get("latched")} - set(res.down)
+            new, actuators, down = self._estop_round()
+            acks.update(new)
+            waiting = {n for n in actuators if not acks.get(n, {}).get("latched")} - set(down)
             if not waiting or time.perf_counter() - t0 > self.cc.estop_retry_s:
                 break
-        out = {"acks": acks, "unconfirmed": sorted(waiting), "down": res.down, "ok": not waiting and not res.down,
+        out = {"acks": acks, "unconfirmed": sorted(waiting), "down": down, "ok": not waiting and not down,
                "ms": round((time.perf_counter() - t0) * 1000, 2), "at": time.time()}
         with self._snap_lock:
             self.snapshot["estop"] = out
@@ -224,6 +251,8 @@ class ConsoleService(Service):
         assert lab is not None
         if kind == "estop":
             return self._estop()
+        if kind in ("reset", "run", "pause") and args.cell:
+            lab = lab.for_cell(args.cell)
         if kind == "reset":
             return lab.reset(args.service)
         if kind in ("run", "pause"):
@@ -364,7 +393,11 @@ class ConsoleService(Service):
         if self.cc.view_login and (s is None or s.role != "operator"):
             raise web.HTTPUnauthorized(text="log in to view")
         with self._snap_lock:
-            return web.json_response(self.snapshot, dumps=lambda o: json.dumps(o, default=str))
+            return web.json_response(self._snapshot(), dumps=lambda o: json.dumps(o, default=str))
+
+    def _snapshot(self) -> dict[str, Any]:
+        """What a page starts from: this cell's services and campaign, and a fleet's cells."""
+        return {**self.snapshot, "fleet": self.fleet.snapshot() if self.fleet else None}
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         # A browser names the page's origin; it must be this one (clients without a browser send none).
@@ -376,7 +409,7 @@ class ConsoleService(Service):
         ws = web.WebSocketResponse(max_msg_size=1 << 20, heartbeat=None)  # our limit is max_frame: see _dispatch
         await ws.prepare(request)
         with self._snap_lock:
-            snap = json.dumps({"type": "snapshot", "value": self.snapshot, "user": s.user, "role": s.role,
+            snap = json.dumps({"type": "snapshot", "value": self._snapshot(), "user": s.user, "role": s.role,
                                "csrf": s.csrf}, default=str)
         await ws.send_str(snap)
         self._clients[ws] = s

@@ -21,7 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bind", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
     p.add_argument("--memory-limit", default="512MiB", help="what the server buffers for late viewers")
     p.add_argument("--no-serve", action="store_true", help="record only (no viewer server)")
-    p.add_argument("--cell", help="watch this cell instead of the config's (e.g. 'replay')")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--cell", help="watch this cell instead of the config's (e.g. 'replay')")
+    g.add_argument("--cells", help="a fleet: watch these cells, comma-separated (an overview and a tab each)")
+    g.add_argument("--all-cells", action="store_true", help="a fleet: every cell on the network, as each appears")
     p.add_argument("--rotate-mb", type=float, default=256.0, help="start a new log file past this size")
     p.add_argument("--from", dest="from_log", metavar="LOG", help="render this bus log (file or folder) offline")
     p.set_defaults(func=cmd_twin)
@@ -74,11 +77,14 @@ def cmd_twin(args: argparse.Namespace) -> int:
     cfg = _config(args)
     if args.from_log:
         return _render_offline(cfg, args)
+    from ...cli import cell_names
     from .service import TwinService
     from .viewer import ServeOptions
 
     serve = None if args.no_serve else ServeOptions(args.bind, args.grpc_port, args.web_port, args.memory_limit)
-    return TwinService(cfg, args.out, serve, max_log_bytes=int(args.rotate_mb * (1 << 20))).run()
+    cells = [] if args.all_cells else cell_names(args.cells) if args.cells else None
+    return TwinService(cfg, args.out, serve, max_log_bytes=int(args.rotate_mb * (1 << 20)), cells=cells).run()
+
 
 
 def _render_offline(cfg, args: argparse.Namespace) -> int:

@@ -31,29 +31,59 @@ TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
 
 
-def blueprint() -> rrb.Blueprint:
-    """What a newcomer sees: the bench in 3D, the plots beside it, the event log below."""
-    return rrb.Blueprint(
+def bench_layout(root: str = "", name: str | None = None) -> rrb.Container:
+    """One bench: in 3D, the plots beside it, the event log below (`root`: a fleet's `<cell>/`)."""
+    return rrb.Vertical(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="bench", name="bench"),
-                rrb.Horizontal(rrb.Spatial2DView(origin="camera", name="camera"),
-                               rrb.TimeSeriesView(origin="plots/camera", name="camera: commanded vs measured (mm)")),
+                rrb.Spatial3DView(origin=f"{root}bench", name="bench"),
+                rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
+                               rrb.TimeSeriesView(origin=f"{root}plots/camera",
+                                                  name="camera: commanded vs measured (mm)")),
                 row_shares=[3, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="plots/gantry", name="gantry X/Y/Z (mm)"),
-                rrb.TimeSeriesView(origin="plots/sensor", name="sensor channels (counts)"),
-                rrb.TimeSeriesView(origin="plots/ceid", name="campaign: distance and best"),
-                rrb.Horizontal(rrb.BarChartView(origin="spectra/target", name="target spectrum"),
-                               rrb.BarChartView(origin="spectra/latest", name="latest spectrum")),
-                rrb.TimeSeriesView(origin="plots/relays", name="relays"),
+                rrb.TimeSeriesView(origin=f"{root}plots/gantry", name="gantry X/Y/Z (mm)"),
+                rrb.TimeSeriesView(origin=f"{root}plots/sensor", name="sensor channels (counts)"),
+                rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best"),
+                rrb.Horizontal(rrb.BarChartView(origin=f"{root}spectra/target", name="target spectrum"),
+                               rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum")),
+                rrb.TimeSeriesView(origin=f"{root}plots/relays", name="relays"),
             ),
             column_shares=[3, 2],
         ),
-        rrb.TextLogView(origin="events", name="events"),
-        collapse_panels=True,
+        rrb.TextLogView(origin=f"{root}events", name="events"),
+        row_shares=[4, 1],
+        name=name,
     )
+
+
+def blueprint(cells: list[str] | None = None) -> rrb.Blueprint:
+    """What a newcomer sees: one bench; for a fleet, an overview tab (every cell's campaign, progress and
+    status, the fleet's stops and faults) and a tab per cell."""
+    if cells is None:
+        return rrb.Blueprint(bench_layout(), collapse_panels=True)
+    overview = rrb.Horizontal(
+        rrb.Vertical(rrb.TimeSeriesView(origin="fleet/best", name="best distance per cell"),
+                     rrb.TimeSeriesView(origin="fleet/progress", name="run progress per cell")),
+        rrb.Vertical(rrb.TextDocumentView(origin="fleet/status", name="cells"),
+                     rrb.TextLogView(origin="fleet/events", name="stops and faults")),
+        name="fleet",
+    )
+    return rrb.Blueprint(rrb.Tabs(overview, *[bench_layout(f"{c}/", c) for c in cells]), collapse_panels=True)
+
+
+class CellStream:
+    """One cell's part of a fleet's recording: the scene draws as for one bench, under `<cell>/`."""
+
+    def __init__(self, rec: rr.RecordingStream, cell: str) -> None:
+        self.rec, self.root = rec, f"{cell}/"
+
+    def log(self, path: str, *args: Any, **kw: Any) -> None:
+        self.rec.log(self.root + path, *args, **kw)
+
+    def set_time(self, *args: Any, **kw: Any) -> None:
+        self.rec.set_time(*args, **kw)
 
 
 def rgb(color: str) -> tuple[int, int, int]:

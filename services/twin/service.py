@@ -1,6 +1,9 @@
 """`rainbot-svc twin`: the live twin. Every sample on rainbot/<cell>/** is appended to the bus log as it
 arrives (on Zenoh's thread: nothing received is lost to a kill), then drawn by the scene on a thread of
 its own into a Rerun recording that streams to a served viewer and to an .rrd file.
+
+A fleet's twin (`--cells a,b` or `--all-cells`) watches several cells: one bus log and one scene per cell
+(its entities under `<cell>/`), and an overview of them all (overview.py).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import zenoh
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import RainbotError
+from ...shared.keys import PREFIX
 from ...shared.service import Service
 from ..gantry.config import GantryConfig
 from .buslog import BusLog, Record
@@ -26,8 +30,8 @@ from .viewer import RerunServer, ServeOptions
 LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
 
 
-def open_recording(cell: str, rrd: Path, grpc_url: str | None) -> Any:
-    """A Rerun recording to the file (and the served viewer), with the default layout."""
+def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None) -> Any:
+    """A Rerun recording to the file (and the served viewer), with the default layout (a fleet's: `cells`)."""
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     import rerun as rr
 
@@ -38,7 +42,7 @@ def open_recording(cell: str, rrd: Path, grpc_url: str | None) -> Any:
     sinks: list[Any] = [rr.FileSink(str(rrd))]
     if grpc_url:
         sinks.append(rr.GrpcSink(grpc_url))
-    rec.set_sinks(*sinks, default_blueprint=blueprint())
+    rec.set_sinks(*sinks, default_blueprint=blueprint(cells))
     return rec
 
 
@@ -79,14 +83,18 @@ class TwinService(Service):
     actuator = False
 
     def __init__(self, config: BenchConfig, out_dir: str | Path, serve: ServeOptions | None = None,
-                 max_log_bytes: int = 256 << 20) -> None:
+                 max_log_bytes: int = 256 << 20, cells: list[str] | None = None) -> None:
         super().__init__(config)
+        self.fleet = cells is not None  # None: this bench; []: every cell on the network; else those named
+        self.wanted: list[str] = list(cells or [])
+        self.cells: list[str] = list(cells or [])  # the tabs of the layout: those named, then those heard
+        self.buslogs: dict[str, BusLog] = {}
+        self.scenes: dict[str, Any] = {}
         self.out = Path(out_dir)
         self.rrd = self.out / "bench.rrd"
         self.serve_opts = serve
         self.max_log_bytes = max_log_bytes
         self.server: RerunServer | None = None
-        self.buslog: BusLog | None = None
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue[Record | None] = queue.SimpleQueue()
         self._lag_ms: deque[float] = deque(maxlen=LAG_WINDOW)
@@ -98,18 +106,27 @@ class TwinService(Service):
     # ----------------------------------------------------------------- lifecycle
     def open(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        self.buslog = BusLog(self.out / "buslog", self.config.cell, self.max_log_bytes)
+        self._closed = False
         if self.serve_opts is not None:
             self.server = RerunServer(self.serve_opts, self.out / "rerun-server.log")
-        self.rec = open_recording(self.config.cell, self.rrd, self.server.grpc_url if self.server else None)
-        self.scene = make_scene(self.rec, self.config)
+        grpc = self.server.grpc_url if self.server else None
+        if self.fleet:
+            from .overview import Overview
+
+            self.rec = open_recording("fleet", self.rrd, grpc, self.cells)
+            self.overview = Overview(self.rec)
+        else:
+            self.rec = open_recording(self.config.cell, self.rrd, grpc)
+            self.scenes[self.config.cell] = make_scene(self.rec, self.config)
+            self.buslogs[self.config.cell] = BusLog(self.out / "buslog", self.config.cell, self.max_log_bytes)
         self._renderer = threading.Thread(target=self._render, name="twin-render", daemon=True)
         self._renderer.start()
 
     def start(self) -> None:
         super().start()
         assert self.session is not None
-        self._declared.append(self.session.declare_subscriber(self.keys.everything, self._on_sample))
+        watched = f"{PREFIX}/*/**" if self.fleet else self.keys.everything
+        self._declared.append(self.session.declare_subscriber(watched, self._on_sample))
         if self.server is not None:
             print(f"twin: open {self.server.web_url}\n      (a native viewer: rerun {self.server.grpc_url})",
                   flush=True)
@@ -117,9 +134,9 @@ class TwinService(Service):
 
     def close(self) -> None:
         with self._lock:
-            if self.buslog is not None:
-                self.buslog.close()
-                self.buslog = None
+            self._closed = True
+            for log in self.buslogs.values():
+                log.close()
         self._queue.put(None)
         if self._renderer is not None:
             self._renderer.join(timeout=10)
@@ -131,12 +148,14 @@ class TwinService(Service):
     def state_data(self) -> dict[str, Any]:
         lag = sorted(self._lag_ms)
         pct = (lambda q: round(lag[min(len(lag) - 1, int(q * len(lag)))], 2)) if lag else (lambda q: None)
-        log = self.buslog
-        return {"log": str(log.path) if log else None, "log_records": log.records if log else 0,
-                "log_bytes": log.bytes if log else 0, "rrd": str(self.rrd),
+        logs = list(self.buslogs.values())
+        return {"log": str(logs[0].path) if len(logs) == 1 else str(self.out / "buslog"),
+                "log_records": sum(x.records for x in logs), "log_bytes": sum(x.bytes for x in logs),
+                "cells": sorted(list(self.scenes)), "rrd": str(self.rrd),
                 "url": self.server.web_url if self.server else None,
                 "grpc": self.server.grpc_url if self.server else None,
-                "unknown": self.scene.unknown, "undecodable": self.undecodable, "write_errors": self.write_errors,
+                "unknown": sum(sc.unknown for sc in list(self.scenes.values())),
+                "undecodable": self.undecodable, "write_errors": self.write_errors,
                 "draw_errors": self.draw_errors,
                 "queued": self._queue.qsize(), "draw_lag_ms": {"p50": pct(0.5), "p99": pct(0.99)}}
 
@@ -145,28 +164,47 @@ class TwinService(Service):
         ts = sample.timestamp
         rec = Record(str(sample.key_expr), str(ts) if ts is not None else None, time.time_ns(),
                      str(sample.encoding), sample.payload.to_bytes())
+        cell = rec.key.split("/")[1]
+        if self.wanted and cell not in self.wanted:
+            return
         with self._lock:
-            if self.buslog is None:
+            if self._closed:
                 return
+            log = self.buslogs.get(cell)
+            if log is None:
+                log = self.buslogs[cell] = BusLog(self.out / "buslog", cell, self.max_log_bytes)
             if rec.key.endswith("/run/state"):
-                self._follow_run(rec)
+                self._follow_run(log, rec)
             try:
-                self.buslog.append(rec)
+                log.append(rec)
             except OSError:  # a full disk: counted and shown in the state; the drawing goes on
                 self.write_errors += 1
         self._queue.put(rec)
 
-    def _follow_run(self, rec: Record) -> None:
+    def _follow_run(self, log: BusLog, rec: Record) -> None:
         """A run's samples go in files named by its id (a new run starts a new file)."""
         try:
             run_id = m.raw_decode(rec.payload, rec.encoding)["data"]["run_id"]
         except (RainbotError, KeyError, TypeError):
             return
         if isinstance(run_id, str) and run_id:
-            assert self.buslog is not None
-            self.buslog.for_run(run_id)
+            log.for_run(run_id)
 
     # ----------------------------------------------------------------- the drawing (its own thread)
+    def _scene(self, cell: str) -> Any:
+        """The cell's scene (a fleet's: made when the cell is first heard, its tab added to the layout)."""
+        scene = self.scenes.get(cell)
+        if scene is None:
+            from ...shared.clock import Clock
+            from .scene import CellStream, Scene, blueprint
+
+            scene = self.scenes[cell] = Scene(CellStream(self.rec, cell), GantryConfig.of(self.config).limits,
+                                              None, Clock.of(self.config))
+            if cell not in self.cells:
+                self.cells.append(cell)
+                self.rec.send_blueprint(blueprint(sorted(self.cells)))
+        return scene
+
     def _render(self) -> None:
         while True:
             rec = self._queue.get()
@@ -176,7 +214,10 @@ class TwinService(Service):
             if isinstance(data, dict) and "undecodable" in data:
                 self.undecodable += 1
             try:
-                self.scene.draw(rec.key, rec.t_ns, data)
+                cell = rec.key.split("/")[1]
+                self._scene(cell).draw(rec.key, rec.t_ns, data)
+                if self.fleet:
+                    self.overview.draw(cell, rec.key, rec.t_ns, data)
             except Exception as exc:  # a drawing bug must not stop the drawing (the log has the sample)
                 self.draw_errors += 1
                 self.fault = f"drawing failed on {rec.key}: {exc}"

@@ -54,11 +54,15 @@ def _ip(*args: str) -> None:
 
 
 class Lan:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
+    """`hosts`: name -> the last byte of its address; the first holds the LAN's bridge."""
+
+    def __init__(self, tmp: Path, hosts: dict[str, int] = HOSTS) -> None:
+        self.tmp, self.hosts = tmp, dict(hosts)
+        self.hub = next(iter(self.hosts))
         tag = f"{os.getpid() % 100000}"
-        self.ns = {h: f"rb{tag}-{h}" for h in HOSTS}
-        self._veth = {h: f"rb{tag}{h[0]}" for h in HOSTS if h != "lab"}  # the lab's end; the host's end is ...x
+        self.ns = {h: f"rb{tag}-{h}" for h in self.hosts}
+        # The hub's end of each host's cable (the host's end is ...x); short: interface names are 15 bytes.
+        self._veth = {h: f"rb{tag}h{n}" for h, n in self.hosts.items() if h != self.hub}
         self.procs: list[subprocess.Popen] = []
         try:
             self._build()
@@ -67,15 +71,15 @@ class Lan:
             raise
 
     def addr(self, host: str) -> str:
-        return f"{SUBNET}.{HOSTS[host]}"
+        return f"{SUBNET}.{self.hosts[host]}"
 
     def _build(self) -> None:
         for ns in self.ns.values():
             _ip("netns", "add", ns)
             _ip("-n", ns, "link", "set", "lo", "up")
-        lab = self.ns["lab"]
+        lab = self.ns[self.hub]
         _ip("-n", lab, "link", "add", "br0", "type", "bridge")
-        _ip("-n", lab, "addr", "add", f"{self.addr('lab')}/24", "dev", "br0")
+        _ip("-n", lab, "addr", "add", f"{self.addr(self.hub)}/24", "dev", "br0")
         _ip("-n", lab, "link", "set", "br0", "up")
         for host, veth in self._veth.items():
             _ip("link", "add", veth, "netns", lab, "type", "veth", "peer", "name", f"{veth}x", "netns", self.ns[host])

@@ -4,7 +4,7 @@ const meta = (n) => document.querySelector(`meta[name="${n}"]`).content;
 let csrf = meta("csrf");
 let role = meta("role"), user = meta("user");
 const $ = (id) => document.getElementById(id);
-const snap = { services: {}, observations: [], estop: null, cell: "" };
+const snap = { services: {}, observations: [], estop: null, cell: "", fleet: null };
 const rb = window.rb = { pressT: null, estopMs: [], domMs: [], lastHb: 0, connected: false };
 let ws = null, backoff = 500, nextId = 1;
 
@@ -51,6 +51,7 @@ function onMessage(msg) {
       if (msg.value.name === "gantry" && msg.because === "state") rb.domMs.push(Date.now() - Date.parse(msg.value.ts));
       break;
     case "observation": snap.observations.push(msg.value); renderPlot(); break;
+    case "cell": if (snap.fleet) { snap.fleet[msg.cell] = msg.value; renderFleet(); } break;
     case "estop": snap.estop = msg.value; renderEstop(); break;
     case "result": if (msg.result && msg.result.acks) { snap.estop = msg.result; renderEstop(); } say(""); break;
     case "error": say(msg.message, true); break;
@@ -95,8 +96,56 @@ function renderAll() {
   for (const b of document.querySelectorAll("[data-operator]")) {
     b.disabled = role !== "operator"; if (role !== "operator") b.title = "needs an operator login";
   }
-  renderServices(); renderRun(); renderProposal(); renderPlot(); renderTwin();
+  renderServices(); renderRun(); renderProposal(); renderPlot(); renderTwin(); renderFleet();
   if (snap.estop) renderEstop();
+}
+
+// ----------------------------------------------------------------- a fleet: an overview and a panel per cell
+function el(tag, textContent, attrs) {
+  const e = document.createElement(tag); if (textContent !== undefined) e.textContent = textContent;
+  Object.assign(e.dataset, attrs || {}); return e;
+}
+function renderFleet() {
+  const box = $("fleet"); if (!box) return;
+  show(box, !!snap.fleet); if (!snap.fleet) return;
+  const body = document.querySelector("#fleet-table tbody"), panels = $("cell-panels");
+  body.replaceChildren(); panels.replaceChildren();
+  for (const [cell, c] of Object.entries(snap.fleet).sort((a, b) => a[0].localeCompare(b[0]))) {
+    const svcs = Object.values(c.services).sort((a, b) => a.name.localeCompare(b.name));
+    const run = c.services.run && c.services.run.alive && c.services.run.data ? c.services.run.data : null;
+    const latched = svcs.filter((s) => s.alive && s.estopped).map((s) => s.name);
+    const tr = el("tr", undefined, { cell });
+    for (const t of [cell, run ? `${run.state} ${run.step}/${run.steps}` : "no run", String(c.trials),
+      c.best === null ? "-" : c.best.toFixed(4), latched.join(", ") || "none"]) tr.append(el("td", t));
+    if (latched.length) tr.children[4].className = "latched";
+    body.append(tr);
+    const p = el("section", undefined, { cell }); p.className = "cell-panel";
+    p.append(el("h3", cell));
+    p.append(el("p", run ? `${run.plan}: ${run.state}${run.message ? " · " + run.message : ""}` : "no run"));
+    const prog = el("progress"); prog.max = 1; prog.value = run ? run.progress || 0 : 0; p.append(prog);
+    const ul = el("ul");
+    for (const s of svcs) {
+      const state = !s.alive ? "lost" : s.estopped ? "LATCHED" : s.fault ? `fault: ${s.fault}` : s.busy ? "busy" : "ready";
+      const li = el("li", `${s.name}: ${state}`, { service: s.name });
+      if (s.alive && s.estopped) {
+        const b = el("button", "reset"); b.type = "button"; b.disabled = role !== "operator";
+        b.addEventListener("click", () => { if (window.confirm(`Reset ${cell}/${s.name}?`)) send({ type: "reset", cell, service: s.name }); });
+        li.append(" ", b);
+      }
+      ul.append(li);
+    }
+    p.append(ul);
+    const btns = el("div"); btns.className = "buttons";
+    for (const verb of ["pause", "resume", "abort"]) {
+      const b = el("button", verb, { cellRun: verb }); b.type = "button";
+      b.disabled = !run || (verb !== "pause" && role !== "operator");
+      b.addEventListener("click", () => send(verb === "pause" ? { type: "pause", cell } : { type: "run", verb, cell }));
+      btns.append(b);
+    }
+    p.append(btns);
+    if (c.last) p.append(el("p", `last: trial ${c.last.trial} ${c.last.candidate.join("/")} → ${c.last.value.toFixed(4)}`));
+    panels.append(p);
+  }
 }
 
 function renderServices() {
