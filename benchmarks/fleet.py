@@ -6,7 +6,9 @@ pipette speed error, LED shift and dye bottles).
    whether the best found is the target formulation (or an optical twin: the same proportions).
 2. The bus during the 4-cell runs: messages and bytes per second per cell by stream (a subscriber on
    rainbot/**), and the CEID process's CPU per cell (this process runs the campaign).
-3. The router under 16 cells' worth of that traffic from a bounded generator on loopback (a fresh router
+3. Cells that differ: two cells measure the same formulations; the Frechet distance between their
+   readings as read, and once the second is corrected by the common reference (4/3/4/2).
+4. The router under 16 cells' worth of that traffic from a bounded generator on loopback (a fresh router
    process, one subscriber that counts everything): the router's CPU (from /proc), and none lost.
 
     .venv/bin/python benchmarks/fleet.py --targets 3
@@ -88,6 +90,19 @@ def rates(runs: list[dict]) -> dict[str, tuple[float, float]]:
             per[s] += n
             per_b[s] += r["bytes"][(_c, s)]
     return {s: (per[s] / cell_seconds, per_b[s] / cell_seconds) for s in per}
+
+
+BIAS_FORMULATIONS = [(4, 4, 3, 2), (2, 5, 3, 3), (1, 1, 5, 5), (6, 2, 1, 2)]
+
+
+def bias(out: Path) -> dict:
+    from tests.support.cells import cross_cell_distances
+
+    with simulated_fleet(fleet_configs(out / "run", 2, free_port(), speed=SPEED), out) as benches:
+        one, two = benches[0][1], benches[1][1]
+        one.gantry.home()
+        two.gantry.home()
+        return cross_cell_distances(one, two, (4, 3, 4, 2), BIAS_FORMULATIONS)
 
 
 def proc_cpu(pid: int) -> float:
@@ -182,6 +197,9 @@ def main() -> int:
     for s, (hz, bps) in sorted(per_cell.items(), key=lambda kv: -kv[1][0]):
         if hz >= 0.05:
             print(f"  {s:22s} {hz:8.2f}/s  {bps / max(hz, 1e-9):7.0f} B each")
+    print("\nthe same formulation on bench1 and bench2 (Frechet distance between their readings):")
+    for c, (raw, corrected) in bias(tmp / "bias").items():
+        print(f"  {'/'.join(map(str, c))}: raw {raw:.4f}, corrected {corrected:.4f}")
     load = router_load(per_cell, a.load_cells, a.load_s)
     print(f"\nrouter with {a.load_cells} cells' traffic for {a.load_s:g} s: {load['rate']:.0f} messages/s put, "
           f"{load['got']}/{load['sent']} received, router CPU {100 * load['router_cpu']:.1f} % of a core -> "

@@ -98,6 +98,18 @@ def test_a_crashed_fleet_campaign_resumes_with_no_trial_lost_or_repeated(procs, 
     assert all(after[t] == 1 for t in before)
     assert "resumed with" in procs.log("campaign")
 
+    # The cells differ (bench2: LED +3 nm, red +3 %, blue -3 %): the same formulation near the common
+    # reference reads apart on the two, and together once bench2 is corrected by the reference.
+    from rainbot.lab import Lab
+
+    from .support.cells import cross_cell_distances
+
+    with Lab.connect(cells[0]) as one, Lab.connect(cells[1]) as two:
+        one.gantry.home()
+        two.gantry.home()
+        raw, corrected = cross_cell_distances(one, two, (4, 3, 4, 2), [(4, 4, 3, 2)])[(4, 4, 3, 2)]
+    assert corrected < 0.6 * raw, (raw, corrected)
+
 
 def test_the_common_reference_maps_a_cell_onto_the_frame_and_refuses_a_broken_one():
     frame = [0.9, 0.5, 0.2, 0.95]

@@ -9,7 +9,8 @@
 acquisition. With spectra, the surrogate is physics-informed: Beer-Lambert makes each channel's
 absorbance linear in the mixture's fractions, so a linear model fitted to the observed absorbances
 predicts every candidate's spectrum and hence its distance; a Gaussian process on the residuals
-learns what the physics misses. Without spectra, a Gaussian process on the values with expected
+learns what the physics misses. Without spectra, a Gaussian process on the values: each batch two
+picks among the best point's nearest untried neighbours (lowest mean), the rest by expected
 improvement. Batches are chosen by the kriging believer (each pick is fantasised before the next).
 """
 
@@ -28,6 +29,7 @@ from .space import Space
 
 STRATEGIES = ("ceid", "random", "grid")
 WAVELENGTHS = [415, 445, 480, 515, 555, 590, 630, 680]
+LOCAL_PICKS, LOCAL_K = 3, 10  # values only: picks per batch among the incumbent's nearest untried neighbours
 
 
 @dataclass(frozen=True)
@@ -187,8 +189,9 @@ class Optimiser:
         u, base, fx, fy = self._surrogate()
         phys = self.physics_prediction()
         ys = np.array([o.value for o in self.history])
+        best_at = self.space.index[self.best.candidate] if self.history else None
         picks: list[int] = []
-        for _ in range(n):
+        for k in range(n):
             gp = GP(noise=self._gp_noise()).fit(u[fx], np.array(fy))
             mu, sd = gp.predict(u[free])
             mean = base[free] + mu
@@ -198,6 +201,13 @@ class Optimiser:
                 best = ys.min()
                 z = (best - mean) / np.maximum(sd, 1e-12)
                 score = -((best - mean) * norm.cdf(z) + sd * norm.pdf(z))  # -EI
+                if k < LOCAL_PICKS and best_at is not None:
+                    # Values alone land next to the optimum long before on it: part of each batch searches
+                    # the incumbent's nearest untried neighbours (by the model's mean), the rest is EI's.
+                    near = np.argsort(((u[free] - u[best_at]) ** 2).sum(axis=1))
+                    near = [j for j in near if free[j] not in picks][:LOCAL_K]
+                    score = np.full(len(free), np.inf)
+                    score[near] = mean[near]
             for p in picks:
                 score[free == p] = np.inf
             j = int(np.argmin(score))
