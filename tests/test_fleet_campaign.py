@@ -49,8 +49,12 @@ def _campaign(procs, tmp_path: Path, config: Path, cells: str, budget: int, *ext
 @pytest.mark.slow
 def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(procs, tmp_path):
     config = _fleet(procs, tmp_path, 3)
+    from rainbot.shared.config import load_config
+
+    ghost = load_config(config).model_copy(update={"cell": "ghost"})  # named, configured, never started
+    ghost.save(tmp_path / "fleet" / "ghost" / "bench.toml")
     log = tmp_path / "out" / "campaign.jsonl"
-    camp = _campaign(procs, tmp_path, config, "bench1,bench2,bench3", 12)
+    camp = _campaign(procs, tmp_path, config, "bench1,bench2,bench3,ghost", 12)
     wait_for(lambda: any(r["kind"] == "dispatch" and r["cell"] == "bench3" and r["trial"] > 4
                          for r in _records(log)), 240, "bench3 working on a trial of the second batch")
     stop = _svc("estop", "--cell", "bench3", "-c", str(config))
@@ -59,7 +63,11 @@ def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(proc
 
     records = _records(log)
     lost = [r for r in records if r["kind"] == "cell_lost"]
-    assert [r["cell"] for r in lost] == ["bench3"] and "e-stop" in lost[0]["why"].lower(), lost
+    assert [r["cell"] for r in lost] == ["ghost", "bench3"], lost
+    assert lost[0]["why"] == "not running: gantry, pipette, sensor" and lost[0]["requeued"] is None
+    assert not [r for r in records if r.get("cell") == "ghost" and r["kind"] != "cell_lost"]  # no part at all
+    lost = lost[1:]
+    assert "e-stop" in lost[0]["why"].lower(), lost
     rerun = lost[0]["requeued"]
     assert rerun is not None
     assert _observed(log) == Counter(range(1, 13))  # every trial once: none lost, none twice

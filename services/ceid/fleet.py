@@ -284,12 +284,16 @@ class FleetCampaign:
         return state
 
     def _start_cell(self, cell: str, lab: Any) -> None:
+        declared = set(lab.config.services)
+        missing = sorted(declared - lab.alive())
+        if missing:  # not even homed: a cell without its services takes no part
+            self.cell_lost(cell, f"not running: {', '.join(missing)}")
+            return
         engine = Engine(lab.config, lab, CellPlan(self, cell, lab),
                         self.out / "cells" / f"{cell}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.jsonl",
                         wait_on_failure=False)
         engine.start()
         self._engines[cell] = engine
-        declared = set(lab.config.services)
 
         def on_alive(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.DELETE:
@@ -302,9 +306,6 @@ class FleetCampaign:
                 self.cell_lost(cell, f"{name} left the bus")
 
         self._watches.append(lab.session.liveliness().declare_subscriber(lab.keys.all_alive, on_alive))
-        missing = sorted(declared - lab.alive())
-        if missing:
-            self.cell_lost(cell, f"not running: {', '.join(missing)}")
 
         def work() -> None:
             try:
