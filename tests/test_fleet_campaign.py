@@ -119,6 +119,21 @@ def test_a_crashed_fleet_campaign_resumes_with_no_trial_lost_or_repeated(procs, 
     assert corrected < 0.6 * raw, (raw, corrected)
 
 
+@pytest.mark.slow
+def test_a_fleet_campaign_to_a_given_spectrum_runs_without_a_common_reference(procs, tmp_path):
+    config = _fleet(procs, tmp_path, 2)
+    spec = tmp_path / "campaign.toml"
+    target = [0.19, 0.16, 0.16, 0.23, 0.43, 0.42, 0.25, 0.5]  # 4/3/4/2 as bench1 reads it
+    spec.write_text(f"target_spectrum = {target}\nbudget = 4\nbatch = 2\nn_init = 2\n")
+    camp = procs.rainbot("ceid", "campaign", str(spec), "--cells", "bench1,bench2", "-c", str(config),
+                         "--out", str(tmp_path / "out"), name="campaign")
+    assert camp.wait(timeout=300) == 0, procs.log("campaign")
+    records = _records(tmp_path / "out" / "campaign.jsonl")
+    assert _observed(tmp_path / "out" / "campaign.jsonl") == Counter(range(1, 5))
+    assert not [r for r in records if r["kind"] in ("reference", "cell_lost")]  # nothing to correct, none lost
+    assert {r["cell"] for r in records if r["kind"] == "observation"} == {"bench1", "bench2"}
+
+
 def test_the_common_reference_maps_a_cell_onto_the_frame_and_refuses_a_broken_one():
     frame = [0.9, 0.5, 0.2, 0.95]
     cell = [0.9 ** 1.1, 0.5 ** 1.05, 0.2 ** 0.95, 0.95]  # absorbance 10 % / 5 % high, 5 % low; one clear channel

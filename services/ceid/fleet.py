@@ -229,7 +229,7 @@ class FleetCampaign:
     def observed(self, cell: str, job: Job, raw: list[float], where: str) -> None:
         corr = self.corrections.get(cell) or Correction.identity(len(raw))
         spectrum = corr.apply(raw)
-        assert self.target is not None and self.wavelengths is not None
+        assert self.target is not None and self.wavelengths is not None  # jobs go out only once both are known
         value = spectral_distance(self.spec.objective, self.wavelengths, spectrum, self.target)
         with self._lock:
             if self._running.get(cell) != job or cell in self._lost:
@@ -334,8 +334,9 @@ class FleetCampaign:
                              "to start again with the cells left")
                     return "stopped"
                 self._lock.wait(0.2)
-        assert self.wavelengths is not None or self.spec.target_spectrum is not None
-        self.opt.wavelengths = list(self.wavelengths or self.opt.wavelengths)
+        if self.wavelengths is None:  # a target given as a spectrum: on the published channels
+            self.wavelengths = list(self.opt.wavelengths)
+        self.opt.wavelengths = list(self.wavelengths)
         self.opt.set_target(self.target)
         for lab in self.labs.values():
             lab.put(lab.keys.target(), m.Target(spectrum=list(self.target), wavelengths=list(self.opt.wavelengths),
