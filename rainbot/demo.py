@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
     from .services.bench.simconfig import sim_config
-    from .services.ceid.campaign import HEADER, CampaignPlan, CampaignSpec
+    from .services.ceid.campaign import HEADER, CampaignPlan
     from .up import free_port, simulated_bench, start_console, start_twin
 
     if not 1 <= args.cells <= 16:
@@ -40,13 +40,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.cells > 1:
         return _fleet_demo(args)
     t0 = time.monotonic()
-    out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "campaign.jsonl"
-    log.unlink(missing_ok=True)  # a fresh campaign, not a resume
+    out, log = _fresh(args)
     cfg = sim_config(out / "run", router_port=free_port(), speed=args.speed, seed=args.seed)
     shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
-    shutil.rmtree(out / "twin", ignore_errors=True)  # this demo's recording and bus log only
     print(f"rainbot demo: simulated bench at x{args.speed:g} time, logs in {out / 'logs'}", flush=True)
     with simulated_bench(cfg, out) as (sup, lab, _path):
         url = start_twin(sup, lab, out / "twin")
@@ -56,9 +52,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if console:
             print(f"  console: open {console}   (E-STOP, pause and abort from any browser)", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
-        spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
-                            seed=args.seed, strategy=args.strategy, stop_noise=args.stop_noise or None)
-        camp = CampaignPlan(lab, spec, out)
+        camp = CampaignPlan(lab, _spec(args), out)
         print(HEADER, flush=True)
         # Unattended: a failure stops the campaign (its log resumable) instead of waiting for an operator.
         run_plan(cfg, lab, camp, log, resume=False, subscribers=(_print_said,), wait_on_failure=False)
@@ -77,19 +71,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fleet_demo(args: argparse.Namespace) -> int:
-    """The same campaign across N simulated cells on one router, one twin and one console for all."""
-    from .services.ceid.campaign import HEADER, CampaignSpec
-    from .services.ceid.fleet import FleetCampaign
-    from .up import fleet_configs, free_port, simulated_fleet, start_console, start_twin
-
-    t0 = time.monotonic()
+def _fresh(args: argparse.Namespace) -> tuple[Path, Path]:
+    """The output folder, without an earlier campaign log (a fresh campaign, not a resume) or recording."""
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "campaign.jsonl"
     log.unlink(missing_ok=True)
+    shutil.rmtree(out / "twin", ignore_errors=True)  # this demo's recording and bus log only
+    return out, log
+
+
+def _spec(args: argparse.Namespace):  # -> CampaignSpec
+    """The published campaign: target 4/3/4/2, as the command line shapes it."""
+    from .services.ceid.campaign import CampaignSpec
+
+    return CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch, seed=args.seed,
+                        strategy=args.strategy, stop_noise=args.stop_noise or None)
+
+
+def _fleet_demo(args: argparse.Namespace) -> int:
+    """The same campaign across N simulated cells on one router, one twin and one console for all."""
+    from .services.ceid.campaign import HEADER
+    from .services.ceid.fleet import FleetCampaign
+    from .up import fleet_configs, free_port, simulated_fleet, start_console, start_twin
+
+    t0 = time.monotonic()
+    out, log = _fresh(args)
     shutil.rmtree(out / "run", ignore_errors=True)  # fresh simulated benches: no latches or deck state kept
-    shutil.rmtree(out / "twin", ignore_errors=True)
     cfgs = fleet_configs(out / "run", args.cells, free_port(), speed=args.speed)
     cells = [c.cell for c in cfgs]
     print(f"rainbot demo: {args.cells} simulated benches at x{args.speed:g} time, logs in {out}/<cell>/logs",
@@ -102,9 +110,7 @@ def _fleet_demo(args: argparse.Namespace) -> int:
         console = start_console(sup, cells=cells)
         if console:
             print(f"  console: open {console}   (a panel per cell; E-STOP stops every cell)", flush=True)
-        spec = CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch,
-                            seed=args.seed, strategy=args.strategy, stop_noise=args.stop_noise or None)
-        fleet = FleetCampaign({b[1].config.cell: b[1] for b in benches}, spec, out, log)
+        fleet = FleetCampaign({b[1].config.cell: b[1] for b in benches}, _spec(args), out, log)
         print(HEADER + "  cell", flush=True)
         state = fleet.run()
         csv_path, png = fleet.write_results() if fleet.trials else (None, None)

@@ -88,6 +88,11 @@ class Trial:
     cell: str | None = None  # which cell measured it (a fleet campaign)
 
 
+def trial_line(trial: int, candidate: tuple[int, ...], value: float, best: float) -> str:
+    """One row of the table under HEADER."""
+    return f"{trial:5d}  {'  '.join(f'{c:2d}' for c in candidate)}   {value:.4f}   {best:.4f}"
+
+
 def stop_reason(spec: CampaignSpec, opt: Optimiser) -> str | None:
     """Why a campaign may stop before its budget, or None."""
     if not opt.history:
@@ -254,7 +259,7 @@ class CampaignPlan:
                       "spectrum": s, "where": where})
         self.lab.put(self.lab.keys.observation(), m.Observation(trial=t.trial, candidate=list(cand), value=value,
                                                                 best=best, spectrum=s))
-        self._say(f"{t.trial:5d}  {'  '.join(f'{c:2d}' for c in cand)}   {value:.4f}   {best:.4f}")
+        self._say(trial_line(t.trial, cand, value, best))
 
     def optimiser(self) -> Optimiser:
         """The campaign's optimiser (made once; an Approval gate checks edits against it)."""

@@ -36,7 +36,7 @@ from ...shared import messages as m
 from ...shared.errors import BadInput, RainbotError
 from ...shared.jsonlog import JsonLog
 from .bias import Correction
-from .campaign import CampaignSpec, Trial, stop_reason, write_results
+from .campaign import CampaignSpec, Trial, stop_reason, trial_line, write_results
 from .objectives import spectral_distance
 from .optimiser import Observation, Optimiser
 from .preparation import Preparation
@@ -124,6 +124,9 @@ class FleetCampaign:
         self.reference: tuple[int, ...] | None = (
             tuple(spec.reference) if spec.reference is not None
             else tuple(spec.target_formulation) if spec.target_formulation is not None else None)
+        # The frame cell's reading of the reference is the target, or it prepares the target besides.
+        self.target_is_reference = (spec.target_formulation is not None
+                                    and tuple(spec.target_formulation) == self.reference)
         self.opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init)
         self.target: list[float] | None = spec.target_spectrum
         self.wavelengths: list[float] | None = None
@@ -183,8 +186,7 @@ class FleetCampaign:
         """The frame cell prepares the target, when it is a formulation other than the common reference."""
         with self._lock:
             return (self.target is None and self.frame is not None and self.frame[0] == cell
-                    and self.spec.target_formulation is not None
-                    and tuple(self.spec.target_formulation) != self.reference)
+                    and self.spec.target_formulation is not None and not self.target_is_reference)
 
     def reference_measured(self, cell: str, spectrum: list[float], where: str, wavelengths: list[float]) -> None:
         with self._lock:
@@ -195,8 +197,7 @@ class FleetCampaign:
             self.corrections[cell] = corr
             self.log.append({"kind": "reference", "cell": cell, "candidate": list(self.reference or ()),
                              "spectrum": spectrum, "gains": list(corr.gains), "where": where, "ts": m.utcnow()})
-            if (self.target is None and self.frame[0] == cell and self.spec.target_formulation is not None
-                    and tuple(self.spec.target_formulation) == self.reference):
+            if self.target is None and self.frame[0] == cell and self.target_is_reference:
                 self._set_target(cell, spectrum, where, wavelengths)
             self._lock.notify_all()
         self.say(f"  {cell}: common reference measured; absorbance gains "
@@ -246,7 +247,7 @@ class FleetCampaign:
             self._lock.notify_all()
         self.labs[cell].put(self.labs[cell].keys.observation(), m.Observation(
             trial=job.trial, candidate=list(job.candidate), value=value, best=best, spectrum=spectrum))
-        self.say(f"{job.trial:5d}  {'  '.join(f'{c:2d}' for c in job.candidate)}   {value:.4f}   {best:.4f}   {cell}")
+        self.say(f"{trial_line(job.trial, job.candidate, value, best)}   {cell}")
 
     def cell_lost(self, cell: str, why: str) -> None:
         """No more work for `cell`; the job it had goes to the front of the queue for another."""
