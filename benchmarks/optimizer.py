@@ -1,4 +1,4 @@
-"""CEID optimiser benchmark: simulated campaigns on two physics variants, every strategy on the same targets.
+"""CEID optimiser benchmark: simulated campaigns on eleven physics variants, every strategy on the same targets.
 
     .venv/bin/pip install -e '.[bench]'         # Optuna, for the library baseline
     .venv/bin/python benchmarks/optimizer.py --targets 200 --out docs
@@ -17,6 +17,13 @@ Six more, each written to break one assumption of the model (the optimiser was n
 - `aggregating`: red aggregates as it concentrates: its absorbance grows as A / (1 + A) of the linear one.
 - `stocks`: the stocks are not what their labels say: yellow 35 % weaker, blue 25 % stronger.
 - `fluorescent`: red re-emits a quarter of the light it absorbs at 500-560 nm as a band at 615 nm.
+Three more, written after the learned forward model, to be harsher than any above:
+- `foreign`: a bench described independently of ours: other dyes (two or three bands each, about
+  twice as strong), a warm LED, filters with wide (Lorentzian) tails that pass a 3 % leak of light from
+  everywhere, twice the read noise: every channel mixes many wavelengths and has a floor.
+- `flicker`: the LED's output wanders 1.5 % (SD) between measurements; the blank is taken once.
+- `concentrated`: stocks three times their labelled strength and a dark reference 0.2 % of full scale
+  too low: most mixtures are near black in some channel, where a reading is mostly dark error and noise.
 
 Per strategy, over the same targets (drawn from the feasible set; the target's spectrum is measured
 once, as a user would): the rate of having evaluated the exact optimum (the target or an optical twin
@@ -193,10 +200,71 @@ class FluorescentPhysics(Physics):
         return base + (self.sensor.responses[:8] * emitted).sum(axis=1) * self.sensor.k[:8]
 
 
+class ForeignPhysics(Physics):
+    """A bench written from another description than ours: other dyes (two bands each, twice as strong),
+    a warm LED, filters with wide tails and a 3 % leak of unfiltered light, twice the read noise."""
+
+    name = "foreign"
+    DYES: ClassVar[dict[str, list[tuple[float, float, float]]]] = {  # (centre, fwhm, peak) per band
+        "red": [(498, 70, 3.6), (535, 45, 2.4)], "yellow": [(405, 60, 3.0), (450, 50, 2.2)],
+        "blue": [(615, 55, 4.2), (665, 40, 2.0), (400, 50, 0.8)]}
+    LEAK = 0.03
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        super().__init__(rng)
+        self.absorb = {d: sum(p * gauss(c, w) for c, w, p in bands) for d, bands in self.DYES.items()}
+        self.optics.led = 0.25 * gauss(445, 25) + gauss(600, 150) + 0.02
+        tails = [1.0 / (1.0 + ((WL - c) / (0.5 * w)) ** 2) for c, w in zip(AS7341_CENTERS, AS7341_FWHM, strict=True)]
+        responses = as7341_responses()
+        responses[:8] = [t + self.LEAK * t.sum() / len(WL) for t in tails]
+        self.sensor = SimSensor(self.optics, responses, rng)
+        self.read_noise = 2 * self.optics.spec.noise.read_noise
+
+    def transmission(self, c: tuple[int, ...]) -> np.ndarray:
+        f = _fractions(c)
+        a = sum(self.absorb[d] * f[i] for i, d in enumerate(("red", "yellow", "blue")))
+        return 10.0 ** (-self.optics.spec.path_cm * a)
+
+    def measure(self, c: tuple[int, ...]) -> np.ndarray:
+        mean = self.signal(c)
+        reads = [self.sensor.observe(mean, 1.0, 1.0, self.full_scale) - self.dark
+                 + self.sensor.rng.normal(0, self.read_noise, mean.shape) for _ in range(READINGS)]
+        return np.clip(np.mean(reads, axis=0) / self.signal(None), 0, 1)
+
+
+class FlickerPhysics(Physics):
+    """The LED's output wanders 1.5 % (SD) from one measurement to the next; the blank is taken once."""
+
+    name = "flicker"
+    SD = 0.015
+
+    def measure(self, c: tuple[int, ...]) -> np.ndarray:
+        mean = self.signal(c) * (1 + self.SD * self.sensor.rng.normal())
+        reads = [self.sensor.observe(mean, 1.0, 1.0, self.full_scale) - self.dark for _ in range(READINGS)]
+        return np.clip(np.mean(reads, axis=0) / self.signal(None), 0, 1)
+
+
+class ConcentratedPhysics(Physics):
+    """Stocks three times as strong as labelled, and a dark reference 0.2 % of full scale too low: most
+    mixtures are near black in some channel, where the reading is mostly the dark error and noise."""
+
+    name = "concentrated"
+    STOCKS: ClassVar[dict[str, tuple[str, float]]] = {
+        "red": ("red", 3.0), "yellow": ("yellow", 3.0), "blue": ("blue", 3.0), "water": ("water", 0.0)}
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        super().__init__(rng)
+        self.dark -= 0.002 * self.full_scale
+
+    def transmission(self, c: tuple[int, ...]) -> np.ndarray:
+        return self.optics.transmission({q: u * UNIT_UL for q, u in zip(LIQUIDS, c, strict=True)}, self.STOCKS)
+
+
 VARIANTS: dict[str, Callable[[np.random.Generator], Physics]] = {
     "bench": Physics, "nonlinear": NonlinearPhysics, "interacting": InteractingPhysics, "shifted": ShiftedPhysics,
     "drift": DriftPhysics, "aggregating": AggregatingPhysics, "stocks": StocksPhysics,
-    "fluorescent": FluorescentPhysics}
+    "fluorescent": FluorescentPhysics, "foreign": ForeignPhysics, "flicker": FlickerPhysics,
+    "concentrated": ConcentratedPhysics}
 
 
 # ----------------------------------------------------------------- strategies
@@ -206,9 +274,9 @@ def run_builtin(strategy: str, spectra: bool) -> Callable:
         opt = Optimiser(space, strategy, seed=seed, target=target.tolist() if spectra else None)
         order: list[tuple[int, ...]] = []
         while len(order) < BUDGET:
+            t0 = time.perf_counter()  # a decision: the stop check (which fits the model) and the batch
             if gains is not None and (gain := opt.optimistic_gain()) is not None:
                 gains.append((len(order), gain))  # what a campaign's stop_noise would see before this batch
-            t0 = time.perf_counter()
             batch = opt.ask(min(BATCH, BUDGET - len(order)))
             times.append(time.perf_counter() - t0)
             for c in batch:
@@ -331,12 +399,14 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="docs")
     ap.add_argument("--strategies", default=",".join(STRATEGIES))
+    ap.add_argument("--variants", default=",".join(VARIANTS))
     a = ap.parse_args()
     space = Space.load()
     chosen = [s.strip() for s in a.strategies.split(",")]
     results: dict[str, dict[str, dict]] = {}
     t_start = time.monotonic()
-    for vname, make in VARIANTS.items():
+    for vname in [v.strip() for v in a.variants.split(",")]:
+        make = VARIANTS[vname]
         rng = np.random.default_rng([a.seed, 1])
         physics = make(rng)
         true_all = np.array([physics.true_spectrum(tuple(p)) for p in space.points.tolist()])

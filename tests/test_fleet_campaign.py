@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 from collections import Counter
 from pathlib import Path
@@ -67,7 +68,8 @@ def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(proc
     assert lost[0]["why"] == "not running: gantry, pipette, sensor" and lost[0]["requeued"] is None
     assert not [r for r in records if r.get("cell") == "ghost" and r["kind"] != "cell_lost"]  # no part at all
     lost = lost[1:]
-    assert "e-stop" in lost[0]["why"].lower(), lost
+    # why: the e-stop event, or the unit the e-stop failed ("[estopped] gantry/...") when that came first
+    assert re.search(r"e-?stop", lost[0]["why"], re.IGNORECASE), lost
     rerun = lost[0]["requeued"]
     assert rerun is not None
     assert _observed(log) == Counter(range(1, 13))  # every trial once: none lost, none twice

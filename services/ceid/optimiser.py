@@ -6,12 +6,13 @@
     opt.tell(batch[0], value=0.031, spectrum=[...])
 
 `ceid`: a space-filling (maximin) initial design, then after every batch a surrogate and a batch
-acquisition. With spectra, the surrogate is physics-informed: Beer-Lambert makes each channel's
-absorbance linear in the mixture's fractions, so a linear model fitted to the observed absorbances
-predicts every candidate's spectrum and hence its distance; a Gaussian process on the residuals
-learns what the physics misses. Without spectra, a Gaussian process on the values: each batch two
-picks among the best point's nearest untried neighbours (lowest mean), the rest by expected
-improvement. Batches are chosen by the kriging believer (each pick is fantasised before the next).
+acquisition; every feasible candidate is scored (the space is small and discrete). With spectra and a
+target, the surrogate is the forward model learned from the observed spectra (forward.py: Beer-Lambert
+in the volume fractions, a discrepancy term and a detector floor, sized by the evidence), and each batch
+is the set of mixtures most likely to hold the optimum across the model's posterior samples. From
+values alone, a Gaussian process on the values: each batch three picks among the best point's nearest
+untried neighbours (lowest mean), the last by expected improvement, by the kriging believer (each pick
+is fantasised before the next).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 from scipy.stats import norm
 
 from ...shared.errors import BadInput
+from .forward import ForwardModel
 from .gp import GP
 from .objectives import frechet_many_same_grid
 from .space import Space
@@ -30,6 +32,8 @@ from .space import Space
 STRATEGIES = ("ceid", "random", "grid")
 WAVELENGTHS = [415, 445, 480, 515, 555, 590, 630, 680]
 LOCAL_PICKS, LOCAL_K = 3, 10  # values only: picks per batch among the incumbent's nearest untried neighbours
+GP_NOISE = 1e-3  # values only: the Gaussian process's noise (of the normalised values)
+SAMPLES = 128  # posterior samples of the forward model per batch
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,7 @@ class Optimiser:
         self._seen: set[int] = set()
         self._excluded: set[int] = set()  # rejected by an operator: never proposed again
         self._grid_order: np.ndarray | None = None
+        self._forecast: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None  # (spectra it was fitted on, it)
         self._proportions = ([tuple(np.round(f, 9)) for f in self._fractions(space.points)] if self.physics
                              else [(i,) for i in range(len(space))])
 
@@ -119,7 +124,7 @@ class Optimiser:
             picks = rng.choice(free, size=n, replace=False)
         elif self.strategy == "grid":
             picks = [i for i in self.grid_order() if i not in self._seen and i not in self._excluded][:n]
-        elif len(self.history) < self.n_init:
+        elif len(self.history) < max(1, self.n_init):  # a model needs an observation
             picks = self._maximin(free, min(n, self.n_init - len(self.history)) if self.history else n, rng)
             if len(picks) < n:
                 picks = list(picks) + list(self._model_batch(np.setdiff1d(free, picks), n - len(picks)))
@@ -152,16 +157,21 @@ class Optimiser:
         p = np.asarray(pts, dtype=float)
         return p / p.sum(axis=1, keepdims=True)
 
-    def physics_prediction(self) -> np.ndarray | None:
-        """Every candidate's predicted distance from a Beer-Lambert fit to the observed spectra."""
+    def forecast(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every candidate's distance to the target under the learned forward model: the posterior mean's,
+        and SAMPLES drawn from the posterior (candidates x samples); None without spectra and a target."""
         obs = [o for o in self.history if o.spectrum is not None]
         if not self.physics or self.target is None or len(obs) < len(self.space.names):
             return None
-        f = self._fractions(np.array([o.candidate for o in obs]))
-        absorb = -np.log10(np.clip(np.array([o.spectrum for o in obs]), 1e-4, None))
-        basis, *_ = np.linalg.lstsq(f, absorb, rcond=None)
-        pred = 10.0 ** (-(self._fractions(self.space.points) @ basis))
-        return frechet_many_same_grid(pred, self.target)
+        if self._forecast is None or self._forecast[0] != len(obs):
+            model = ForwardModel(self._fractions(np.array([o.candidate for o in obs])),
+                                 np.array([o.spectrum for o in obs]), self.target)
+            f = self._fractions(self.space.points)
+            rng = np.random.default_rng([self.seed, 7, len(obs)])
+            mean = frechet_many_same_grid(model.mean(f), self.target)
+            drawn = np.abs(model.sample(f, SAMPLES, rng) - self.target[None, :, None]).max(axis=1)
+            self._forecast = (len(obs), (mean, drawn))
+        return self._forecast[1]
 
     def features(self) -> np.ndarray:
         """GP inputs. For mixtures (physics on): the liquids' volume fractions, scaled to [0, 1], since
@@ -172,49 +182,56 @@ class Optimiser:
         lo, hi = f.min(axis=0), f.max(axis=0)
         return (f - lo) / np.where(hi > lo, hi - lo, 1)
 
-    def _surrogate(self) -> tuple[np.ndarray, np.ndarray, list[int], list[float]]:
-        """The model's parts: GP inputs, its prior mean (the physics prediction, or 0), and the observed
-        points with their residuals from that prior."""
-        u = self.features()
-        xs = [self.space.index[o.candidate] for o in self.history]
-        ys = np.array([o.value for o in self.history])
-        phys = self.physics_prediction()
-        base = phys if phys is not None else np.zeros(len(self.space))
-        return u, base, xs, list(ys - base[xs])
-
-    def _gp_noise(self) -> float:
-        return 1e-2 if self.physics_prediction() is not None else 1e-3
+    def _surrogate(self) -> tuple[np.ndarray, list[int], list[float]]:
+        """Values alone: a Gaussian process's inputs and the observed points with their values."""
+        return self.features(), [self.space.index[o.candidate] for o in self.history], [o.value for o in self.history]
 
     def _model_batch(self, free: np.ndarray, n: int) -> list[int]:
-        u, base, fx, fy = self._surrogate()
-        phys = self.physics_prediction()
-        ys = np.array([o.value for o in self.history])
+        forecast = self.forecast()
+        if forecast is not None:
+            return self._likely_optima(free, n, forecast)
+        u, fx, fy = self._surrogate()
+        best = min(fy) if fy else None
         best_at = self.space.index[self.best.candidate] if self.history else None
         picks: list[int] = []
         for k in range(n):
-            gp = GP(noise=self._gp_noise()).fit(u[fx], np.array(fy))
-            mu, sd = gp.predict(u[free])
-            mean = base[free] + mu
-            if phys is not None:
-                score = mean - 0.5 * sd  # confident physics: exploit, with a little exploration
+            mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
+            if k < LOCAL_PICKS and best_at is not None:
+                # Values alone land next to the optimum long before on it: part of each batch searches
+                # the incumbent's nearest untried neighbours (by the model's mean), the rest is EI's.
+                near = np.argsort(((u[free] - u[best_at]) ** 2).sum(axis=1))
+                near = [j for j in near if free[j] not in picks][:LOCAL_K]
+                score = np.full(len(free), np.inf)
+                score[near] = mean[near]
             else:
-                best = ys.min()
                 z = (best - mean) / np.maximum(sd, 1e-12)
                 score = -((best - mean) * norm.cdf(z) + sd * norm.pdf(z))  # -EI
-                if k < LOCAL_PICKS and best_at is not None:
-                    # Values alone land next to the optimum long before on it: part of each batch searches
-                    # the incumbent's nearest untried neighbours (by the model's mean), the rest is EI's.
-                    near = np.argsort(((u[free] - u[best_at]) ** 2).sum(axis=1))
-                    near = [j for j in near if free[j] not in picks][:LOCAL_K]
-                    score = np.full(len(free), np.inf)
-                    score[near] = mean[near]
             for p in picks:
                 score[free == p] = np.inf
             j = int(np.argmin(score))
             picks.append(int(free[j]))
             fx.append(int(free[j]))
-            fy.append(float(mu[j]))  # kriging believer
+            fy.append(float(mean[j]))  # kriging believer
         return picks
+
+    def _likely_optima(self, free: np.ndarray, n: int, forecast: tuple[np.ndarray, np.ndarray]) -> list[int]:
+        """The batch most likely to hold the optimum: greedily, the mixture that is the best of the most
+        posterior samples the batch does not yet cover (one mixture per proportion: twins look alike)."""
+        mean, drawn = forecast
+        classes: dict[tuple, int] = {}
+        for i in free[np.argsort(mean[free], kind="stable")]:
+            classes.setdefault(self._proportions[i], int(i))
+        reps = np.array(list(classes.values()), dtype=int)
+        d = drawn[reps]
+        picks: list[int] = []
+        open_ = np.ones(len(reps), dtype=bool)
+        while len(picks) < min(n, len(reps)):
+            best_of = np.argmin(np.where(open_[:, None], d, np.inf), axis=0)
+            j = int(np.argmax(np.bincount(best_of, minlength=len(reps))))  # ties: the lower mean
+            picks.append(int(reps[j]))
+            open_[j] = False
+        rest = [int(i) for i in free[np.argsort(mean[free], kind="stable")] if i not in picks]
+        return picks + rest[:n - len(picks)]  # fewer distinct proportions than asked: their twins
 
     def optimistic_gain(self) -> float | None:
         """By how much the most promising candidate not yet measured could still beat the best, on the
@@ -223,10 +240,13 @@ class Optimiser:
                         dtype=int)
         if len(self.history) < max(2, self.n_init) or len(free) == 0:
             return None
-        u, base, fx, fy = self._surrogate()
-        mu, sd = GP(noise=self._gp_noise()).fit(u[fx], np.array(fy)).predict(u[free])
         best = min(o.value for o in self.history)
-        return float(best - np.min(base[free] + mu - 2.0 * sd))
+        forecast = self.forecast()
+        if forecast is not None:
+            return float(best - np.quantile(forecast[1][free], 0.025, axis=1).min())
+        u, fx, fy = self._surrogate()
+        mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
+        return float(best - np.min(mean - 2.0 * sd))
 
 
 def _farthest_order(u: np.ndarray, start: list[int], total: int, allowed: set[int] | None = None) -> list[int]:
