@@ -144,6 +144,33 @@ def test_suggest_cli_initial_design_then_resume(tmp_path):
     assert bad.returncode == 2 and "vW=9 is outside 1..5" in bad.stderr
 
 
+@pytest.mark.slow  # CLI processes
+def test_suggest_cli_with_spectra_uses_the_forward_model_and_the_given_objective(tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "rainbot", "ceid", "suggest", *a],  # noqa: E731
+                                    capture_output=True, text=True, timeout=60)
+    basis = np.random.default_rng(0).uniform(0.05, 1.5, size=(4, 8))
+    basis[3] = 0.0
+    spectrum = lambda c: 10 ** -((np.array(c, float) / sum(c)) @ basis)  # noqa: E731
+    goal = spectrum((4, 3, 4, 2))
+    cols = ",".join(f"s{w}" for w in WAVELENGTHS)
+    (tmp_path / "target.csv").write_text(cols + "\n" + ",".join(f"{v:.6f}" for v in goal) + "\n")
+    design = run("--n", "8", "--seed", "3").stdout.strip().splitlines()[1:]
+    assert "4,3,4,2" not in design
+    rows = []
+    for line in design:
+        c = [int(v) for v in line.split(",")]
+        s = spectrum(c)
+        rows.append(f"{line},{np.linalg.norm(s - goal):.6f}," + ",".join(f"{v:.6f}" for v in s))
+    (tmp_path / "obs.csv").write_text(f"vR,vY,vB,vW,value,{cols}\n" + "\n".join(rows) + "\n")
+    args = ("--seed", "3", "--observations", str(tmp_path / "obs.csv"), "--target", str(tmp_path / "target.csv"))
+    nxt = run(*args, "--objective", "l2")
+    assert nxt.returncode == 0, nxt.stderr
+    batch = {tuple(int(v) for v in r.split(",")) for r in nxt.stdout.strip().splitlines()[1:]}
+    assert len(batch) == 4 and (4, 3, 4, 2) in batch  # an exact Beer-Lambert world: found in the first model batch
+    bad = run(*args, "--objective", "l3")
+    assert bad.returncode == 2 and "invalid choice: 'l3'" in bad.stderr
+
+
 def test_pool_spaces_use_the_proportion_model_only_when_declared_a_mixture(tmp_path):
     pool = tmp_path / "pool.csv"
     pool.write_text("a,b\n1,1\n2,2\n1,3\n3,1\n")

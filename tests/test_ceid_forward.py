@@ -84,3 +84,37 @@ def test_the_first_model_batch_holds_the_optimum_on_a_world_that_is_not_beer_lam
     proportions = [tuple(np.round(np.array(c) / sum(c), 9)) for c in model_batch]
     assert len(set(proportions)) == 4  # no two optical twins in one batch
     assert tuple(np.round(np.array(target) / sum(target), 9)) in proportions
+
+
+def test_the_model_predicts_the_distance_the_campaign_measures():
+    """Predicted spectra are scored by the campaign's own objective, many at once (channels on any axis)."""
+    from rainbot.services.ceid.objectives import OBJECTIVES, distances, spectral_distance
+    from rainbot.services.ceid.optimiser import WAVELENGTHS
+
+    rng = np.random.default_rng(3)
+    spectra, target = rng.uniform(0.05, 0.6, (5, 8, 3)), rng.uniform(0.05, 0.6, 8)
+    for kind in OBJECTIVES:
+        got = distances(kind, spectra, target, axis=1)
+        want = [[spectral_distance(kind, WAVELENGTHS, spectra[i, :, j], target) for j in range(3)] for i in range(5)]
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    goal = not_beer_lambert(np.array([4, 3, 4, 2]) / 13)
+    forecasts = {}
+    for kind in ("l2", "linf"):
+        opt = Optimiser(SPACE, "ceid", seed=0, target=goal.tolist(), objective=kind)
+        for c in opt.ask(8):
+            s = not_beer_lambert(np.array(c) / sum(c))
+            opt.tell(c, spectral_distance(kind, WAVELENGTHS, s, goal), s.tolist())
+        forecasts[kind] = opt.forecast()
+        seen = [SPACE.index[o.candidate] for o in opt.history]
+        told = np.array([o.value for o in opt.history])
+        assert np.abs(forecasts[kind][0][seen] - told).max() < 0.02  # what it was told, in the same units
+    # the same spectra, the same model: an L2 distance is never below the largest channel difference
+    assert (forecasts["l2"][0] >= forecasts["linf"][0] - 1e-12).all()
+    assert (forecasts["l2"][0] > forecasts["linf"][0] + 1e-3).mean() > 0.9
+
+
+def test_an_unknown_objective_is_refused():
+    from rainbot.shared.errors import BadInput
+
+    with pytest.raises(BadInput, match="objective: 'l3' is not one of frechet, l2, linf"):
+        Optimiser(SPACE, "ceid", objective="l3")

@@ -264,7 +264,8 @@ class CampaignPlan:
     def optimiser(self) -> Optimiser:
         """The campaign's optimiser (made once; an Approval gate checks edits against it)."""
         if self.opt is None:
-            self.opt = Optimiser(self.space, self.spec.strategy, self.spec.seed, self.spec.n_init)
+            self.opt = Optimiser(self.space, self.spec.strategy, self.spec.seed, self.spec.n_init,
+                                 objective=self.spec.objective)
         return self.opt
 
     def _decide(self, opt: Optimiser, n: int) -> list[tuple[int, ...]]:

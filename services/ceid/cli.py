@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--n-init", type=int, default=8)
+    s.add_argument("--objective", default="frechet", choices=["frechet", "l2", "linf"],
+                   help="how OBS.csv's values were computed from the spectra (the model predicts the same)")
     s.set_defaults(func=cmd_suggest)
 
     c = csub.add_parser("campaign", help="run a campaign on the bench (CAMPAIGN.toml)")
@@ -55,7 +57,7 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
     space = Space.pool(args.pool, args.mixture) if args.pool else Space.load(args.space)
     target = read_target(args.target) if args.target else None
-    opt = Optimiser(space, args.strategy, args.seed, args.n_init, target=target)
+    opt = Optimiser(space, args.strategy, args.seed, args.n_init, target=target, objective=args.objective)
     obs = read_observations(args.observations, space)
     opt.resume(obs)
     w = csv.writer(sys.stdout, lineterminator="\n")

@@ -127,7 +127,7 @@ class FleetCampaign:
         # The frame cell's reading of the reference is the target, or it prepares the target besides.
         self.target_is_reference = (spec.target_formulation is not None
                                     and tuple(spec.target_formulation) == self.reference)
-        self.opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init)
+        self.opt = Optimiser(self.space, spec.strategy, spec.seed, spec.n_init, objective=spec.objective)
         self.target: list[float] | None = spec.target_spectrum
         self.wavelengths: list[float] | None = None
         self.frame: tuple[str, list[float]] | None = None  # the frame cell and its reading of the reference

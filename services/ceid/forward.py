@@ -5,8 +5,10 @@ volume fractions and x(f) = (f_1 .. f_d, f_i f_j for i < j). Beer-Lambert is the
 liquid's effective absorbance in the channel); the pairwise products are the discrepancy term (dyes
 that interact, a band that is not the sum of its parts, light of several wavelengths in one channel)
 and carry a prior whose size is learned: with little evidence for them the model stays Beer-Lambert,
-with more it bends to the data. The floor is the detector's response at no light (stray light, a leak,
-a dark reference that is off), with a prior that favours small ones. Floor, prior size and reading
+with more it bends to the data. The detector's response is learned as s = floor + c T^g, monotone in
+the light T (c and g are absorbed by the linear part: the fractions sum to one); the floor is its
+reading at no light (stray light, a leak, a dark reference that is off), with a prior that favours
+small ones. Floor, prior size and reading
 noise are chosen by the evidence (marginal likelihood); prior size and noise are shared by all
 channels (one sensor, one chemistry). Given a target, the fit is local to it: a mixture that read far
 from the target counts as a noisier observation (no model of this size is right everywhere, and it

@@ -44,9 +44,23 @@ def spectral_distance(kind: str, wavelengths: Sequence[float], a: Sequence[float
     raise ValueError(f"unknown objective {kind!r}: frechet, l2 or linf")
 
 
-def frechet_many_same_grid(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Vectorised distances of many spectra to one target on the same wavelengths in nm.
+OBJECTIVES = ("frechet", "l2", "linf")
 
-    With channels >= 30 nm apart and normalised values, the only coupling that can win is the diagonal,
-    so the Frechet distance is the largest per-channel difference (tested against `frechet`)."""
-    return np.abs(pred - target[None, :]).max(axis=1)
+
+def distances(kind: str, spectra: np.ndarray, target: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Distances of many spectra (channels along `axis`) to one target on the same wavelengths in nm.
+
+    With channels >= 30 nm apart and normalised values, the only coupling that can win in the Frechet
+    recurrence is the diagonal, so its distance is the largest per-channel difference (tested against
+    `frechet`), as L-infinity's is."""
+    diff = np.moveaxis(np.asarray(spectra, dtype=float), axis, -1) - np.asarray(target, dtype=float)
+    if kind in ("frechet", "linf"):
+        return np.abs(diff).max(axis=-1)
+    if kind == "l2":
+        return np.sqrt((diff**2).sum(axis=-1))
+    raise ValueError(f"unknown objective {kind!r}: {', '.join(OBJECTIVES)}")
+
+
+def frechet_many_same_grid(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The Frechet distances of many spectra (rows) to one target on the same wavelengths in nm."""
+    return distances("frechet", pred, target)

@@ -26,7 +26,7 @@ from scipy.stats import norm
 from ...shared.errors import BadInput
 from .forward import ForwardModel
 from .gp import GP
-from .objectives import frechet_many_same_grid
+from .objectives import OBJECTIVES, distances
 from .space import Space
 
 STRATEGIES = ("ceid", "random", "grid")
@@ -46,9 +46,12 @@ class Observation:
 class Optimiser:
     def __init__(self, space: Space, strategy: str = "ceid", seed: int = 0, n_init: int = 8,
                  target: list[float] | None = None, wavelengths: list[float] | None = None,
-                 physics: bool = True) -> None:
+                 physics: bool = True, objective: str = "frechet") -> None:
         if strategy not in STRATEGIES:
             raise BadInput(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}", field="strategy")
+        if objective not in OBJECTIVES:
+            raise BadInput(f"objective: {objective!r} is not one of {', '.join(OBJECTIVES)}", field="objective")
+        self.objective = objective  # how the told values are computed: the model predicts the same distance
         self.space = space
         self.strategy = strategy
         self.seed = seed
@@ -76,6 +79,7 @@ class Optimiser:
     def set_target(self, spectrum: list[float]) -> None:
         """The spectrum to match (measured once the target formulation is prepared, in a campaign)."""
         self.target = self._check_spectrum(spectrum, "target")
+        self._forecast = None
 
     def tell(self, candidate: tuple[int, ...] | list[int], value: float,
              spectrum: list[float] | None = None, where: str = "observation") -> None:
@@ -168,8 +172,8 @@ class Optimiser:
                                  np.array([o.spectrum for o in obs]), self.target)
             f = self._fractions(self.space.points)
             rng = np.random.default_rng([self.seed, 7, len(obs)])
-            mean = frechet_many_same_grid(model.mean(f), self.target)
-            drawn = np.abs(model.sample(f, SAMPLES, rng) - self.target[None, :, None]).max(axis=1)
+            mean = distances(self.objective, model.mean(f), self.target)
+            drawn = distances(self.objective, model.sample(f, SAMPLES, rng), self.target, axis=1)
             self._forecast = (len(obs), (mean, drawn))
         return self._forecast[1]
 
