@@ -41,10 +41,8 @@ CLK = os.sysconf("SC_CLK_TCK")
 
 
 def proportions(c: list[int] | tuple[int, ...]) -> tuple[Fraction, ...]:
-    g = 0
-    for v in c:
-        g = gcd(g, v)
-    return tuple(Fraction(v, g or 1) for v in c)
+    g = gcd(*c) or 1
+    return tuple(Fraction(v, g) for v in c)
 
 
 def stream(key: str) -> str:
@@ -62,8 +60,9 @@ def campaign(cells: int, target: list[int], seed: int, out: Path) -> dict:
 
         def count(sample) -> None:
             k = str(sample.key_expr)
-            counts[(k.split("/")[1], stream(k))] += 1
-            nbytes[(k.split("/")[1], stream(k))] += len(sample.payload.to_bytes())
+            where = (k.split("/")[1], stream(k))
+            counts[where] += 1
+            nbytes[where] += len(sample.payload.to_bytes())
 
         sub = lab0.session.declare_subscriber("rainbot/**", count)
         spec = CampaignSpec(target_formulation=target, budget=24, batch=4, n_init=8, seed=seed)

@@ -50,6 +50,14 @@ def cell_names(text: str) -> list[str]:
         raise BadInput(f"--cells: {exc}", field="cells") from None
 
 
+def fleet_cells(args: argparse.Namespace) -> list[str] | None:
+    """A fleet watcher's `--cells a,b` or `--all-cells`: these cells, [] for every cell on the network, or
+    None for the config's one cell."""
+    if args.all_cells:
+        return []
+    return cell_names(args.cells) if args.cells else None
+
+
 def add_service(sub: argparse._SubParsersAction, name: str) -> None:
     """`rainbot-svc <name> [--config]`: run the service its package declares (imported lazily)."""
     from .shared.registry import service_info

@@ -9,7 +9,8 @@ PREFIX = "rainbot"
 # Every cell on the network at once (a fleet of benches: `estop --all-cells`).
 ALL_CELLS_ESTOPS = f"{PREFIX}/*/estop/**"
 ALL_CELLS_ALIVE = f"{PREFIX}/*/alive/**"
-_NAME = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
+NAME_PATTERN = r"^[a-z][a-z0-9_-]{0,31}$"  # a cell, service or verb: one lower-case key chunk
+_NAME = re.compile(NAME_PATTERN)
 
 
 def check_name(kind: str, value: str) -> str:

@@ -33,11 +33,10 @@ def cmd_console(args: argparse.Namespace) -> int:
         import aiohttp  # noqa: F401
     except ImportError as exc:
         raise DeviceError("the console needs aiohttp: pip install 'rainbot[console]'") from exc
-    from ...cli import cell_names
+    from ...cli import fleet_cells
     from .gateway import ConsoleService
 
-    cells = [] if args.all_cells else cell_names(args.cells) if args.cells else None
-    return ConsoleService(load_config(args.config), bind=args.bind, port=args.port, cells=cells).run()
+    return ConsoleService(load_config(args.config), bind=args.bind, port=args.port, cells=fleet_cells(args)).run()
 
 
 def cmd_password(args: argparse.Namespace) -> int:

@@ -36,7 +36,12 @@ class FleetView:
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
-            return {c: {**v, "services": {k: dict(s) for k, s in v["services"].items()}} for c, v in self.cells.items()}
+            return {c: self._copy(v) for c, v in self.cells.items()}
+
+    @staticmethod
+    def _copy(entry: dict[str, Any]) -> dict[str, Any]:
+        """A cell's entry to hand out: its services copied too (the bus threads keep changing them)."""
+        return {**entry, "services": {k: dict(s) for k, s in entry["services"].items()}}
 
     def _cell(self, key: str) -> str | None:
         cell = key.split("/")[1]
@@ -46,7 +51,7 @@ class FleetView:
         with self._lock:
             entry = self.cells.setdefault(cell, self._blank())
             fn(entry)
-            value = {**entry, "services": {k: dict(s) for k, s in entry["services"].items()}}
+            value = self._copy(entry)
         self.push({"type": "cell", "cell": cell, "value": value})
 
     def _service(self, entry: dict[str, Any], name: str) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from ...lab import Lab
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, RainbotError, Refused, from_validation
+from ...shared.keys import NAME_PATTERN
 from ...shared.registry import is_actuator
 from ...shared.service import Service
 from ..ceid.cli import parse_candidate
@@ -36,11 +37,8 @@ LIVE_RUN = ("starting", "running", "paused", "waiting", "resuming")
 
 
 # ----------------------------------------------------------------- what a page may send
-CELL = r"^[a-z][a-z0-9_-]{0,31}$"  # as shared/keys.py names cells
-
-
 class OnCell(m.Args):
-    cell: str | None = Field(None, pattern=CELL)  # a fleet's panel: that cell (default: the console's own)
+    cell: str | None = Field(None, pattern=NAME_PATTERN)  # a fleet's panel: that cell (default: the console's own)
 
 
 class Reset(OnCell):

@@ -77,14 +77,13 @@ def cmd_twin(args: argparse.Namespace) -> int:
     cfg = _config(args)
     if args.from_log:
         return _render_offline(cfg, args)
-    from ...cli import cell_names
+    from ...cli import fleet_cells
     from .service import TwinService
     from .viewer import ServeOptions
 
     serve = None if args.no_serve else ServeOptions(args.bind, args.grpc_port, args.web_port, args.memory_limit)
-    cells = [] if args.all_cells else cell_names(args.cells) if args.cells else None
-    return TwinService(cfg, args.out, serve, max_log_bytes=int(args.rotate_mb * (1 << 20)), cells=cells).run()
-
+    return TwinService(cfg, args.out, serve, max_log_bytes=int(args.rotate_mb * (1 << 20)),
+                       cells=fleet_cells(args)).run()
 
 
 def _render_offline(cfg, args: argparse.Namespace) -> int:

@@ -125,11 +125,11 @@ function renderFleet() {
     const prog = el("progress"); prog.max = 1; prog.value = run ? run.progress || 0 : 0; p.append(prog);
     const ul = el("ul");
     for (const s of svcs) {
-      const state = !s.alive ? "lost" : s.estopped ? "LATCHED" : s.fault ? `fault: ${s.fault}` : s.busy ? "busy" : "ready";
+      const state = serviceState(s);
       const li = el("li", `${s.name}: ${state}`, { service: s.name });
       if (s.alive && s.estopped) {
         const b = el("button", "reset"); b.type = "button"; b.disabled = role !== "operator";
-        b.addEventListener("click", () => { if (window.confirm(`Reset ${cell}/${s.name}?`)) send({ type: "reset", cell, service: s.name }); });
+        b.addEventListener("click", () => reset(s.name, cell));
         li.append(" ", b);
       }
       ul.append(li);
@@ -154,7 +154,7 @@ function renderServices() {
   let stopped = false;
   for (const s of Object.values(snap.services).sort((a, b) => a.name.localeCompare(b.name))) {
     const tr = document.createElement("tr"); tr.dataset.service = s.name;
-    const state = !s.alive ? "lost" : s.estopped ? "LATCHED" : s.fault ? `fault: ${s.fault}` : s.busy ? "busy" : "ready";
+    const state = serviceState(s);
     if (s.alive && s.estopped) stopped = true;
     const cells = [s.name, state, s.last_event ? `${s.last_event.kind}${s.last_event.op ? " (" + s.last_event.op + ")" : ""}` : ""];
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.append(td); }
@@ -173,11 +173,17 @@ function renderServices() {
   text($("position"), p ? p.map((v) => v.toFixed(1)).join(", ") + (g.data.homed_axes === "xyz" ? "" : " (not homed)") : "-");
 }
 
-function reset(name) {
+function serviceState(s) {
+  return !s.alive ? "lost" : s.estopped ? "LATCHED" : s.fault ? `fault: ${s.fault}` : s.busy ? "busy" : "ready";
+}
+
+function reset(name, cell) {  // cell: a fleet panel's (default: the console's own)
   const what = name === "gantry" ? "The printer restarts (FIRMWARE_RESTART) and must home again before any move."
     : name === "pipette" ? "Every relay is switched off and the pipette accepts commands again."
     : "The service's latch is cleared.";
-  if (window.confirm(`Reset ${name}? ${what}`)) send({ type: "reset", service: name });
+  if (window.confirm(`Reset ${cell ? cell + "/" : ""}${name}? ${what}`)) {
+    send(cell ? { type: "reset", cell, service: name } : { type: "reset", service: name });
+  }
 }
 
 function renderRun() {
