@@ -51,6 +51,22 @@ def test_on_beer_lambert_the_model_stays_near_beer_lambert():
         assert np.abs(model.floors).max() <= 0.02
 
 
+def test_neighbouring_channels_share_their_discrepancy_only_when_the_data_say_so():
+    """A complex absorbing across a band of channels: neighbours' discrepancies alike, and the model
+    learns so; a discrepancy of alternating sign from channel to channel: it keeps them apart."""
+    alternating = np.array([1, -1, 1, -1, 1, -1, 1, -1.0])
+
+    def banded(f: np.ndarray) -> np.ndarray:
+        return 10.0 ** -(f @ BASIS + 2.0 * (f[..., 1] * f[..., 2])[..., None] * BAND)
+
+    def unlike(f: np.ndarray) -> np.ndarray:
+        return 10.0 ** -(f @ BASIS + 2.0 * (f[..., 1] * f[..., 2])[..., None] * alternating)
+
+    for seed in range(3):
+        assert fit(banded, 12, seed)[0].correlation >= 0.5
+        assert fit(unlike, 12, seed)[0].correlation == 0.0
+
+
 def test_readings_in_counts_fit_like_readings_in_fractions():
     """The same readings in two count scales give the same predictions, in each one's units."""
     a, _ = fit(not_beer_lambert, 10, 1, scale=1000.0)

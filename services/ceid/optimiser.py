@@ -169,7 +169,7 @@ class Optimiser:
             return None
         if self._forecast is None or self._forecast[0] != len(obs):
             model = ForwardModel(self._fractions(np.array([o.candidate for o in obs])),
-                                 np.array([o.spectrum for o in obs]), self.target)
+                                 np.array([o.spectrum for o in obs]), self.target, self.wavelengths)
             f = self._fractions(self.space.points)
             rng = np.random.default_rng([self.seed, 7, len(obs)])
             mean = distances(self.objective, model.mean(f), self.target)
