@@ -10,10 +10,10 @@ acquisition; every feasible candidate is scored (the space is small and discrete
 target, the surrogate is the forward model learned from the observed spectra (forward.py: Beer-Lambert
 in the volume fractions, a discrepancy term and a detector floor, sized by the evidence), and each batch
 is the set of mixtures most likely to hold the optimum across the model's posterior samples. From
-values alone, a Gaussian process on the values: each batch some picks among the best point's nearest
-untried neighbours (lowest mean), the rest by expected improvement, by the kriging believer (each pick
-is fantasised before the next); the neighbours' share grows batch by batch (one in the first batch
-after the initial design, one more in each next), as the best point nears the optimum.
+values alone, a Gaussian process on the values: some picks among the best point's nearest untried
+neighbours (lowest mean), the rest by expected improvement, by the kriging believer (each pick is
+fantasised before the next); the neighbours' share grows as the best point nears the optimum (of every
+four picks after the initial design one in the first four, one more in each next).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from .space import Space
 STRATEGIES = ("ceid", "random", "grid")
 WAVELENGTHS = [415, 445, 480, 515, 555, 590, 630, 680]
 LOCAL_K = 10  # values only: how many of the incumbent's nearest untried neighbours its local picks choose among
+ROUND = 4  # values only: model picks per round of the local/EI schedule (_local_pick): a batch of the published shape
 GP_NOISE = 1e-3  # values only: the Gaussian process's noise (of the normalised values)
 SAMPLES = 128  # posterior samples of the forward model per batch
 
@@ -198,14 +199,11 @@ class Optimiser:
         u, fx, fy = self._surrogate()
         best = min(fy) if fy else None
         best_at = self.space.index[self.best.candidate] if self.history else None
-        # Values alone land next to the optimum long before on it: part of each batch searches the
-        # incumbent's nearest untried neighbours (by the model's mean), the rest is EI's. Early on the
-        # incumbent is far from the optimum and EI's global moves pay more; later the neighbours do.
-        local_picks = 1 + max(0, len(self.history) - self.n_init) // n
+        done = max(0, len(self.history) - self.n_init)  # model picks so far
         picks: list[int] = []
         for k in range(n):
             mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
-            if k < local_picks and best_at is not None:
+            if _local_pick(done + k) and best_at is not None:
                 near = np.argsort(((u[free] - u[best_at]) ** 2).sum(axis=1))
                 near = [j for j in near if free[j] not in picks][:LOCAL_K]
                 score = np.full(len(free), np.inf)
@@ -254,6 +252,14 @@ class Optimiser:
         u, fx, fy = self._surrogate()
         mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
         return float(best - np.min(mean - 2.0 * sd))
+
+
+def _local_pick(m: int) -> bool:
+    """Values alone land next to the optimum long before on it: of every ROUND model picks, some search
+    the incumbent's nearest untried neighbours (by the model's mean), the rest are EI's; one in the first
+    round, one more in each next (early on the incumbent is far from the optimum and EI's global moves
+    pay more; later the neighbours do). Counted over the picks, so batches of any size follow it."""
+    return m % ROUND < 1 + m // ROUND
 
 
 def _farthest_order(u: np.ndarray, start: list[int], total: int, allowed: set[int] | None = None) -> list[int]:
