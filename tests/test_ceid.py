@@ -100,6 +100,18 @@ def test_ceid_finds_optimum_with_physics_surrogate():
     assert opt.best.candidate == (4, 3, 4, 2)
 
 
+def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
+    """Transmission-like values (fastest where an input is small) get their low end stretched; values
+    that change fastest at the high end are left unwarped."""
+    from rainbot.services.ceid.gp import GP
+
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x = rng.uniform(0, 1, (24, 2))
+        assert GP().fit(x, 10.0 ** (-3 * x[:, 0] - 2 * x[:, 1])).warp > 0
+        assert GP().fit(x, 10.0 ** (1.5 * x[:, 0] + x[:, 1])).warp == 0
+
+
 def test_values_alone_search_the_neighbours_more_as_the_campaign_goes_on_in_batches_of_any_size():
     """Of every four model picks, one searches the incumbent's neighbours in the first four, one more in
     each next; counted over picks, so a campaign asking one at a time explores as one asking four does."""

@@ -106,7 +106,6 @@ def test_cutting_one_sites_cable_moves_its_trials_to_the_other_site_and_the_camp
                    and r["trial"] not in observed for r in recs)
 
     wait_for(site1_busy, 300, "a site1 cell working on a trial of the second batch")
-    in_hand = {r["trial"] for r in _records(log) if r["kind"] == "dispatch" and SITE_OF[r["cell"]] == "site1"}
     net.cut("site1")
     assert camp.wait(timeout=400) == 0, net.log("campaign")[-3000:]
 
@@ -116,8 +115,13 @@ def test_cutting_one_sites_cable_moves_its_trials_to_the_other_site_and_the_camp
     assert all("left the bus" in r["why"] or "no reply" in r["why"] for r in lost.values()), lost
     obs = [r for r in recs if r["kind"] == "observation"]
     assert Counter(r["trial"] for r in obs) == Counter(range(1, 13))  # every trial once: none lost, none twice
+    for cell, r in lost.items():  # what each lost cell had in hand (until the loss it may still get work)
+        before = recs[:recs.index(r)]
+        seen = {x["trial"] for x in before if x["kind"] == "observation"}
+        open_ = [x["trial"] for x in before if x["kind"] == "dispatch" and x["cell"] == cell and x["trial"] not in seen]
+        assert r["requeued"] == (open_[-1] if open_ else None), (cell, r, open_)
     requeued = {r["requeued"] for r in lost.values() if r["requeued"] is not None}
-    assert requeued and requeued <= in_hand
+    assert requeued  # the cut came while a site1 cell was busy
     by_trial = {r["trial"]: r["cell"] for r in obs}
     assert all(SITE_OF[by_trial[t]] == "site2" for t in requeued)  # rerun on the other site
     cut_at = min(recs.index(r) for r in lost.values())

@@ -1,10 +1,23 @@
-"""A small Gaussian process (RBF kernel, lengthscale by marginal likelihood): enough for <= a few hundred points."""
+"""A small Gaussian process (RBF kernel; lengthscale and input warping by marginal likelihood): enough for
+<= a few hundred points.
+
+Inputs are in [0, 1] per dimension. Each is warped as (1 - exp(-c u)) / (1 - exp(-c)) (c = 0: unwarped),
+which stretches the low end and compresses the high one: a mixture's optics change fastest where a dye
+is scarce and barely where it dominates (Beer-Lambert saturates: dT/df is proportional to T), so one
+lengthscale can fit the warped space where it fits the fractions themselves badly. The evidence picks
+c with the lengthscale (c = 0 among them: no warping where it does not help).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 LENGTHSCALES = (0.08, 0.15, 0.25, 0.4, 0.6, 1.0, 1.6)
+WARPS = (0.0, 2.0, 5.0, 10.0)  # c of the input warping
+
+
+def warp(x: np.ndarray, c: float) -> np.ndarray:
+    return x if c == 0 else (1 - np.exp(-c * x)) / (1 - np.exp(-c))
 
 
 class GP:
@@ -12,24 +25,26 @@ class GP:
         self.noise = noise
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> GP:
-        self.x = np.asarray(x, dtype=float)
+        x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         self.mu = float(y.mean())
         self.sd = float(y.std()) or 1.0
         self.yn = (y - self.mu) / self.sd
         best = None
-        for ls in LENGTHSCALES:
-            k = self._k(self.x, self.x, ls) + self.noise * np.eye(len(self.x))
-            try:
-                chol = np.linalg.cholesky(k)
-            except np.linalg.LinAlgError:
-                continue
-            alpha = np.linalg.solve(chol.T, np.linalg.solve(chol, self.yn))
-            lml = -0.5 * self.yn @ alpha - np.log(np.diag(chol)).sum()
-            if best is None or lml > best[0]:
-                best = (lml, ls, chol, alpha)
+        for c in WARPS:
+            xw = warp(x, c)
+            for ls in LENGTHSCALES:
+                k = self._k(xw, xw, ls) + self.noise * np.eye(len(xw))
+                try:
+                    chol = np.linalg.cholesky(k)
+                except np.linalg.LinAlgError:
+                    continue
+                alpha = np.linalg.solve(chol.T, np.linalg.solve(chol, self.yn))
+                lml = -0.5 * self.yn @ alpha - np.log(np.diag(chol)).sum()
+                if best is None or lml > best[0]:
+                    best = (lml, c, ls, xw, chol, alpha)
         assert best is not None
-        _, self.ls, self.chol, self.alpha = best
+        _, self.warp, self.ls, self.x, self.chol, self.alpha = best
         return self
 
     @staticmethod
@@ -38,7 +53,7 @@ class GP:
         return np.exp(-0.5 * d2 / ls**2)
 
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ks = self._k(np.asarray(xs, dtype=float), self.x, self.ls)
+        ks = self._k(warp(np.asarray(xs, dtype=float), self.warp), self.x, self.ls)
         mean = ks @ self.alpha
         v = np.linalg.solve(self.chol, ks.T)
         var = np.maximum(1.0 - (v**2).sum(axis=0), 1e-12)
