@@ -10,10 +10,11 @@ acquisition; every feasible candidate is scored (the space is small and discrete
 target, the surrogate is the forward model learned from the observed spectra (forward.py: Beer-Lambert
 in the volume fractions, a discrepancy term and a detector floor, sized by the evidence), and each batch
 is the set of mixtures most likely to hold the optimum across the model's posterior samples. From
-values alone, a Gaussian process on the values: some picks among the best point's nearest untried
-neighbours (lowest mean), the rest by expected improvement, by the kriging believer (each pick is
-fantasised before the next); the neighbours' share grows as the best point nears the optimum (of every
-four picks after the initial design one in the first four, one more in each next).
+values alone, a Gaussian process on the values (gp.py: inputs warped where the evidence asks): some
+picks among the best point's nearest untried neighbours (lowest mean), the rest by expected
+improvement, by the kriging believer (each pick is fantasised before the next); the neighbours' share
+grows as the best point nears the optimum (of every four picks after the initial design one in the
+first four, one more in each next).
 """
 
 from __future__ import annotations
