@@ -108,8 +108,8 @@ def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
     rng = np.random.default_rng(0)
     for _ in range(3):
         x = rng.uniform(0, 1, (24, 2))
-        assert GP().fit(x, 10.0 ** (-3 * x[:, 0] - 2 * x[:, 1])).warp > 0
-        assert GP().fit(x, 10.0 ** (1.5 * x[:, 0] + x[:, 1])).warp == 0
+        assert GP().fit(x, 10.0 ** (-3 * x[:, 0] - 2 * x[:, 1])).warp_c > 0
+        assert GP().fit(x, 10.0 ** (1.5 * x[:, 0] + x[:, 1])).warp_c == 0
 
 
 def test_values_alone_search_the_neighbours_more_as_the_campaign_goes_on_in_batches_of_any_size():

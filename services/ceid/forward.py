@@ -128,10 +128,13 @@ class _Data:
         self.base = -0.5 * ((z**2 / var).sum(axis=(-2, -1)) + np.log(var).sum(axis=(-2, -1))
                             + z.shape[-1] * k * np.log(2 * np.pi))
 
-    def _solve(self, keep: np.ndarray, prec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _solve(self, keep: np.ndarray, prec: np.ndarray, at: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
+        """The Cholesky factor of the posterior precision and the whitened projection (batch entries `at`:
+        all by default)."""
         idx = np.flatnonzero(keep)
-        chol = np.linalg.cholesky(prec + self.info[..., idx[:, None], idx[None, :]])
-        return chol, np.linalg.solve(chol, self.proj[..., idx, None])[..., 0]
+        info, proj = self.info[at], self.proj[at]
+        chol = np.linalg.cholesky(prec + info[..., idx[:, None], idx[None, :]])
+        return chol, np.linalg.solve(chol, proj[..., idx, None])[..., 0]
 
     def evidence(self, keep: np.ndarray, prec: np.ndarray, logdet_prior: float) -> np.ndarray:
         """log p(z) for each batch entry."""
@@ -141,9 +144,9 @@ class _Data:
 
     def posterior(self, at: int, keep: np.ndarray, prec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The coefficients' posterior mean and covariance for batch entry `at` (zero where not `keep`)."""
-        chol, white = self._solve(keep, prec)
-        root = np.linalg.inv(chol[at])
+        chol, white = self._solve(keep, prec, (at,))
+        root = np.linalg.inv(chol)
         mean, cov = np.zeros(len(keep)), np.zeros((len(keep), len(keep)))
-        mean[keep] = root.T @ white[at]
+        mean[keep] = root.T @ white
         cov[np.ix_(keep, keep)] = root.T @ root
         return mean, cov

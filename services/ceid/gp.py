@@ -44,7 +44,7 @@ class GP:
                 if best is None or lml > best[0]:
                     best = (lml, c, ls, xw, chol, alpha)
         assert best is not None
-        _, self.warp, self.ls, self.x, self.chol, self.alpha = best
+        _, self.warp_c, self.ls, self.x, self.chol, self.alpha = best
         return self
 
     @staticmethod
@@ -53,7 +53,7 @@ class GP:
         return np.exp(-0.5 * d2 / ls**2)
 
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ks = self._k(warp(np.asarray(xs, dtype=float), self.warp), self.x, self.ls)
+        ks = self._k(warp(np.asarray(xs, dtype=float), self.warp_c), self.x, self.ls)
         mean = ks @ self.alpha
         v = np.linalg.solve(self.chol, ks.T)
         var = np.maximum(1.0 - (v**2).sum(axis=0), 1e-12)
