@@ -7,9 +7,11 @@
 
 `ceid`: a space-filling (maximin) initial design, then after every batch a surrogate and a batch
 acquisition; every feasible candidate is scored (the space is small and discrete). With spectra and a
-target, the surrogate is the forward model learned from the observed spectra (forward.py: Beer-Lambert
-in the volume fractions, a discrepancy term and a detector floor, sized by the evidence), and each batch
-is the set of mixtures most likely to hold the optimum across the model's posterior samples. From
+target, the surrogate is the forward model learned from the observed spectra, in two models sampled
+half each: channel by channel (forward.py: Beer-Lambert in the volume fractions, a discrepancy term and
+a detector floor, sized by the evidence) and latent bands (bands.py: every channel sees the light of
+several bands, each Beer-Lambert, through a learned monotone response), and each batch is the set of
+mixtures most likely to hold the optimum across the posterior samples. From
 values alone, a Gaussian process on the values (gp.py: inputs warped where the evidence asks): some
 picks among the best point's nearest untried neighbours (lowest mean), the rest by expected
 improvement, by the kriging believer (each pick is fantasised before the next); the neighbours' share
@@ -26,6 +28,7 @@ import numpy as np
 from scipy.stats import norm
 
 from ...shared.errors import BadInput
+from .bands import LatentBands
 from .forward import ForwardModel
 from .gp import GP
 from .objectives import OBJECTIVES, distances
@@ -166,17 +169,24 @@ class Optimiser:
 
     def forecast(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Every candidate's distance to the target under the learned forward model: the posterior mean's,
-        and SAMPLES drawn from the posterior (candidates x samples); None without spectra and a target."""
+        and SAMPLES drawn from the posteriors (candidates x samples); None without spectra and a target."""
         obs = [o for o in self.history if o.spectrum is not None]
         if not self.physics or self.target is None or len(obs) < len(self.space.names):
             return None
         if self._forecast is None or self._forecast[0] != len(obs):
-            model = ForwardModel(self._fractions(np.array([o.candidate for o in obs])),
-                                 np.array([o.spectrum for o in obs]), self.target, self.wavelengths)
+            fractions = self._fractions(np.array([o.candidate for o in obs]))
+            spectra = np.array([o.spectrum for o in obs])
+            # Two models of the optics, neither trusted alone (which physics a bench has is not known):
+            # channel by channel with a discrepancy, and latent bands; the batch must cover the optimum
+            # under both, so half the samples are each's.
+            first = ForwardModel(fractions, spectra, self.target, self.wavelengths)
+            second = LatentBands(fractions, spectra, first)
             f = self._fractions(self.space.points)
             rng = np.random.default_rng([self.seed, 7, len(obs)])
-            mean = distances(self.objective, model.mean(f), self.target)
-            drawn = distances(self.objective, model.sample(f, SAMPLES, rng), self.target, axis=1)
+            mean = distances(self.objective, (first.mean(f) + second.mean(f)) / 2, self.target)
+            half = SAMPLES // 2
+            spectra_drawn = np.concatenate([first.sample(f, half, rng), second.sample(f, SAMPLES - half, rng)], axis=2)
+            drawn = distances(self.objective, spectra_drawn, self.target, axis=1)
             self._forecast = (len(obs), (mean, drawn))
         return self._forecast[1]
 
