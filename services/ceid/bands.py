@@ -37,7 +37,6 @@ class LatentBands:
         self.scale = first.scale
         self.s = np.clip(np.asarray(spectra, dtype=float) / self.scale, 0.0, None)
         k = self.n_channels = self.s.shape[1]
-        self.noise = first.noise
         self.weight = 1.0 / (first.noise * np.sqrt(first.relevance))  # of each observation's residuals
         a0 = first.coef_mean[:, : self.f.shape[1]]  # (bands, liquids): the first stage's absorbances
         # Band j reaches channel j in full (R_jj = 1): a band's brightness is its absorbances' common

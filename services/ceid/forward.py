@@ -16,7 +16,7 @@ as CHANNEL_CORRELATION ** |k - l| (channels in wavelength order), so what eight 
 one channel alone, its neighbours help to. Given a target, the fit is local to it: a mixture that read
 far from the target counts as a noisier observation (no model of this size is right everywhere, and it
 only needs to be right near the optimum). The joint posterior over all channels' coefficients gives
-spectra sampled for every candidate.
+spectra sampled for every candidate. (The optimiser's first model; bands.py's latent bands start from it.)
 """
 
 from __future__ import annotations
