@@ -113,13 +113,14 @@ def _levenberg_marquardt(residuals: Callable[[np.ndarray], np.ndarray], jacobian
         while True:
             new = theta - np.linalg.solve(h + damping * np.diag(np.diag(h)), g)
             r_new = residuals(new)
-            if r_new @ r_new < cost:
+            cost_new = r_new @ r_new
+            if cost_new < cost:
                 break
             damping *= 4.0
             if damping > 1e10:  # no step downhill: a minimum
                 return theta, jac
-        converged = cost - r_new @ r_new < tol * cost
-        theta, r, cost, damping = new, r_new, r_new @ r_new, max(damping / 3.0, 1e-9)
+        converged = cost - cost_new < tol * cost
+        theta, r, cost, damping = new, r_new, cost_new, max(damping / 3.0, 1e-9)
         jac = jacobian(theta)
         if converged:
             break
