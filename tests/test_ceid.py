@@ -112,16 +112,6 @@ def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
         assert GP().fit(x, 10.0 ** (1.5 * x[:, 0] + x[:, 1])).warp_c == 0
 
 
-def test_values_alone_search_the_neighbours_more_as_the_campaign_goes_on_in_batches_of_any_size():
-    """Of every four model picks, one searches the incumbent's neighbours in the first four, one more in
-    each next; counted over picks, so a campaign asking one at a time explores as one asking four does."""
-    from rainbot.services.ceid.optimiser import _local_pick
-
-    local = [_local_pick(m) for m in range(20)]
-    assert [sum(local[i:i + 4]) for i in range(0, 20, 4)] == [1, 2, 3, 4, 4]
-    assert not all(local[:8])  # batches of one: expected improvement gets its picks too
-
-
 def test_the_optimistic_gain_says_when_no_candidate_left_can_beat_the_best():
     """The early stop's signal: unknown during the initial design, large while the optimum is not yet
     found, within the noise once it is (on an exactly Beer-Lambert world with 0.002 measurement noise)."""

@@ -11,12 +11,11 @@ target, the surrogate is the forward model learned from the observed spectra, in
 half each: channel by channel (forward.py: Beer-Lambert in the volume fractions, a discrepancy term and
 a detector floor, sized by the evidence) and latent bands (bands.py: every channel sees the light of
 several bands, each Beer-Lambert, through a learned monotone response), and each batch is the set of
-mixtures most likely to hold the optimum across the posterior samples. From
-values alone, a Gaussian process on the values (gp.py: inputs warped where the evidence asks): some
-picks among the best point's nearest untried neighbours (lowest mean), the rest by expected
-improvement, by the kriging believer (each pick is fantasised before the next); the neighbours' share
-grows as the best point nears the optimum (of every four picks after the initial design one in the
-first four, one more in each next).
+mixtures most likely to hold the optimum across the posterior samples. From values alone, the
+surrogate is the posterior over where the optimum is (whereabouts.py: a value is a distance, zero at the
+optimum, growing with a smooth random embedding's distance from it; every proportion is a hypothesis),
+and each batch is the likeliest hypotheses not yet tried: the same goal, the batch most likely to hold
+the optimum.
 """
 
 from __future__ import annotations
@@ -25,7 +24,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import norm
 
 from ...shared.errors import BadInput
 from .bands import LatentBands
@@ -33,12 +31,11 @@ from .forward import ForwardModel
 from .gp import GP
 from .objectives import OBJECTIVES, distances
 from .space import Space
+from .whereabouts import log_posterior
 
 STRATEGIES = ("ceid", "random", "grid")
 WAVELENGTHS = [415, 445, 480, 515, 555, 590, 630, 680]
-LOCAL_K = 10  # values only: how many of the incumbent's nearest untried neighbours its local picks choose among
-ROUND = 4  # values only: model picks per round of the local/EI schedule (_local_pick): a batch of the published shape
-GP_NOISE = 1e-3  # values only: the Gaussian process's noise (of the normalised values)
+GP_NOISE = 1e-3  # values only: the early stop's Gaussian process's noise (of the normalised values)
 SAMPLES = 128  # posterior samples of the forward model per batch
 
 
@@ -207,28 +204,25 @@ class Optimiser:
         forecast = self.forecast()
         if forecast is not None:
             return self._likely_optima(free, n, forecast)
+        return self._likeliest(free, n)
+
+    def _likeliest(self, free: np.ndarray, n: int) -> list[int]:
+        """Values alone: the batch most likely to hold the optimum, the most probable hypotheses under
+        the posterior over its whereabouts (whereabouts.py). Every proportion is a hypothesis, evaluated
+        ones too (the optimum may be among them), but only untried ones are proposed."""
         u, fx, fy = self._surrogate()
-        best = min(fy) if fy else None
-        best_at = self.space.index[self.best.candidate] if self.history else None
-        done = max(0, len(self.history) - self.n_init)  # model picks so far
-        picks: list[int] = []
-        for k in range(n):
-            mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
-            if _local_pick(done + k) and best_at is not None:
-                near = np.argsort(((u[free] - u[best_at]) ** 2).sum(axis=1))
-                near = [j for j in near if free[j] not in picks][:LOCAL_K]
-                score = np.full(len(free), np.inf)
-                score[near] = mean[near]
-            else:
-                z = (best - mean) / np.maximum(sd, 1e-12)
-                score = -((best - mean) * norm.cdf(z) + sd * norm.pdf(z))  # -EI
-            for p in picks:
-                score[free == p] = np.inf
-            j = int(np.argmin(score))
-            picks.append(int(free[j]))
-            fx.append(int(free[j]))
-            fy.append(float(mean[j]))  # kriging believer
-        return picks
+        classes: dict[tuple, int] = {}
+        for i in free:  # a proportion stands for its twins; an untried member where one is left
+            classes.setdefault(self._proportions[i], int(i))
+        for i in range(len(u)):
+            classes.setdefault(self._proportions[i], i)
+        hypotheses = np.array(list(classes.values()), dtype=int)
+        log_p = log_posterior(u, np.array(fx), np.array(fy), hypotheses)
+        proposable = np.isin(hypotheses, free)
+        order = np.argsort(-np.where(proposable, log_p, -np.inf), kind="stable")
+        picks = [int(hypotheses[j]) for j in order[:min(n, int(proposable.sum()))]]
+        rest = [int(i) for i in free if i not in picks]
+        return picks + rest[:n - len(picks)]  # fewer untried proportions than asked: their twins
 
     def _likely_optima(self, free: np.ndarray, n: int, forecast: tuple[np.ndarray, np.ndarray]) -> list[int]:
         """The batch most likely to hold the optimum: greedily, the mixture that is the best of the most
@@ -263,14 +257,6 @@ class Optimiser:
         u, fx, fy = self._surrogate()
         mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
         return float(best - np.min(mean - 2.0 * sd))
-
-
-def _local_pick(m: int) -> bool:
-    """Values alone land next to the optimum long before on it: of every ROUND model picks, some search
-    the incumbent's nearest untried neighbours (by the model's mean), the rest are EI's; one in the first
-    round, one more in each next (early on the incumbent is far from the optimum and EI's global moves
-    pay more; later the neighbours do). Counted over the picks, so batches of any size follow it."""
-    return m % ROUND < 1 + m // ROUND
 
 
 def _farthest_order(u: np.ndarray, start: list[int], total: int, allowed: set[int] | None = None) -> list[int]:
