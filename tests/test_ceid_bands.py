@@ -40,7 +40,7 @@ def fit(response: np.ndarray, n: int, seed: int) -> tuple[ForwardModel, LatentBa
     idx = rng.choice(len(SPACE), n, replace=False)
     spectra = world(FRACTIONS[idx], response) + rng.normal(0, 0.001, (n, len(CENTRES)))
     first = ForwardModel(FRACTIONS[idx], spectra)
-    return first, LatentBands(FRACTIONS[idx], spectra, first)
+    return first, LatentBands(FRACTIONS[idx], first)
 
 
 def test_latent_bands_learn_channels_that_mix_the_light_of_many_wavelengths():
@@ -89,7 +89,7 @@ def test_readings_in_two_count_scales_give_the_same_predictions():
     rng = np.random.default_rng(4)
     idx = rng.choice(len(SPACE), 10, replace=False)
     spectra = world(FRACTIONS[idx], filters(25.0, 0.05)) + rng.normal(0, 0.001, (10, 8))
-    models = [LatentBands(FRACTIONS[idx], spectra * k, ForwardModel(FRACTIONS[idx], spectra * k))
+    models = [LatentBands(FRACTIONS[idx], ForwardModel(FRACTIONS[idx], spectra * k))
               for k in (1000.0, 65535.0)]
     np.testing.assert_allclose(models[0].mean(FRACTIONS) / 1000.0, models[1].mean(FRACTIONS) / 65535.0, rtol=1e-6)
 
@@ -99,6 +99,6 @@ def test_dark_and_negative_readings_give_finite_predictions():
     idx = rng.choice(len(SPACE), 8, replace=False)
     spectra = world(FRACTIONS[idx], filters(25.0, 0.05))
     spectra[0, :3] = [0.0, -0.004, 0.0]  # dark-subtracted readings of a black mixture
-    bands = LatentBands(FRACTIONS[idx], spectra, ForwardModel(FRACTIONS[idx], spectra))
+    bands = LatentBands(FRACTIONS[idx], ForwardModel(FRACTIONS[idx], spectra))
     assert np.isfinite(bands.mean(FRACTIONS)).all()
     assert np.isfinite(bands.sample(FRACTIONS, 16, rng)).all()

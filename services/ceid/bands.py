@@ -32,10 +32,11 @@ STEPS = 200  # at most, of the fit
 
 
 class LatentBands:
-    def __init__(self, fractions: np.ndarray, spectra: np.ndarray, first: ForwardModel) -> None:
+    def __init__(self, fractions: np.ndarray, first: ForwardModel) -> None:
+        """Fit to the readings the first stage was fitted to (in its scale), at their volume fractions."""
         self.f = np.asarray(fractions, dtype=float)
         self.scale = first.scale
-        self.s = np.clip(np.asarray(spectra, dtype=float) / self.scale, 0.0, None)
+        self.s = first.readings
         k = self.n_channels = self.s.shape[1]
         self.weight = 1.0 / (first.noise * np.sqrt(first.relevance))  # of each observation's residuals
         a0 = first.coef_mean[:, : self.f.shape[1]]  # (bands, liquids): the first stage's absorbances
@@ -75,9 +76,9 @@ class LatentBands:
         bands, reach, total = self._light(theta, f)
         gamma, k, m = np.exp(self._unpack(theta)[3]), self.n_channels, len(f)
         d_a = -LN10 * np.einsum("iq,kj,ij->ikjq", f, reach, bands).reshape(m, k, -1)
-        d_rho = np.zeros((m, k, k, bands.shape[1]))
-        d_rho[:, np.arange(k), np.arange(k), :] = reach[None] * bands[:, None, :]
-        d_rho = d_rho[:, :, self.across]  # (mixtures, channels, free entries of R)
+        rows, cols = np.nonzero(self.across)  # R_rc reaches channel r only
+        d_rho = np.zeros((m, k, len(rows)))  # (mixtures, channels, free entries of R)
+        d_rho[:, rows, np.arange(len(rows))] = reach[rows, cols] * bands[:, cols]
         d_total = np.concatenate([d_a, d_rho], axis=2) * (gamma * total ** (gamma - 1))[:, :, None]
         d_gamma = np.eye(k)[None] * (gamma * total**gamma * np.log(total))[:, :, None]
         return np.concatenate([d_total, np.broadcast_to(np.eye(k), (m, k, k)), d_gamma], axis=2)

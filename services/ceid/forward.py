@@ -48,7 +48,7 @@ class ForwardModel:
         s = np.asarray(spectra, dtype=float)
         # The grids are in a blank's units; readings in counts or percent are taken in their brightest's.
         self.scale = float(s.max()) if s.max() > 1.5 else 1.0
-        s = np.clip(s / self.scale, 0.0, None)
+        s = self.readings = np.clip(s / self.scale, 0.0, None)  # the latent bands fit these too
         # The model must be right where the optimum is: a reading far from the target's (by the largest
         # channel difference) counts as a noisier one, so the fit is local to the target and far mixtures
         # only shape it broadly.

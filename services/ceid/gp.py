@@ -20,6 +20,12 @@ def warp(x: np.ndarray, c: float) -> np.ndarray:
     return x if c == 0 else (1 - np.exp(-c * x)) / (1 - np.exp(-c))
 
 
+def rbf(a: np.ndarray, b: np.ndarray, ls: float) -> np.ndarray:
+    """The RBF kernel between the rows of a and of b."""
+    d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+    return np.exp(-0.5 * d2 / ls**2)
+
+
 class GP:
     def __init__(self, noise: float = 1e-3) -> None:
         self.noise = noise
@@ -34,7 +40,7 @@ class GP:
         for c in WARPS:
             xw = warp(x, c)
             for ls in LENGTHSCALES:
-                k = self._k(xw, xw, ls) + self.noise * np.eye(len(xw))
+                k = rbf(xw, xw, ls) + self.noise * np.eye(len(xw))
                 try:
                     chol = np.linalg.cholesky(k)
                 except np.linalg.LinAlgError:
@@ -47,13 +53,8 @@ class GP:
         _, self.warp_c, self.ls, self.x, self.chol, self.alpha = best
         return self
 
-    @staticmethod
-    def _k(a: np.ndarray, b: np.ndarray, ls: float) -> np.ndarray:
-        d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
-        return np.exp(-0.5 * d2 / ls**2)
-
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ks = self._k(warp(np.asarray(xs, dtype=float), self.warp_c), self.x, self.ls)
+        ks = rbf(warp(np.asarray(xs, dtype=float), self.warp_c), self.x, self.ls)
         mean = ks @ self.alpha
         v = np.linalg.solve(self.chol, ks.T)
         var = np.maximum(1.0 - (v**2).sum(axis=0), 1e-12)

@@ -177,7 +177,7 @@ class Optimiser:
             # channel by channel with a discrepancy, and latent bands; the batch must cover the optimum
             # under both, so half the samples are each's.
             first = ForwardModel(fractions, spectra, self.target, self.wavelengths)
-            second = LatentBands(fractions, spectra, first)
+            second = LatentBands(fractions, first)
             f = self._fractions(self.space.points)
             rng = np.random.default_rng([self.seed, 7, len(obs)])
             mean = distances(self.objective, (first.mean(f) + second.mean(f)) / 2, self.target)
@@ -197,7 +197,7 @@ class Optimiser:
         return (f - lo) / np.where(hi > lo, hi - lo, 1)
 
     def _surrogate(self) -> tuple[np.ndarray, list[int], list[float]]:
-        """Values alone: a Gaussian process's inputs and the observed points with their values."""
+        """Values alone: the models' inputs (every candidate's) and the observed points with their values."""
         return self.features(), [self.space.index[o.candidate] for o in self.history], [o.value for o in self.history]
 
     def _model_batch(self, free: np.ndarray, n: int) -> list[int]:
@@ -206,17 +206,19 @@ class Optimiser:
             return self._likely_optima(free, n, forecast)
         return self._likeliest(free, n)
 
+    def _one_per_proportion(self, order: list[int] | np.ndarray) -> np.ndarray:
+        """The first index of each proportion in `order`: one stands for its twins (they look alike)."""
+        first: dict[tuple, int] = {}
+        for i in order:
+            first.setdefault(self._proportions[i], int(i))
+        return np.array(list(first.values()), dtype=int)
+
     def _likeliest(self, free: np.ndarray, n: int) -> list[int]:
         """Values alone: the batch most likely to hold the optimum, the most probable hypotheses under
         the posterior over its whereabouts (whereabouts.py). Every proportion is a hypothesis, evaluated
         ones too (the optimum may be among them), but only untried ones are proposed."""
         u, fx, fy = self._surrogate()
-        classes: dict[tuple, int] = {}
-        for i in free:  # a proportion stands for its twins; an untried member where one is left
-            classes.setdefault(self._proportions[i], int(i))
-        for i in range(len(u)):
-            classes.setdefault(self._proportions[i], i)
-        hypotheses = np.array(list(classes.values()), dtype=int)
+        hypotheses = self._one_per_proportion([*free, *range(len(u))])  # an untried member where one is left
         log_p = log_posterior(u, np.array(fx), np.array(fy), hypotheses)
         proposable = np.isin(hypotheses, free)
         order = np.argsort(-np.where(proposable, log_p, -np.inf), kind="stable")
@@ -228,10 +230,8 @@ class Optimiser:
         """The batch most likely to hold the optimum: greedily, the mixture that is the best of the most
         posterior samples the batch does not yet cover (one mixture per proportion: twins look alike)."""
         mean, drawn = forecast
-        classes: dict[tuple, int] = {}
-        for i in free[np.argsort(mean[free], kind="stable")]:
-            classes.setdefault(self._proportions[i], int(i))
-        reps = np.array(list(classes.values()), dtype=int)
+        by_mean = free[np.argsort(mean[free], kind="stable")]
+        reps = self._one_per_proportion(by_mean)
         d = drawn[reps]
         picks: list[int] = []
         open_ = np.ones(len(reps), dtype=bool)
@@ -240,7 +240,7 @@ class Optimiser:
             j = int(np.argmax(np.bincount(best_of, minlength=len(reps))))  # ties: the lower mean
             picks.append(int(reps[j]))
             open_[j] = False
-        rest = [int(i) for i in free[np.argsort(mean[free], kind="stable")] if i not in picks]
+        rest = [int(i) for i in by_mean if i not in picks]
         return picks + rest[:n - len(picks)]  # fewer distinct proportions than asked: their twins
 
     def optimistic_gain(self) -> float | None:

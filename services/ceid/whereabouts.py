@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gp import warp
+from .gp import rbf, warp
 
 WARPS = (0.0, 2.0, 5.0)  # c of gp.warp
 LENGTHSCALES = (0.4, 0.6, 1.0, 1.6)  # the embedding's, in warped inputs (shorter: next to no evidence in the benchmark)
@@ -39,13 +39,13 @@ def log_posterior(inputs: np.ndarray, observed: np.ndarray, values: np.ndarray, 
     y = y / (y.std() or 1.0)  # the scale is profiled out; this keeps the arithmetic well sized
     n = len(observed)
     eye = np.eye(n)
+    inputs = np.asarray(inputs, dtype=float)
     logs = []
     for c in WARPS:
-        x = warp(np.asarray(inputs, dtype=float), c)
+        x = warp(inputs, c)
         xo, xh = x[observed], x[hypotheses]
         for ls in LENGTHSCALES:
-            koo = np.exp(-0.5 * ((xo[:, None] - xo[None]) ** 2).sum(axis=2) / ls**2)
-            koh = np.exp(-0.5 * ((xh[:, None] - xo[None]) ** 2).sum(axis=2) / ls**2)  # hypotheses x observations
+            koo, koh = rbf(xo, xo, ls), rbf(xh, xo, ls)  # koh: hypotheses x observations
             kc = koo[None] - koh[:, :, None] - koh[:, None, :] + 1.0
             g = np.sqrt(np.maximum(2.0 - 2.0 * koh, 0.0))
             gg = g[:, :, None] * g[:, None, :]
