@@ -87,6 +87,8 @@ def test_a_cut_link_to_the_pi_mid_move_halts_and_latches_and_the_run_waits_for_t
     net.mend("pi")
     wait_for(lambda: set(DEVICES) <= set(op.ask("alive")["alive"]), 20, "the pi back on the router")
     for role in DEVICES:  # each latched by its own dead-man: the run's lease and the router went silent together
+        # "alive" can come back before a rejoined service's state does: wait for the state itself
+        wait_for(lambda r=role: op.ask("state", service=r)["state"] is not None, 20, f"{role}'s state after the mend")
         st = op.ask("state", service=role)["state"]
         assert st["estopped"] and st["latched_why"].startswith("dead-man: "), st
     truth = op.ask("call", service="bench", verb="truth")["result"]
