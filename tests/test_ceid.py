@@ -112,6 +112,20 @@ def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
         assert GP().fit(x, 10.0 ** (1.5 * x[:, 0] + x[:, 1])).warp_c == 0
 
 
+def test_the_per_input_scales_shrink_the_inputs_the_values_do_not_depend_on():
+    """Values that change with x0 fast, x1 slowly and x2 not at all: the scales rank them so and none
+    leaves the clip; constant values still give finite scales."""
+    from rainbot.services.ceid.gp import ARD_CLIP, ard_scales
+
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        x = rng.uniform(0, 1, (20, 3))
+        scales = ard_scales(x, np.sin(4 * x[:, 0]) + 0.3 * x[:, 1])
+        assert scales[0] > scales[1] > scales[2]
+        assert (scales <= ARD_CLIP + 1e-12).all() and (scales >= 1 / ARD_CLIP - 1e-12).all()
+    assert np.isfinite(ard_scales(x, np.zeros(len(x)))).all()
+
+
 def test_the_optimistic_gain_says_when_no_candidate_left_can_beat_the_best():
     """The early stop's signal: unknown during the initial design, large while the optimum is not yet
     found, within the noise once it is (on an exactly Beer-Lambert world with 0.002 measurement noise)."""

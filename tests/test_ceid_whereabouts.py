@@ -27,7 +27,9 @@ def test_the_profiled_likelihood_is_the_gaussian_at_its_best_scale():
         cov = a_ @ a_.T / n + whereabouts.NOISE * np.eye(n)
         g = rng.uniform(0.1, 1.4, n)
         y = 0.7 * g * (1 + 0.2 * rng.normal(size=n))
-        got = whereabouts._profiled(cov[None], g[None], y)[0]
+        bordered = whereabouts._bordered(g[None], y)
+        bordered[0, :n, :n] = cov
+        got = whereabouts._profiled(bordered, n)[0]
         inv = np.linalg.inv(cov)
         q, s = g @ inv @ y, y @ inv @ y
         a = 2 * s / (q + np.sqrt(q * q + 4 * s * n))

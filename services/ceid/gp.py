@@ -5,15 +5,20 @@ Inputs are in [0, 1] per dimension. Each is warped as (1 - exp(-c u)) / (1 - exp
 which stretches the low end and compresses the high one: a mixture's optics change fastest where a dye
 is scarce and barely where it dominates (Beer-Lambert saturates: dT/df is proportional to T), so one
 lengthscale can fit the warped space where it fits the fractions themselves badly. The evidence picks
-c with the lengthscale (c = 0 among them: no warping where it does not help).
+c with the lengthscale (c = 0 among them: no warping where it does not help). `ard_scales` fits one
+lengthscale per input instead, for a model that wants to know which inputs matter (whereabouts.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.optimize import minimize
 
 LENGTHSCALES = (0.08, 0.15, 0.25, 0.4, 0.6, 1.0, 1.6)
 WARPS = (0.0, 2.0, 5.0, 10.0)  # c of the input warping
+ARD_PRIOR = (np.log(0.5), 1.0)  # per-input log lengthscale: mean and SD (few points; keeps the fit tame)
+ARD_CLIP = 3.0  # no input counts more than this many times the (geometric) average, or less than its inverse
 
 
 def warp(x: np.ndarray, c: float) -> np.ndarray:
@@ -59,3 +64,36 @@ class GP:
         v = np.linalg.solve(self.chol, ks.T)
         var = np.maximum(1.0 - (v**2).sum(axis=0), 1e-12)
         return self.mu + self.sd * mean, self.sd * np.sqrt(var)
+
+
+def ard_scales(x: np.ndarray, y: np.ndarray, noise: float = 1e-3) -> np.ndarray:
+    """Per-input factors that make one lengthscale fit: 1 / each input's own lengthscale (RBF, fitted by
+    maximum a posteriori marginal likelihood with a learned noise above `noise`), relative to their
+    geometric mean and clipped to [1/ARD_CLIP, ARD_CLIP]. Inputs a function barely depends on shrink."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    y = (y - y.mean()) / (y.std() or 1.0)
+    n, d = x.shape
+    sq = (x[:, None, :] - x[None, :, :]) ** 2  # n x n x d
+    mean, sd = ARD_PRIOR
+
+    def objective(t: np.ndarray) -> tuple[float, np.ndarray]:
+        inv = np.exp(-2.0 * t[:d])
+        k = np.exp(-0.5 * sq @ inv)
+        extra = np.exp(t[d])
+        try:
+            factor = cho_factor(k + (noise + extra) * np.eye(n), lower=True)
+        except np.linalg.LinAlgError:
+            return 1e10, np.zeros(d + 1)
+        alpha = cho_solve(factor, y)
+        w = cho_solve(factor, np.eye(n)) - np.outer(alpha, alpha)  # d(-log evidence)/dK, times 2
+        value = 0.5 * y @ alpha + np.log(np.diag(factor[0])).sum() + 0.5 * (((t[:d] - mean) / sd) ** 2).sum()
+        grad = np.empty(d + 1)
+        grad[:d] = 0.5 * np.einsum("ij,ijk->k", w * k, sq) * inv + (t[:d] - mean) / sd**2
+        grad[d] = 0.5 * np.trace(w) * extra
+        return float(value), grad
+
+    start = np.r_[np.full(d, mean), np.log(1e-2)]
+    fit = minimize(objective, start, jac=True, method="L-BFGS-B", bounds=[(-3.0, 2.0)] * d + [(-9.0, 0.0)])
+    scales = np.exp(-fit.x[:d])
+    return np.clip(scales / np.exp(np.log(scales).mean()), 1 / ARD_CLIP, ARD_CLIP)
