@@ -15,9 +15,9 @@ proportion is a hypothesis c, scored by the likelihood of the observed values (t
 discrete); the lengthscale, warp and r are marginalised over a grid weighted by their evidence, and
 so is the metric: one lengthscale for every input, or each input scaled first by how much it matters
 to a Gaussian process fitted to the values (gp.ard_scales: the optics may barely change along some
-inputs, e.g. where only near-black channels tell mixtures apart). The
-batch most likely to hold the optimum is then the most probable hypotheses not yet evaluated: being
-the optimum is one event per candidate, so their probabilities add.
+inputs, e.g. where only near-black channels tell mixtures apart). The batch most likely to hold the
+optimum is then the most probable hypotheses not yet evaluated: being the optimum is one event per
+candidate, so their probabilities add.
 """
 
 from __future__ import annotations
