@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +39,19 @@ def file_part(text: str, limit: int = 64) -> str:
 
 
 def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:
-    """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half."""
+    """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half.
+    Each write has its own temporary file, so writers racing on one path (an e-stop and a reset in two
+    threads) each replace it whole; the last rename wins."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=indent)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, p)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o644)  # as open() would make it (mkstemp's is owner-only)
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=indent)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -104,6 +104,7 @@ class Service:
         self.latch_file = LatchFile.of(config, self.name) if self.actuator else None
         self.latched_why: str | None = None
         self._latched = threading.Event()
+        self._latch_record = threading.Lock()  # a latch's record and a reset's clearing, one at a time
         self._abort = threading.Event()
         self._stop = threading.Event()
         self._state_dirty = threading.Event()  # wakes the state loop: a publish is asked for, or the rate changed
@@ -325,10 +326,14 @@ class Service:
         self.emit("deadman", {"why": why, "halt_ms": halt_ms})
 
     def _record_latch(self, why: str) -> None:
-        """Say why the latch is set, in the state and in the latch file that outlives a crash."""
-        self.latched_why = why
-        if self.latch_file is not None:
-            self.latch_file.latch(why)
+        """Say why the latch is set, in the state and in the latch file that outlives a crash. The e-stop
+        records after its ack, so a reset may already have cleared the latch: then nothing is recorded."""
+        with self._latch_record:
+            if not self.estopped:
+                return
+            self.latched_why = why
+            if self.latch_file is not None:
+                self.latch_file.latch(why)
 
     def _on_estop(self, query: zenoh.Query) -> None:
         halt_ms = self._halt_and_latch()
@@ -515,10 +520,11 @@ class Service:
         did = self.reset_device()
         self.fault = None
         self._abort.clear()
-        self._latched.clear()
-        self.latched_why = None
-        if self.latch_file is not None:
-            self.latch_file.clear()
+        with self._latch_record:
+            self._latched.clear()
+            self.latched_why = None
+            if self.latch_file is not None:
+                self.latch_file.clear()
         self.publish_state()
         ctx.emit("reset", did=did)
         return {"estopped": False, "did": did}
