@@ -222,9 +222,7 @@ class Optimiser:
         log_p = log_posterior(u, np.array(fx), np.array(fy), hypotheses)
         proposable = np.isin(hypotheses, free)
         order = np.argsort(-np.where(proposable, log_p, -np.inf), kind="stable")
-        picks = [int(hypotheses[j]) for j in order[:min(n, int(proposable.sum()))]]
-        rest = [int(i) for i in free if i not in picks]
-        return picks + rest[:n - len(picks)]  # fewer untried proportions than asked: their twins
+        return _topped_up([int(hypotheses[j]) for j in order[:min(n, int(proposable.sum()))]], free, n)
 
     def _likely_optima(self, free: np.ndarray, n: int, forecast: tuple[np.ndarray, np.ndarray]) -> list[int]:
         """The batch most likely to hold the optimum: greedily, the mixture that is the best of the most
@@ -240,8 +238,7 @@ class Optimiser:
             j = int(np.argmax(np.bincount(best_of, minlength=len(reps))))  # ties: the lower mean
             picks.append(int(reps[j]))
             open_[j] = False
-        rest = [int(i) for i in by_mean if i not in picks]
-        return picks + rest[:n - len(picks)]  # fewer distinct proportions than asked: their twins
+        return _topped_up(picks, by_mean, n)
 
     def optimistic_gain(self) -> float | None:
         """By how much the most promising candidate not yet measured could still beat the best, on the
@@ -257,6 +254,12 @@ class Optimiser:
         u, fx, fy = self._surrogate()
         mean, sd = GP(noise=GP_NOISE).fit(u[fx], np.array(fy)).predict(u[free])
         return float(best - np.min(mean - 2.0 * sd))
+
+
+def _topped_up(picks: list[int], order: np.ndarray, n: int) -> list[int]:
+    """The picks, then the first of `order` not among them up to n: where fewer untried proportions are
+    left than asked, their twins (one proposal per proportion otherwise)."""
+    return picks + [int(i) for i in order if i not in picks][:n - len(picks)]
 
 
 def _farthest_order(u: np.ndarray, start: list[int], total: int, allowed: set[int] | None = None) -> list[int]:
