@@ -31,7 +31,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.lab import Lab
 from rainbot.services.bench.clock import Clock
-from rainbot.services.bench.config import SimConfig
 from rainbot.services.bench.klipper_pty import KlipperPty
 from rainbot.services.bench.klipper_sim import KlipperSim
 from rainbot.services.bench.printer_cfg import write_bench_printer
@@ -126,7 +125,7 @@ def _smoothness(lab: Lab, cfg) -> tuple[float, float]:
     late0 = lab.call("bench", "truth")["printer_late_pieces"]
     t0 = time.perf_counter()
     lab.gantry.move_to(420, 420, 500, speed=50.0, direct=True)
-    ratio = (time.perf_counter() - t0) * SimConfig.of(cfg).time_scale / mv.duration
+    ratio = (time.perf_counter() - t0) * cfg.clock.scale / mv.duration
     return ratio, mv.duration, lab.call("bench", "truth")["printer_late_pieces"] - late0
 
 

@@ -33,6 +33,21 @@ class ZenohConfig(Model):
     extra: dict[str, Any] = Field(default_factory=dict)
 
 
+class ClockConfig(Model):
+    """Device time: one device second per wall second on hardware; a simulated bench runs `scale` times
+    faster, its processes sharing one time through the file `shared` (shared/clock.py says why)."""
+
+    scale: float = Field(1.0, gt=0, le=1000)
+    shared: str | None = None
+
+    @model_validator(mode="after")
+    def _simulated_only(self) -> ClockConfig:
+        if self.scale != 1.0 and not self.shared:
+            raise ValueError("scale: a bench runs faster than real time only when simulated, its processes sharing "
+                             "one time (set shared to a file of the simulated bench's, as `up --sim` does)")
+        return self
+
+
 class RouterConfig(Model):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     # Other routers this one links with (a site's router to another's): one Zenoh network, each cell
@@ -105,6 +120,7 @@ class BenchConfig(Model):
     services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor"])
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
+    clock: ClockConfig = ClockConfig()
     # Every other [<name>] table of the file is a device package's section ([gantry], [pipette],
     # [sensor], the simulator's [bench], ...), validated at load by the model that package declares.
     devices: dict[str, Any] = Field(default_factory=dict)

@@ -18,14 +18,13 @@ from rainbot.up import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]
-# Volumes against what was asked, on a time-scaled simulated bench: the pipette's on-time is as precise as
-# its process is scheduled, and a busy 2-core VM can deschedule it for tens of ms, which x20-x40 simulated
-# time makes a large share of a press. These checks are about right against doubled or lost.
-VOL_REL = 0.25
-# The tracked deck against the world's truth: the pipette books what it measured it did, and the relay
-# board's simulator applies each frame at its kernel arrival time; what is left is the pipette's own
-# sub-millisecond timing, a few per cent of the shortest press at x40.
-TRACK_REL = 0.05
+# Volumes against what was asked, on a simulated bench: every relay pulse is as long as asked whatever the
+# load (the bench's shared time stands still while the pulse's timer is late: shared/clock.py), so what is
+# left is the simulated actuator's own volume error (world.DISPENSE_CV, 0.25 % per actuation).
+VOL_REL = 0.02
+# The tracked deck against the world's truth: the pipette books the on-time it measured, the world the
+# plunger's travel between the frames' arrivals; they differ by that same actuator error.
+TRACK_REL = 0.015
 
 
 def needs_tool(tool: str, package: str) -> pytest.MarkDecorator:

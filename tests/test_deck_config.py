@@ -66,7 +66,8 @@ def test_bad_decks_name_the_problem(tmp_path, extra, match):
     ("[gantry]\nspeed = 3", "gantry.speed: Extra inputs are not permitted"),
     ("[pipette]\nmin_ul = 900.0\nmax_ul = 100.0", "min_ul must be below max_ul"),
     ('[pipette.channels]\nplunger = 1\nplunger_up = 1\neject = 3\neject_up = 4', "share one relay channel"),
-    ("[bench]\ntime_scale = 0", "bench.time_scale: Input should be greater than 0"),
+    ("[clock]\nscale = 0", "clock.scale: Input should be greater than 0"),
+    ("[clock]\nscale = 20", "a bench runs faster than real time only when simulated"),
     ("time_scale = 20", "time_scale: unknown key"),
     ("cell = [", "not valid TOML"),
 ])

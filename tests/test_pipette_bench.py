@@ -147,8 +147,8 @@ def test_transfer_moves_true_volume_and_refusals(procs, router, lab):
     assert set(lab.deck.well("mix").contents) == {"red"}
     assert lab.deck.well("mix").contents["red"] == pytest.approx(moved, rel=0.03)
     st = lab.state("pipette")
-    # The measured on-time is reported; in simulated ms at x20, 200 ms is 10 ms of wall time on a loaded machine.
-    assert st.data["tip"] is False and st.data["last_actuation"]["error_ms"] == pytest.approx(0, abs=200)
+    # The measured on-time is reported: on a simulated bench every pulse is as long as asked, however busy.
+    assert st.data["tip"] is False and st.data["last_actuation"]["error_ms"] == pytest.approx(0, abs=0.01)
 
     with pytest.raises(Refused, match="no tip to eject"):
         lab.pipette.eject()

@@ -205,7 +205,7 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.4, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router
-    SimConfig.of(cfg).time_scale = 20.0 if ok else 40.0  # at x40 a millisecond of relay jitter is ~5 % of a small press
+    cfg.clock.scale = 40.0
     SimConfig.of(cfg).tip_blockage = blockage
     cfg.save(path)
     start_bench(procs, path, lab, services=ALL)

@@ -1,4 +1,4 @@
-"""The simulated bench's [bench] section: its time scale, seed, run folder and injected imperfections."""
+"""The simulated bench's [bench] section: its seed, run folder and injected imperfections (its speed: [clock])."""
 
 from __future__ import annotations
 
@@ -13,8 +13,6 @@ from ...shared.vocab import DyeName
 class SimConfig(Section):
     SECTION: ClassVar[str] = "bench"
 
-    # Simulated seconds per wall second; every process on the bench reads it through its Clock.
-    time_scale: float = Field(1.0, gt=0, le=1000)
     run_dir: str = "/tmp/rainbot-sim"
     seed: int = 0
     moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API

@@ -25,6 +25,19 @@ _RX_SOFTWARE, _SOFTWARE = 1 << 3, 1 << 4
 OnBytes = Callable[[bytes, float], None]  # (data, time.perf_counter() when the kernel received it)
 
 
+def realtime_offset(tries: int = 3) -> float:
+    """time.time() - time.perf_counter(), from the closest of a few back-to-back readings: a thread
+    descheduled between two readings (a busy host, or a virtual CPU the hypervisor paused) would
+    otherwise shift a stamp by as long as it was away, and x40 simulated time makes 4 ms a 0.16 s press."""
+    best = (float("inf"), 0.0)
+    for _ in range(tries):
+        a = time.perf_counter()
+        r = time.time()
+        b = time.perf_counter()
+        best = min(best, (b - a, r - (a + b) / 2))
+    return best[1]
+
+
 class DatagramDevice:
     def __init__(self, on_bytes: OnBytes, port: int = 0, name: str = "udp") -> None:
         self.name = name
@@ -61,7 +74,7 @@ class DatagramDevice:
                 if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPING and len(raw) >= 16:
                     sec, ns = struct.unpack("qq", raw[:16])
                     # The kernel's stamp is wall-clock time: say it in perf_counter seconds.
-                    t = min(t, sec + ns * 1e-9 - (time.time() - time.perf_counter()))
+                    t = min(t, sec + ns * 1e-9 - realtime_offset())
             self._peer = peer
             if data:
                 self._on_bytes(data, t)

@@ -29,7 +29,7 @@ class As7341BridgeSim:
         self.world = world
         self.min_period_s = min_period_s
         self.optics = optics
-        self.sensor = SimSensor(optics, as7341_responses(), world.rng)
+        self.sensor = SimSensor(optics, as7341_responses(), world.noise("as7341"))
         self.atime, self.astep, self.gain_index = 100, 999, 8
         self.led = True
         self.streaming = False
@@ -134,6 +134,6 @@ def open_sensor_sims(config: BenchConfig, world: World) -> dict[str, Any]:
         out["as7341"] = As7341BridgeSim(run / "as7341", world, optics)
     if sensors.gy33_port:
         out["gy33"] = Gy33Sim(run / "gy33", lambda: vessel_transmission(world, optics),
-                              SimSensor(optics, tcs34725_responses(), world.rng), world.clock)
+                              SimSensor(optics, tcs34725_responses(), world.noise("gy33")), world.clock)
     return out
 

@@ -14,7 +14,6 @@ from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
 from ..gantry.config import GantryConfig
 from ..pipette.config import PipetteConfig
-from .clock import Clock
 from .config import SimConfig
 from .klipper_pty import KlipperPty
 from .klipper_sim import KlipperSim
@@ -52,7 +51,6 @@ class BenchService(Service):
 
     def __init__(self, config: BenchConfig) -> None:
         super().__init__(config)
-        self.clock = Clock.of(config)
         self.deck = load_deck(config.path(config.deck), GantryConfig.of(config).limits)
         self.sim, pc = SimConfig.of(config), PipetteConfig.of(config)
         self.pipette = pc
@@ -119,7 +117,7 @@ class BenchService(Service):
         self.world.set_plunger(on("plunger"), on("plunger_up"), at)
         self.world.set_ejector(on("eject"), on("eject_up"), at)
         if "stirrer" in ch:
-            self.world.set_stirrer(on("stirrer"))
+            self.world.set_stirrer(on("stirrer"), at)
         self.world.set_pumps(on("drain"), on("rinse"), at)
 
     def _tick(self) -> None:

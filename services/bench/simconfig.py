@@ -40,7 +40,9 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
         "pipette": {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"},
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
-        "bench": {"time_scale": speed, "run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
+        # Simulated seconds per wall second, one time for every process of this bench (shared/clock.py).
+        "clock": {"scale": speed, "shared": str(run / "clock")},
+        "bench": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
                   "relay_port": relay_port, "camera_port": camera_port},
         "base_dir": str(run),
         **({"camera": sim_camera(camera_port)} if camera_port else {}),

@@ -36,7 +36,7 @@ class Actuator:
     def advance(self, now: float) -> float:
         """Integrate to `now`; returns the travel (positive = extended)."""
         dt = max(0.0, now - self.t)
-        self.t = now
+        self.t = max(self.t, now)  # a change stamped before the last one moves nothing (never twice)
         direction = (1 if self.extend else 0) - (1 if self.retract else 0)
         if direction == 0 or dt == 0:
             return 0.0
@@ -71,9 +71,11 @@ class World:
                  pump_ul_s: float = 4000.0) -> None:
         self.deck = deck
         self.clock = clock
-        self.rng = np.random.default_rng(seed)
-        # Its own stream: the n-th aspiration's loss depends on the seed only, not on how sensor noise
-        # draws interleave with it across threads.
+        # A stream per kind of chance, each drawn in an order the bench's commands fix: the n-th actuation's
+        # volume error and the n-th aspiration's loss depend on the seed only, not on how many readings the
+        # sensors (each its own stream: `noise`) have streamed meanwhile.
+        self.seed = seed
+        self.dispense_rng = np.random.default_rng([seed, 1])
         self.blockage_rng = np.random.default_rng([seed, 7])
         self.lock = threading.RLock()
         self.position: Callable[[], tuple[float, float, float]] = lambda: (0.0, 0.0, 505.0)
@@ -146,24 +148,24 @@ class World:
             if vessel is not None:
                 dt = now - self._pump_t
                 if self._drain and dt > 0:
-                    self._settle(vessel)
+                    self._settle(vessel, now)
                     vessel.take(max(0.0, min(vessel.volume_ul - DRAIN_DEAD_UL, self.pump_ul_s * dt)))
-                    self._disturb(vessel)
+                    self._disturb(vessel, at=now)
                 if self._rinse and dt > 0:
                     room = vessel.capacity_ul - vessel.volume_ul
-                    self.add(vessel, {"water": max(0.0, min(room, self.pump_ul_s * dt))})
+                    self.add(vessel, {"water": max(0.0, min(room, self.pump_ul_s * dt))}, now)
             self._drain, self._rinse, self._pump_t = drain, rinse, now
 
-    def set_stirrer(self, on: bool) -> None:
+    def set_stirrer(self, on: bool, at: float | None = None) -> None:
         with self.lock:
-            self._settle_all()
+            self._settle_all(at)
             self.stirring = on
 
     def _plunger_moved(self, moved_mm: float, at: float | None = None) -> None:
         if moved_mm == 0:
             return
         nominal = abs(moved_mm) / self.plunger.stroke_mm * self.full_ul
-        vol = max(0.0, nominal * (1 + self.rng.normal(0, DISPENSE_CV)))
+        vol = max(0.0, nominal * (1 + self.dispense_rng.normal(0, DISPENSE_CV)))
         tip = self.tip
         if tip is None:
             return  # the bare cone moves air
@@ -180,7 +182,7 @@ class World:
             for k, v in parts.items():
                 tip.liquid[k] = tip.liquid.get(k, 0.0) + v
             tip.air_ul += vol - drawn
-            self._disturb(well)
+            self._disturb(well, at=at)
             self.log.append({"t": self.clock.now(), "kind": "aspirate", "from": well.ref, "ul": drawn})
         else:  # extending: expel, air first only if it was drawn last (ignored: liquid leaves)
             out = min(vol, tip.liquid_ul)
@@ -197,7 +199,7 @@ class World:
             if well is None:
                 self.log.append({"t": self.clock.now(), "kind": "spill", "ul": out})
                 return
-            self.add(well, parts)
+            self.add(well, parts, at)
             self.log.append({"t": self.clock.now(), "kind": "dispense", "into": well.ref, "ul": out})
 
     def _drop_tip(self, at: float | None = None) -> None:
@@ -215,35 +217,43 @@ class World:
         on_stirrer = self.deck.labware[well.labware].stirred
         return 3.0 if self.stirring and on_stirrer else 60.0
 
-    def add(self, well: Well, parts: dict[str, float]) -> None:
-        """Liquid arrives in a vessel: true contents at once, the sensor's view as it mixes in."""
+    def add(self, well: Well, parts: dict[str, float], at: float | None = None) -> None:
+        """Liquid arrives in a vessel (at device time `at`, default now): true contents at once, the sensor's
+        view as it mixes in."""
         with self.lock:
-            self._settle(well)
+            self._settle(well, at)
             well.add(parts)
-            self._disturb(well, fresh=parts)
+            self._disturb(well, fresh=parts, at=at)
 
-    def _settle(self, well: Well) -> None:
-        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))
-        now = self.clock.now()
+    def noise(self, sensor: str) -> np.random.Generator:
+        """A sensor's own stream of reading noise."""
+        return np.random.default_rng([self.seed, 2, *sensor.encode()])
+
+    def _settle(self, well: Well, at: float | None = None) -> None:
+        now = self.clock.now() if at is None else at
+        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), now))
+        if now <= mx.t:
+            return
         k = 1 - np.exp(-(now - mx.t) / self.mixing_time_s(well))
         keys = set(mx.seen) | set(well.contents)
         mx.seen = {q: mx.seen.get(q, 0.0) + (well.contents.get(q, 0.0) - mx.seen.get(q, 0.0)) * k for q in keys}
         mx.t = now
 
-    def _settle_all(self) -> None:
+    def _settle_all(self, at: float | None = None) -> None:
         for ws in self.deck.wells.values():
             for w in ws.values():
                 if w.ref in self.mixing:
-                    self._settle(w)
+                    self._settle(w, at)
 
-    def _disturb(self, well: Well, fresh: dict[str, float] | None = None) -> None:
+    def _disturb(self, well: Well, fresh: dict[str, float] | None = None, at: float | None = None) -> None:
         """A fresh addition is not yet in the sensor's light path: it enters as the vessel mixes."""
-        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), self.clock.now()))
+        now = self.clock.now() if at is None else at
+        mx = self.mixing.setdefault(well.ref, Mixing(dict(well.contents), now))
         if fresh is None:  # removal: what stays is as mixed as before, scaled
             total_seen = sum(mx.seen.values()) or 1.0
             f = well.volume_ul / total_seen if total_seen else 1.0
             mx.seen = {k: v * min(1.0, f) for k, v in mx.seen.items()}
-        mx.t = self.clock.now()
+        mx.t = max(mx.t, now)
 
     def seen_contents(self, well: Well) -> dict[str, float]:
         """The contents as the sensor sees them now (settling towards the true mixture)."""

@@ -42,6 +42,8 @@ class PipetteConfig(Section):
     # released and pressed again before the tip enters the liquid; press_attempts in all, then an error.
     press_tolerance_pct: float = Field(5.0, gt=0, le=50)
     press_attempts: int = Field(3, ge=1, le=10)
+    # The pulse timer's thread at this SCHED_FIFO priority where permitted (0: normal priority; pulse.py).
+    realtime_priority: int = Field(50, ge=0, le=99)
     pump_ul_s: float = Field(4000.0, gt=0)  # drain and rinse pumps on the mixing vessel (spare channels)
 
     @field_validator("channels")

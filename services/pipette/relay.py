@@ -59,16 +59,23 @@ class RelayBoard(ABC):
         self.lock = threading.Lock()
         self.clock = clock or Clock()
         self.last_all_off_s: float | None = None  # how long the last all-off took, read-back included
+        self.pulsing = False  # a timed pulse is under way: the idle link check leaves the board alone
 
     def _check(self, channel: int) -> None:
         if channel not in self.state:
             raise BadInput(f"channel: {channel} is not on this {self.channels}-channel board", field="channel")
 
-    def set(self, channel: int, on: bool) -> None:
+    def set(self, channel: int, on: bool, *, freeze: bool = False) -> float:
+        """Switch one channel; returns the device time it switched (the middle of its write). `freeze`: stop
+        the (simulated bench's shared) time just before the write, once the board can take it: a pulse's
+        timer, which holds it until the pulse's end (services/pipette/pulse.py)."""
         self._check(channel)
         with self.lock:
+            self._ready()
+            before = self.clock.freeze() if freeze else self.clock.now()
             self._write(channel, on)
             self.state[channel] = on
+            return (before + self.clock.now()) / 2
 
     def all_off(self) -> None:
         """Every channel OFF, confirmed by the board's own read-back where it has one; DeviceError names any
@@ -111,6 +118,9 @@ class RelayBoard(ABC):
         for ch in order:
             self._write(ch, False)
 
+    def _ready(self) -> None:  # noqa: B027 (most boards take a command at once: nothing to wait for)
+        """Wait until the board can take the next command (default: at once)."""
+
     def read_back(self) -> dict[int, bool] | None:
         """The relays as the board reports them; None when it cannot say."""
         return None
@@ -118,6 +128,8 @@ class RelayBoard(ABC):
     def check(self) -> None:
         """Is the board still there? DeviceError(code="link") if it is not (asked about once a second)."""
         with self.lock:
+            if self.pulsing:
+                return
             if self.read_back() == {}:
                 raise DeviceError("the relay board does not answer its status query", code="link")
 
@@ -150,12 +162,15 @@ class LcusBoard(RelayBoard):
             self._ser.close()
             self._ser = None
 
-    def _write(self, channel: int, on: bool) -> None:
-        if self._ser is None:
-            raise DeviceError("relay board is not open")
+    def _ready(self) -> None:
         wait = self._last_frame + self.frame_gap_s - self.clock.now()
         if wait > 0:  # the board is still handling the previous frame
             self.clock.sleep(wait)
+
+    def _write(self, channel: int, on: bool) -> None:
+        if self._ser is None:
+            raise DeviceError("relay board is not open")
+        self._ready()
         try:
             self._ser.write(lcus_frame(channel, on))
             self._ser.flush()
@@ -166,9 +181,7 @@ class LcusBoard(RelayBoard):
     def read_back(self) -> dict[int, bool] | None:
         if not self.status_query:
             return None
-        wait = self._last_frame + self.frame_gap_s - self.clock.now()
-        if wait > 0:  # a reply asked while the board still handles a frame could be stale
-            self.clock.sleep(wait)
+        self._ready()  # a reply asked while the board still handles a frame could be stale
         return self._query()
 
     def query(self) -> dict[int, bool]:

@@ -13,6 +13,7 @@ from ...shared.errors import BadInput, DeviceError, Refused
 from ...shared.service import Context, Service, command
 from .config import PipetteConfig
 from .model import PlungerModel
+from .pulse import PulseTimer
 from .relay import MIN_ON_S, RelayBoard, make_board
 
 END_STOP_MARGIN_S = 0.15  # drive a little past full travel so the actuator sits on its end stop
@@ -58,6 +59,7 @@ class PipetteService(Service):
         super().__init__(config)
         self.cfg = PipetteConfig.of(config)
         self.board = board or make_board(self.cfg, self.clock)
+        self.timer = PulseTimer(self.clock, self.cfg.realtime_priority)
         self.model = PlungerModel(self.cfg)
         self.tip = False
         self.tip_id = ""
@@ -107,20 +109,12 @@ class PipetteService(Service):
         return self.cfg.channels[role]
 
     def actuate(self, role: str, seconds: float, ctx: Context) -> float:
-        """Energise one channel for `seconds` (device time); returns the measured on-time."""
+        """Energise one channel for `seconds` (device time) on the pulse timer's thread; returns the measured
+        on-time (each switching moment the middle of its write, so a process descheduled on either side of
+        a write does not bias it)."""
         ch = self._channel(role)
-        clock = self.clock
         try:
-            # Each switching moment is taken as the middle of its write: a process descheduled on either
-            # side of a write must not bias the measured on-time.
-            before = clock.now()
-            self.board.set(ch, True)
-            t0 = clock.now()
-            t_on = (before + t0) / 2
-            clock.precise_until(t_on + seconds, self._abort)  # sleeps most of it, spins the end: sub-ms on-time
-            before = clock.now()
-            self.board.set(ch, False)
-            actual = (before + clock.now()) / 2 - t_on
+            actual = self.timer.pulse(self.board, ch, seconds, self._abort).on_s
         except DeviceError:
             self._link_failed()
             raise
