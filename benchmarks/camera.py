@@ -24,7 +24,7 @@ import psutil
 from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
 
-from rainbot.up import free_port, port_open
+from rainbot.up import free_port
 from tests.conftest import Procs, wait_for
 from tests.test_camera import measured_at_rest
 from tests.test_pipette_bench import start_bench
@@ -42,8 +42,7 @@ def main() -> int:
     cfg.save(path)
     procs = Procs(tmp)
     try:
-        procs.rainbot("router", "--config", str(path), name="router")
-        wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+        procs.router(path, port)
         with Lab.connect(path) as lab:
             start_bench(procs, path, lab, services=("gantry", "camera"))
             camera = next(p for p in procs.procs if "camera" in p.args)

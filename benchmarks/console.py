@@ -61,7 +61,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="rainbot-console-bench-") as d:
         cfg = sim_config(Path(d) / "run", router_port=free_port(), speed=20.0)
         with simulated_bench(cfg, Path(d)) as (sup, lab, _path):
-            url = start_console(sup)
+            url = start_console(sup, lab)
             drv = browser()
             try:
                 drv.get(url)

@@ -40,7 +40,7 @@ from rainbot.services.gantry.kinematics import plan
 from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.shared.errors import EStopped
 
-from rainbot.up import free_port, port_open
+from rainbot.up import free_port
 from tests.conftest import Procs, start_long_move, wait_for
 
 SCALE = 20.0
@@ -72,8 +72,7 @@ def estop_trials(driver: str, trials: int, tmp: Path, scale: float = SCALE) -> d
     procs = Procs(tmp / driver)
     out: dict = {"halt": [], "rtt": [], "confirmed": []}
     try:
-        procs.rainbot("router", "--config", str(path), name="router")
-        wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+        procs.router(path, port)
         procs.rainbot("bench", "--config", str(path), name="bench")
         with Lab.connect(path) as lab:
             wait_for(lambda: "bench" in lab.alive(), 20, "bench")

@@ -32,7 +32,7 @@ from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.clock import Clock
 from rainbot.shared.config import ClockConfig
 
-from rainbot.up import free_port, port_open
+from rainbot.up import free_port
 from tests.conftest import Procs, wait_for
 from tests.support.load import busy_cores
 
@@ -54,8 +54,7 @@ def pulses(n: int, tmp: Path, priority: int = 50) -> dict[str, list[float]]:
     procs = Procs(tmp)
     out: dict[str, list[float]] = {"board_ms": [], "pipette_ms": [], "pipette_vs_board_ms": []}
     try:
-        procs.rainbot("router", "--config", str(path), name="router")
-        wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+        procs.router(path, port)
         procs.rainbot("pipette", "--config", str(path), name="pipette")
         with Lab.connect(path) as lab:
             wait_for(lambda: "pipette" in lab.alive(), 30, "the pipette service")

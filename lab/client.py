@@ -25,9 +25,10 @@ from ..shared.bus import open_session
 from ..shared.clock import Clock
 from ..shared.config import BenchConfig, load_config
 from ..shared.errors import CommandTimeout, NotAlive, RainbotError, Refused, error_for
+from ..shared.identity import received
 from ..shared.keys import ALL_CELLS_ALIVE, ALL_CELLS_ESTOPS, Keys, check_name
 from ..shared.registry import is_actuator, service_info
-from ..shared.roles import VIEW_ONLY
+from ..shared.roles import may_call
 
 if TYPE_CHECKING:
     from ..services.gantry.client import GantryClient
@@ -45,6 +46,7 @@ class EStopResult:
     missing: set[str] = field(default_factory=set)  # alive, but no confirmation came
     down: dict[str, str] = field(default_factory=dict)  # declared actuators not running: what that means
     actuators: set[str] = field(default_factory=set)  # every service this e-stop had to latch
+    dropped: list[str] = field(default_factory=list)  # keys of replies that confirm nothing: not an ack, or forged
 
     @property
     def unconfirmed(self) -> set[str]:
@@ -129,9 +131,9 @@ class Lab:
     def call(self, service: str, verb: str, timeout: float = 30.0, **args: Any) -> dict[str, Any]:
         """Run `cmd/<verb>` on a service and wait for its outcome; raises the typed error it replies."""
         user = self.config.zenoh.user
-        if user in VIEW_ONLY:  # the router would drop it silently: say so now, and why
-            raise Refused(f"{service}/{verb}: the {user!r} role may read and e-stop, not command (log in as "
-                          "an operator)", code="role")
+        if not may_call(user, service, verb):  # the router would drop it silently: say so now, and why
+            raise Refused(f"{service}/{verb}: the {user!r} role may read, e-stop and pause, not command this (log "
+                          "in as an operator)", code="role")
         cmd = m.Command(args=args)
         replies = self.session.get(
             self.keys.cmd(service, verb), payload=m.encode(cmd), encoding=m.MSGPACK, timeout=timeout
@@ -158,20 +160,30 @@ class Lab:
                 out.add(self.keys.service_of(reply.ok.key_expr))
         return out
 
+    def _states(self, selector: str, timeout: float) -> dict[str, m.State]:
+        """The states that answered `selector`, each under the service its reply's key names (identity.py)."""
+        out: dict[str, m.State] = {}
+        for reply in self.session.get(selector, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None:
+                continue
+            try:
+                got = received(reply.ok.key_expr, reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
+            except RainbotError:
+                continue  # not a state: it says nothing of anyone
+            if got is not None and got[0].cell == self.config.cell:
+                out[got[0].service] = got[1]
+        return out
+
     def state(self, service: str, timeout: float = 1.0) -> m.State | None:
-        for reply in self.session.get(self.keys.state(service), timeout=timeout):
-            if reply.ok is not None:
-                return m.decode(reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
-        return None
+        return self._states(self.keys.state(service), timeout).get(service)
 
     def status(self) -> dict[str, m.State | None]:
         """Every live service with its current state (None if it did not answer)."""
         states: dict[str, m.State | None] = dict.fromkeys(sorted(self.alive()))
-        for reply in self.session.get(self.keys.all_states, timeout=1.0, target=zenoh.QueryTarget.ALL):
-            if reply.ok is not None:
-                st = m.decode(reply.ok.payload.to_bytes(), m.State, reply.ok.encoding)
-                if st.service in states:
-                    states[st.service] = st
+        for name, st in self._states(self.keys.all_states, 1.0).items():
+            if name in states:
+                states[name] = st
         return states
 
     def latched(self) -> list[str]:
@@ -223,13 +235,18 @@ class Lab:
         for reply in replies:
             if reply.ok is None:
                 continue
+            key = str(reply.ok.key_expr)
             try:
-                ack = m.decode(reply.ok.payload.to_bytes(), m.EStopAck, reply.ok.encoding)
+                got = received(key, reply.ok.payload.to_bytes(), m.EStopAck, reply.ok.encoding)
             except RainbotError:
-                continue  # not an ack: whoever sent it, it confirms nothing
-            res = results.setdefault(str(reply.ok.key_expr).split("/")[1], EStopResult())
-            res.acks[ack.service] = ack
-            res.latency_ms[ack.service] = (time.perf_counter() - t0) * 1000
+                got = None  # not an ack: whoever sent it, it confirms nothing
+            if got is None or key.split("/")[2] != "estop":
+                results.setdefault(key.split("/")[1], EStopResult()).dropped.append(key)
+                continue
+            who, ack = got
+            res = results.setdefault(who.cell, EStopResult())
+            res.acks[who.service] = ack
+            res.latency_ms[who.service] = (time.perf_counter() - t0) * 1000
         return results
 
     def _judge(self, res: EStopResult) -> None:

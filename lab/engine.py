@@ -33,6 +33,7 @@ from ..shared import messages as m
 from ..shared.config import BenchConfig
 from ..shared.deadman import LeaseHolder
 from ..shared.errors import BadInput, EStopped, RainbotError, Refused
+from ..shared.identity import received
 from ..shared.jsonlog import JsonLog, file_part
 from ..shared.service import Context, NoArgs, Service, command
 from .transfer import clear_cone
@@ -237,11 +238,14 @@ class Engine(Service):
         """A device's fault that stops runs (the camera: the carriage is not where the gantry says) pauses
         this one at the next unit boundary, saying why."""
         try:
-            ev = m.decode(sample.payload.to_bytes(), m.Event, str(sample.encoding))
+            got = received(sample.key_expr, sample.payload.to_bytes(), m.Event, str(sample.encoding))
         except RainbotError:
             return
+        if got is None:
+            return
+        who, ev = got
         if ev.kind == "fault" and ev.data.get("stops_run") is True and not self._pause_req.is_set():
-            self._pause_why = f"{ev.service}: {ev.data.get('message', 'a fault')}"
+            self._pause_why = f"{who.service}: {ev.data.get('message', 'a fault')}"
             self._pause_req.set()
             self.emit_doc({"kind": "say", "text": f"  pausing at the next step: {self._pause_why}"})
             self.ask_publish()

@@ -48,7 +48,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         url = start_twin(sup, lab, out / "twin")
         if url:
             print(f"  twin: open {url}", flush=True)
-        console = start_console(sup)
+        console = start_console(sup, lab)
         if console:
             print(f"  console: open {console}   (E-STOP, pause and abort from any browser)", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
@@ -107,7 +107,7 @@ def _fleet_demo(args: argparse.Namespace) -> int:
         url = start_twin(sup, lab, out / "twin", cells=cells)
         if url:
             print(f"  twin: open {url}   (an overview and a tab per cell)", flush=True)
-        console = start_console(sup, cells=cells)
+        console = start_console(sup, lab, cells=cells)
         if console:
             print(f"  console: open {console}   (a panel per cell; E-STOP stops every cell)", flush=True)
         fleet = FleetCampaign({b[1].config.cell: b[1] for b in benches}, _spec(args), out, log)

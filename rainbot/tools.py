@@ -189,6 +189,8 @@ def _print_estop(res, timeout: float, prefix: str) -> None:  # res: EStopResult
         print(f"{prefix + name:10s} NOT CONFIRMED: alive but no ack within {timeout:g} s")
     for name, meaning in sorted(res.down.items()):
         print(f"{prefix + name:10s} NOT CONFIRMED: {meaning}")
+    for key in sorted(set(res.dropped)):  # a security event: whoever sent it, it stopped nothing
+        print(f"{prefix}dropped a reply on {key}: not an ack of the service its key names (forged?)")
     if not res.acks and not res.missing and not res.down:
         print(f"{prefix}no service answered, and the bench config declares no actuator")
     if not res.ok:

@@ -266,13 +266,16 @@ def fleet_args(cells: list[str] | None) -> list[str]:
     return ["--cells", ",".join(cells)] if cells else []
 
 
-def start_console(sup: Supervisor, port: int = 0, cells: list[str] | None = None) -> str | None:
-    """The browser console on loopback (`cells`: a panel each); its URL, or None when aiohttp is not installed."""
+def start_console(sup: Supervisor, lab: Lab, port: int = 0, cells: list[str] | None = None) -> str | None:
+    """The browser console on loopback (`cells`: a panel each) and the operators' gate it logs operators in
+    through; the console's URL, or None when aiohttp is not installed."""
     import importlib.util
 
     if importlib.util.find_spec("aiohttp") is None:
         return None
     port = port or free_port()
+    # The gate first: it holds the operators' logins and runs what the console asks for them (services/gate).
+    sup.start("gate", ["gate", *fleet_args(cells)], ready=lambda: "gate" in lab.alive(), timeout=30)
     sup.start("console", ["console", "--port", str(port), *fleet_args(cells)],
               ready=port_open(f"tcp/127.0.0.1:{port}"), timeout=30)
     return f"http://127.0.0.1:{port}/"
@@ -408,7 +411,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
         with Lab.connect(cfg) as lab:
             url = None if args.no_twin or not args.sim else start_twin(sup, lab, config_path.parent / "twin")
-            console = None if args.no_console or not args.sim else start_console(sup)
+            console = None if args.no_console or not args.sim else start_console(sup, lab)
             sup.watch_health(lab)
             print(f"bench up (config {config_path}):", flush=True)
             for c in sup.children:
@@ -445,7 +448,7 @@ def _up_fleet(cfgs: list[BenchConfig], paths: list[Path], args: argparse.Namespa
             sup.watch_health(labs[-1])
         cells = [c.cell for c in cfgs]
         url = None if args.no_twin else start_twin(sups[0], labs[0], paths[0].parent.parent / "twin", cells=cells)
-        console = None if args.no_console else start_console(sups[0], cells=cells)
+        console = None if args.no_console else start_console(sups[0], labs[0], cells=cells)
         print(f"{len(cfgs)} benches up on one router:", flush=True)
         for cfg, path, sup in zip(cfgs, paths, sups, strict=True):
             print(f"  {cfg.cell}: {', '.join(c.name for c in sup.children)} (config {path})", flush=True)

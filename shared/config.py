@@ -182,6 +182,29 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# The Zenoh TLS settings that name files, and the router's users file: a config file's own credentials.
+TLS_FILES = ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
+             "listen_private_key")
+
+
+def _own_files(data: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """The credentials a file names relative to itself, made absolute: a role file (`secure init`) keeps its
+    own key and certificate beside it, wherever it is copied to (systemd's credentials folder), whatever
+    folder the bench config it includes is in."""
+    out = dict(data)
+    if isinstance(out.get("zenoh"), dict) and isinstance(out["zenoh"].get("tls"), dict):
+        tls = dict(out["zenoh"]["tls"])
+        for k in TLS_FILES:
+            if isinstance(tls.get(k), str) and not Path(tls[k]).expanduser().is_absolute():
+                tls[k] = str(folder / tls[k])
+        out["zenoh"] = {**out["zenoh"], "tls": tls}
+    router = out.get("router")
+    if isinstance(router, dict) and isinstance(router.get("users_file"), str) \
+            and not Path(router["users_file"]).expanduser().is_absolute():
+        out["router"] = {**router, "users_file": str(folder / router["users_file"])}
+    return out
+
+
 def load_config(path: str | Path | None) -> BenchConfig:
     """Read and validate a bench config; None gives the embedded loopback default. A file whose `include`
     names another bench config is that config with this file's tables laid over it (a role's credentials
@@ -189,14 +212,14 @@ def load_config(path: str | Path | None) -> BenchConfig:
     if path is None:
         return BenchConfig()
     p = Path(path).resolve()
-    data = read_toml(p)
+    data = _own_files(read_toml(p), p.parent)
     base_dir = p.parent
     if "include" in data:
         inc = data.pop("include")
         if not isinstance(inc, str):
             raise BadInput(f"{p}: include: must be the path of a bench config", field="include")
         q = (p.parent / inc).resolve()
-        included = read_toml(q)
+        included = _own_files(read_toml(q), q.parent)
         if "include" in included:
             raise BadInput(f"{p}: include: {q} includes another file; one level only", field="include")
         data, base_dir = _merge(included, data), q.parent

@@ -24,6 +24,7 @@ import zenoh
 
 from . import messages as m
 from .errors import RainbotError
+from .identity import received
 from .keys import Keys
 
 CHECK_PERIOD_S = 0.02  # how late after the ttl a trip may come (besides a scheduling delay)
@@ -86,10 +87,13 @@ class Deadman:
 
     def _on_lease(self, sample: zenoh.Sample) -> None:
         try:
-            lease = m.decode(sample.payload.to_bytes(), m.Lease, str(sample.encoding))
+            got = received(sample.key_expr, sample.payload.to_bytes(), m.Lease, str(sample.encoding))
         except RainbotError as exc:  # not a lease: ignored, and said once in the log
             log.warning("ignored a bad lease on %s: %s", sample.key_expr, exc)
             return
+        if got is None:  # a lease naming another holder than its key's: never lets go of anyone's
+            return
+        lease = got[1]
         with self._lock:
             if lease.held:
                 self._held[lease.holder] = _Held(lease, time.monotonic())

@@ -94,6 +94,7 @@ class Service:
     name: ClassVar[str] = "service"
     actuator: ClassVar[bool] = True
     min_state_hz: ClassVar[float] = 1.0
+    immediate_workers: ClassVar[int] = 2  # threads for the non-motion commands
 
     def __init__(self, config: BenchConfig) -> None:
         self.config = config
@@ -114,7 +115,7 @@ class Service:
         self._seq = 0
         self._pub_lock = threading.Lock()
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
-        self._immediate = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{self.name}-cmd")
+        self._immediate = ThreadPoolExecutor(max_workers=self.immediate_workers, thread_name_prefix=f"{self.name}-cmd")
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._reconnecting = False

@@ -96,6 +96,12 @@ class Procs:
     def rainbot(self, *args: str, name: str, **env_extra: str) -> subprocess.Popen:
         return self.start([sys.executable, "-m", "rainbot", *args], name, **env_extra)
 
+    def router(self, path: Path, port: int) -> subprocess.Popen:
+        """A loopback router on the bench config at `path` (listening on `port`), once it takes connections."""
+        p = self.rainbot("router", "--config", str(path), name="router")
+        wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+        return p
+
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 

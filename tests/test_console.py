@@ -12,7 +12,7 @@ import urllib.error
 import urllib.request
 
 import pytest
-from rainbot.services.console.auth import hash_password
+from rainbot.services.gate.passwords import hash_password
 from rainbot.shared.errors import EStopped, Refused
 
 from rainbot.up import free_port, port_open
@@ -46,16 +46,22 @@ def browser():
 
 
 def start_console(procs, router, name="console", *extra: str):
-    """The bench config given a [console] section (an operator, a free port); the gateway started on it."""
+    """The bench config given a [console] port and a [gate] operator; the operators' gate and the console
+    started on it (the gate once: a restarted console finds it still there)."""
     from rainbot.services.console.config import ConsoleConfig
+    from rainbot.services.gate.config import GateConfig
     from rainbot.shared.config import load_config
 
     path, _cfg = router
     cfg = load_config(path)
-    console = ConsoleConfig.of(cfg)
-    if not console.operators:
-        console.port, console.operators = free_port(), {"alice": hash_password(PASSWORD)}
-        cfg.save(path)
+    console, gate = ConsoleConfig.of(cfg), GateConfig.of(cfg)
+    if not gate.operators:
+        gate.operators = {"alice": hash_password(PASSWORD)}
+    if console.port == ConsoleConfig().port:
+        console.port = free_port()
+    cfg.save(path)
+    if not any(p.args[3] == "gate" and p.poll() is None for p in procs.procs):
+        procs.rainbot("gate", "-c", str(path), *extra, name="gate")
     procs.rainbot("console", "-c", str(path), *extra, name=name)
     wait_for(port_open(f"tcp/127.0.0.1:{console.port}"), 30, "the console")
     return f"http://127.0.0.1:{console.port}/"
@@ -268,7 +274,6 @@ def test_view_login_shows_only_the_stop_and_the_login_until_an_operator_logs_in(
     cfg = load_config(path)
     console = ConsoleConfig.of(cfg)
     console.port, console.view_login = free_port(), True
-    console.operators = {"alice": hash_password(PASSWORD)}
     cfg.save(path)
     url = start_console(procs, router)
     with pytest.raises(urllib.error.HTTPError, match="401"):

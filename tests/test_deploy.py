@@ -40,8 +40,8 @@ def _verify(tmp: Path, secured: bool = False) -> subprocess.CompletedProcess:
 @needs_tool("systemd-analyze", "systemd")
 def test_every_unit_verifies_and_a_broken_one_would_not(tmp_path):
     assert {"rainbot-router@bench.service", "rainbot-gantry@bench.service", "rainbot-pipette@bench.service",
-            "rainbot-sensor@bench.service", "rainbot-twin@bench.service", "rainbot-console@bench.service"} <= \
-        set(INSTANCES)
+            "rainbot-sensor@bench.service", "rainbot-twin@bench.service", "rainbot-console@bench.service",
+            "rainbot-gate@bench.service"} <= set(INSTANCES)
     for secured in (False, True):
         ok = _verify(tmp_path / f"units-{secured}", secured)
         assert ok.returncode == 0 and not ok.stdout.strip() and not ok.stderr.strip(), ok.stdout + ok.stderr
@@ -51,37 +51,76 @@ def test_every_unit_verifies_and_a_broken_one_would_not(tmp_path):
     assert "RestartSecs" in bad.stdout + bad.stderr  # the check above would have seen it
 
 
-def _environment(unit: Path, cell: str) -> dict[str, str]:
-    """The unit's Environment= settings, its secured drop-in's laid over them (as systemd does), %i expanded."""
-    env: dict[str, str] = {}
+def _unit_settings(unit: Path, key: str) -> list[str]:
+    """A setting's values in the unit and its secured drop-in, in the order systemd reads them, %i expanded."""
+    out = []
     for f in (unit, UNITS / "secured" / f"{unit.name}.d" / "20-secured.conf"):
-        for line in f.read_text().splitlines():
-            if line.startswith("Environment="):
-                key, value = line.removeprefix("Environment=").strip('"').split("=", 1)
-                env[key] = value.replace("%i", cell)
+        out += [line.split("=", 1)[1].replace("%i", "bench") for line in f.read_text().splitlines()
+                if line.startswith(f"{key}=")]
+    return out
+
+
+def unit_view(unit: Path, secure_dir: Path, credentials: Path) -> dict[str, str]:
+    """What a secured unit sees, as systemd would give it: each LoadCredential= file copied into its own
+    credentials folder (`credentials`, %d), and its environment with %d expanded."""
+    credentials.mkdir(parents=True)
+    for spec in _unit_settings(unit, "LoadCredential"):
+        name, source = spec.split(":", 1)
+        shutil.copy(source.replace("/etc/rainbot/bench.secure", str(secure_dir)), credentials / name)
+    env = {}
+    for value in _unit_settings(unit, "Environment"):
+        key, val = value.strip('"').split("=", 1)
+        env[key] = val.replace("%d", str(credentials))
     return env
 
 
 @needs_tool("openssl", "openssl")
-def test_the_secured_drop_ins_name_the_files_secure_init_writes_each_as_its_own_role(tmp_path):
+def test_each_secured_unit_sees_its_own_roles_file_alone_and_it_is_enough(tmp_path):
+    """Every role's secrets are in its one file (0600, root's), which systemd copies into that unit's private
+    credentials folder: no unit sees another role's file, the router's users or any key but its own, and
+    the CA's key is not among the bench's files at all."""
+    import stat
+    import tomllib
+
     from rainbot.shared.config import load_config
 
     (tmp_path / "bench.toml").write_text('cell = "bench"\nservices = []\n')
     sec = tmp_path / "bench.secure"  # /etc/rainbot/bench.secure on a host
-    made = subprocess.run([sys.executable, "-m", "rainbot", "secure", "init", str(sec), "-c",
+    made = subprocess.run([sys.executable, "-m", "rainbot", "secure", "init", str(sec), "--mtls", "-c",
                            str(tmp_path / "bench.toml")], capture_output=True, text=True, timeout=120)
     assert made.returncode == 0, made.stderr
+    assert not any(f.name.endswith(".key") for f in sec.iterdir())  # keys travel inside their one file
+    assert (tmp_path / "bench.secure-ca" / "ca.key").is_file() and "move it off this machine" in made.stdout
+    assert stat.S_IMODE(sec.stat().st_mode) == 0o700
+    for f in sec.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == (0o644 if f.suffix == ".crt" else 0o600), f.name
     units = sorted(UNITS.glob("rainbot-*@.service"))
-    assert len(units) == len(list((UNITS / "secured").iterdir())) == 6  # a drop-in for every unit
+    assert len(units) == len(list((UNITS / "secured").iterdir())) == 7  # a drop-in for every unit
+    secrets_of = {}
     for unit in units:
         role = unit.name.split("@")[0].removeprefix("rainbot-")
-        env = {k: v.replace("/etc/rainbot/bench.secure", str(sec)) for k, v in _environment(unit, "bench").items()}
+        view = tmp_path / "views" / role
+        env = unit_view(unit, sec, view)
+        seen = sorted(p.name for p in view.iterdir())
         if role == "router":
+            assert seen == ["router.toml", "users.txt"], seen
             flag, folder = env["RAINBOT_ROUTER"].split()
-            assert flag == "--secure" and (Path(folder) / "router.toml").is_file(), env
-            continue
-        assert "${RAINBOT_CONFIG}" in unit.read_text()
-        assert load_config(env["RAINBOT_CONFIG"]).zenoh.user == role, (unit.name, env)
+            cfg = load_config(Path(folder) / "router.toml")
+            assert flag == "--secure" and Path(cfg.router.users_file).parent == view  # its users, from its view
+        else:
+            assert seen == [f"as-{role}.toml"], seen
+            assert "${RAINBOT_CONFIG}" in unit.read_text()
+            cfg = load_config(env["RAINBOT_CONFIG"])
+            assert cfg.zenoh.user == role, (unit.name, env)
+            assert set(cfg.zenoh.tls) >= {"root_ca_certificate_base64", "connect_private_key_base64"}
+        secrets_of[role] = tomllib.loads((view / seen[0]).read_text())
+    keys = [v["zenoh"]["tls"].get("connect_private_key_base64") for r, v in secrets_of.items() if r != "router"]
+    assert len(set(keys)) == len(keys)  # each its own key
+    users = dict(line.split(":", 1) for line in (sec / "users.txt").read_text().split())
+    for role in secrets_of:  # each file holds its own password and nobody else's
+        if role != "router":
+            text = (tmp_path / "views" / role / f"as-{role}.toml").read_text()
+            assert [r for r, pw in users.items() if pw in text] == [role], role
 
 
 @pytest.mark.slow

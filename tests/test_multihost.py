@@ -5,14 +5,12 @@ the TLS router on "lab", the device services and the simulated bench on "pi", an
 from __future__ import annotations
 
 import json
-import os
 import time
 
 import pytest
 
 from .conftest import wait_for
-from .support.netns import Lan, connect, secured_bench, why_not
-from .test_runner import _toml
+from .support.netns import connect, lan_for, operator_run, secured_bench
 from .test_secure import REFUSED, role_variant
 
 pytestmark = pytest.mark.slow
@@ -23,10 +21,7 @@ DEVICES = ("gantry", "pipette")
 
 @pytest.fixture(scope="module")
 def lan(tmp_path_factory):
-    why = why_not()
-    if why:
-        (pytest.fail if os.environ.get("CI") else pytest.skip)(f"no network namespaces here: {why}")
-    net = Lan(tmp_path_factory.mktemp("lan"))
+    net = lan_for(tmp_path_factory, "lan")
     try:
         yield secured_bench(net, deadman_s=DEADMAN_S, devices=DEVICES, speed=10.0)
     finally:
@@ -35,7 +30,7 @@ def lan(tmp_path_factory):
 
 def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
     refused = lan.viewer.ask("call", service="gantry", verb="home")["error"]
-    assert refused["type"] == "Refused" and "may read and e-stop, not command" in refused["message"]
+    assert refused["type"] == "Refused" and "may read, e-stop and pause, not command" in refused["message"]
     assert lan.viewer.ask("raw_get", key="rainbot/bench/gantry/cmd/home")["ok_replies"] == 0  # sent anyway: dropped
     assert lan.viewer.ask("state", service="gantry")["state"]["data"]["homed_axes"] == ""  # nothing happened
     assert "error" not in lan.op.ask("call", service="gantry", verb="describe")  # an operator commands
@@ -69,12 +64,7 @@ def test_an_operators_estop_from_remote_latches_every_actuator_on_the_pi(lan):
 
 def test_a_cut_link_to_the_pi_mid_move_halts_and_latches_and_the_run_waits_for_the_operator(lan):
     op, net = lan.op, lan.net
-    proto = lan.tmp / "cut.toml"
-    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": 300}
-                            for k in (1, 2)], name="cut"))
-    log = lan.tmp / "cut.jsonl"
-    run = net.rainbot("lab", "run", str(proto), "-c", str(lan.sec / "as-operator.toml"), "--log", str(log),
-                      name="run")
+    run, log = operator_run(lan, "run", 300)
 
     def moving() -> bool:
         st = op.ask("state", service="gantry")["state"]

@@ -3,6 +3,7 @@ per role; the TLS router admits those users only, and nothing reaches it in plai
 
 from __future__ import annotations
 
+import base64
 import os
 import stat
 import subprocess
@@ -66,8 +67,9 @@ def test_the_tls_router_admits_its_users_only(procs, tmp_path):
     users = dict(line.split(":", 1) for line in (sec / "users.txt").read_text().split())
     assert set(users) >= {"gantry", "pipette", "sensor", "operator", "viewer", "console"}
     assert all(pw not in res.stdout + res.stderr for pw in users.values())  # passwords are never printed
-    for f in ("ca.key", "router.key", "users.txt", "as-operator.toml"):
+    for f in ("users.txt", "router.toml", "as-operator.toml"):
         assert stat.S_IMODE(os.stat(sec / f).st_mode) == 0o600, f
+    assert not (sec / "ca.key").exists() and stat.S_IMODE(os.stat(tmp_path / "sec-ca" / "ca.key").st_mode) == 0o600
     again = _svc("secure", "init", str(sec), "-c", str(bench))
     assert again.returncode == 2 and "never overwrites credentials" in again.stderr
     # A role's config is the bench's, with its own credentials: the deck and devices mean what they meant.
@@ -87,7 +89,7 @@ def test_the_tls_router_admits_its_users_only(procs, tmp_path):
 def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_path):
     from rainbot.lab import Lab
     from rainbot.services.bench.simconfig import sim_config
-    from rainbot.shared.errors import CommandTimeout, Refused
+    from rainbot.shared.errors import Refused
 
     bench = tmp_path / "bench.toml"
     sim_config(tmp_path / "run", router_port=free_port(), services=["gantry", "pipette"]).save(bench)
@@ -105,18 +107,23 @@ def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_p
             procs.rainbot(role, "--config", str(sec / f"as-{role}.toml"), name=role)
         wait_for(lambda: {"gantry", "pipette"} <= viewer.alive(), 30, "the devices, seen by a viewer")
         assert viewer.state("gantry").data["homed_axes"] == ""  # a viewer reads state
-        with pytest.raises(Refused, match="may read and e-stop, not command"):
+        with pytest.raises(Refused, match="may read, e-stop and pause, not command"):
             viewer.gantry.home()
         # Sent by hand anyway, the router drops it: the gantry never sees it.
         assert [r for r in viewer.session.get("rainbot/bench/gantry/cmd/home", timeout=1.0) if r.ok] == []
         assert op.call("gantry", "describe")["verbs"]  # an operator commands
-        with Lab.connect(sec / "as-console.toml") as gateway:  # the console acts for its logged-in operators
-            assert gateway.call("gantry", "describe")["verbs"] and gateway.state("pipette") is not None
+        with Lab.connect(sec / "as-console.toml") as gateway:  # the console reads; it commands through the gate
+            assert gateway.state("pipette") is not None
+            with pytest.raises(Refused, match="role"):
+                gateway.call("gantry", "describe")
+            assert [r for r in gateway.session.get("rainbot/bench/gantry/cmd/describe", timeout=1.0) if r.ok] == []
         seen: list[str] = []
         op.subscribe("rainbot/bench/pipette/state", lambda k, d: seen.append(d.get("service")))
         device.session.put("rainbot/bench/pipette/state", b'{"service": "forged"}')  # a device as another
-        with pytest.raises((CommandTimeout, NotAlive)):  # nor does a device command another (or even see it)
+        with pytest.raises(Refused, match="role"):  # nor does a device command another: refused at once ...
             device.call("pipette", "describe", timeout=1.0)
+        # ... and sent by hand, dropped by the router
+        assert [r for r in device.session.get("rainbot/bench/pipette/cmd/describe", timeout=1.0) if r.ok] == []
         res = viewer.estop()  # a stop never waits for a privilege
         assert res.ok and set(op.latched()) == {"gantry", "pipette"}, res
         wait_for(lambda: "pipette" in seen, 5, "the pipette's own states")  # the subscriber does hear states
@@ -136,20 +143,22 @@ def test_mutual_tls_asks_each_role_for_its_certificate_and_its_password(procs, t
     sec = tmp_path / "sec"
     res = _svc("secure", "init", str(sec), "-c", str(bench), "--listen", f"tls/127.0.0.1:{port}", "--mtls")
     assert res.returncode == 0, res.stderr
-    subject = subprocess.run(["openssl", "x509", "-in", str(sec / "viewer.crt"), "-noout", "-subject"],
+    viewer_tls = tomllib.loads((sec / "as-viewer.toml").read_text())["zenoh"]["tls"]
+    (tmp_path / "viewer.crt").write_bytes(base64.b64decode(viewer_tls["connect_certificate_base64"]))
+    subject = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "viewer.crt"), "-noout", "-subject"],
                              capture_output=True, text=True, check=True).stdout
     assert "CN = viewer" in subject or "CN=viewer" in subject, subject
-    assert stat.S_IMODE(os.stat(sec / "viewer.key").st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(sec / "as-viewer.toml").st_mode) == 0o600  # its key inside, the file 0600
     procs.rainbot("router", "--secure", str(sec), name="router")
     wait_for(port_open(f"tcp/127.0.0.1:{port}"), 15, "the mTLS router")
 
     def variant(name: str, cert_of: str | None) -> Path:
         def change(z: dict) -> None:
             if cert_of is None:
-                del z["tls"]["connect_certificate"], z["tls"]["connect_private_key"]
+                del z["tls"]["connect_certificate_base64"], z["tls"]["connect_private_key_base64"]
             else:
-                z["tls"].update(connect_certificate=str(sec / f"{cert_of}.crt"),
-                                connect_private_key=str(sec / f"{cert_of}.key"))
+                other = tomllib.loads((sec / f"as-{cert_of}.toml").read_text())["zenoh"]["tls"]
+                z["tls"].update({k: other[k] for k in ("connect_certificate_base64", "connect_private_key_base64")})
 
         return role_variant(sec, "operator", name, change)
 

@@ -11,10 +11,13 @@ kernel receive stamps make the plunger's travel independent of when the simulato
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 from .clock import Clock
 from .datagram_device import DatagramDevice
+
+log = logging.getLogger("rainbot.bench")
 
 BUSY_S = 0.005  # the board's time to handle one frame
 
@@ -33,6 +36,7 @@ class LcusSim:
         self.frames: list[bytes] = []  # every frame the board acted on, for tests
         self._buf = b""
         self._busy_until = -1.0
+        self._last_at = -1.0
         self.link = DatagramDevice(self._on_bytes, port, name="relay")
         self.port = self.link.port
         self.endpoint = self.link.endpoint  # what the driver opens: udp://127.0.0.1:<port>
@@ -59,7 +63,13 @@ class LcusSim:
                 continue
             if at < self._busy_until:
                 self.dropped += 1
+                log.warning("relay board: a frame for channel %d came %.1f ms (device) after the last, while the "
+                            "board was still busy (%g ms): dropped, as the board drops it", ch,
+                            (at - self._busy_until + self.busy_s) * 1000, self.busy_s * 1000)
                 continue
+            if at < self._last_at:
+                log.warning("relay board: a frame stamped %.4f s, before the last one's %.4f s", at, self._last_at)
+            self._last_at = at
             self._busy_until = at + self.busy_s
             self.frames.append(bytes(frame))
             self.state[ch] = bool(op) or ch in self.stuck

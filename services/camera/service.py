@@ -25,6 +25,7 @@ from pydantic import Field
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import DeviceError, RainbotError
+from ...shared.identity import received
 from ...shared.service import Context, Service, command
 from .config import CameraConfig
 from .geometry import Detector, centre, locate, solve
@@ -93,7 +94,10 @@ class CameraService(Service):
     # ----------------------------------------------------------------- the gantry's side
     def _on_gantry(self, sample: zenoh.Sample) -> None:
         try:
-            st = m.decode(sample.payload.to_bytes(), m.State, str(sample.encoding))
+            got = received(sample.key_expr, sample.payload.to_bytes(), m.State, str(sample.encoding))
+            if got is None:
+                return  # forged: the last good state stands
+            st = got[1]
             pos = tuple(float(v) for v in st.data["position"][:3])
             moving = bool(st.data.get("moving"))
         except (RainbotError, KeyError, TypeError, ValueError):

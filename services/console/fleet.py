@@ -11,6 +11,7 @@ import zenoh
 
 from ...shared import messages as m
 from ...shared.errors import RainbotError
+from ...shared.identity import Sender, received
 from ...shared.keys import ALL_CELLS_ALIVE, PREFIX
 from ...shared.registry import is_actuator
 
@@ -57,13 +58,13 @@ class FleetView:
     def _service(self, entry: dict[str, Any], name: str) -> dict[str, Any]:
         return entry["services"].setdefault(name, {"name": name, "alive": False, "actuator": is_actuator(name)})
 
-    def _decoded(self, sample: zenoh.Sample, kind: type[m.Message]) -> tuple[str, Any] | None:
-        """A watched cell's sample as its message, or None (another cell's, or not a valid message)."""
-        cell = self._cell(str(sample.key_expr))
-        if cell is None:
+    def _decoded(self, sample: zenoh.Sample, kind: type[m.Message]) -> tuple[Sender, Any] | None:
+        """A watched cell's sample as its sender's message (the sender named by its key: shared/identity.py),
+        or None (another cell's, not a valid message, or forged)."""
+        if self._cell(str(sample.key_expr)) is None:
             return None
         try:
-            return cell, m.decode(sample.payload.to_bytes(), kind, str(sample.encoding))
+            return received(sample.key_expr, sample.payload.to_bytes(), kind, str(sample.encoding))
         except RainbotError:
             return None
 
@@ -71,26 +72,26 @@ class FleetView:
         got = self._decoded(sample, m.State)
         if got is None:
             return
-        cell, st = got
-        keep = {"state", "step", "steps", "progress", "plan", "message"} if st.service == "run" else set()
+        who, st = got
+        keep = {"state", "step", "steps", "progress", "plan", "message"} if who.service == "run" else set()
 
         def apply(entry: dict[str, Any]) -> None:
-            self._service(entry, st.service).update(
+            self._service(entry, who.service).update(
                 alive=True, estopped=st.estopped, busy=st.busy, fault=st.fault, latched_why=st.latched_why,
                 data={k: v for k, v in st.data.items() if k in keep})
-        self._update(cell, apply)
+        self._update(who.cell, apply)
 
     def _on_observation(self, sample: zenoh.Sample) -> None:
         got = self._decoded(sample, m.Observation)
         if got is None:
             return
-        cell, ob = got
+        who, ob = got
 
         def apply(entry: dict[str, Any]) -> None:
             entry["trials"] += 1
             entry["best"] = ob.value if entry["best"] is None else min(entry["best"], ob.value)
             entry["last"] = {"trial": ob.trial, "candidate": ob.candidate, "value": ob.value}
-        self._update(cell, apply)
+        self._update(who.cell, apply)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")

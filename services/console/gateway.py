@@ -7,6 +7,7 @@ same bus verbs the CLI sends. The e-stop has executors of its own, so it never w
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import ssl
 import threading
@@ -23,17 +24,20 @@ from ...lab import Lab
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, RainbotError, Refused, from_validation
+from ...shared.identity import M, received
 from ...shared.keys import NAME_PATTERN
 from ...shared.registry import is_actuator
 from ...shared.service import Service
 from ..ceid.cli import parse_candidate
 from .auth import COOKIE, Session, Sessions
 from .config import ConsoleConfig
+from .edge import Edge
 from .fleet import FleetView
 
 OBSERVATIONS_KEPT = 500
 HEARTBEAT_S = 1.0
 LIVE_RUN = ("starting", "running", "paused", "waiting", "resuming")
+UNSHOWN = ("user", "source")  # an event's fields the page never shows: operators are named to nobody there
 
 
 # ----------------------------------------------------------------- what a page may send
@@ -75,11 +79,6 @@ ACTIONS: dict[str, tuple[str, type[m.Args]]] = {
 }
 
 
-def _own_origin(request: web.Request) -> str:
-    """The origin the page was served from, as a browser names it in Origin."""
-    return f"{request.scheme}://{request.host}"
-
-
 class ConsoleService(Service):
     name = "console"
     actuator = False
@@ -92,7 +91,7 @@ class ConsoleService(Service):
         self.fleet = FleetView(cells, self._push) if cells is not None else None
         cc = ConsoleConfig.of(config)
         self.cc = cc.model_copy(update={k: v for k, v in (("bind", bind), ("port", port)) if v is not None})
-        self.sessions = Sessions(self.cc.operators)
+        self.sessions = Sessions()
         self.snapshot: dict[str, Any] = {"services": {}, "observations": [], "estop": None, "cell": config.cell}
         self._snap_lock = threading.Lock()
         self._estop_pool = ThreadPoolExecutor(2, thread_name_prefix="console-estop")
@@ -103,9 +102,10 @@ class ConsoleService(Service):
         self._ready = threading.Event()
         self._startup_error: BaseException | None = None
         self.lab: Lab | None = None
-        tls = self.cc.tls_cert and self.cc.tls_key
+        tls = bool(self.cc.tls_cert and self.cc.tls_key)
         host = "127.0.0.1" if self.cc.bind in ("0.0.0.0", "::") else self.cc.bind
         self.url = f"{'https' if tls else 'http'}://{host}:{self.cc.port}/"
+        self.edge = Edge(self.url, self.cc.public_urls, tls)
 
     # ----------------------------------------------------------------- lifecycle
     def open(self) -> None:
@@ -138,7 +138,7 @@ class ConsoleService(Service):
         self._cmd_pool.shutdown(wait=False, cancel_futures=True)
 
     def state_data(self) -> dict[str, Any]:
-        return {"url": self.url, "pages": len(self._clients), "operators": sorted(self.cc.operators)}
+        return {"url": self.url, "pages": len(self._clients)}
 
     # ----------------------------------------------------------------- the bus side (Zenoh threads)
     def _set_service(self, name: str, alive: bool | None = None, state: m.State | None = None,
@@ -158,19 +158,27 @@ class ConsoleService(Service):
         self._push({"type": "service", "value": value, "because": because})
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        try:
-            st = m.decode(sample.payload.to_bytes(), m.State, str(sample.encoding))
-        except RainbotError:
-            return
-        self._set_service(st.service, state=st)
+        got = self._received(sample, m.State)
+        if got is not None:
+            self._set_service(got[0], state=got[1])
 
     def _on_event(self, sample: zenoh.Sample) -> None:
+        got = self._received(sample, m.Event)
+        if got is not None:
+            name, ev = got
+            shown = {k: v for k, v in ev.data.items() if k not in UNSHOWN}  # who did it: the bus's, not the page's
+            self._set_service(name, event={"kind": ev.kind, "op": ev.op, "ts": ev.ts,
+                                           "data": json.dumps(shown, default=str)[:200]})
+
+    def _received(self, sample: zenoh.Sample, model: type[M]) -> tuple[str, M] | None:
+        """A sample of this cell as its sender's message, the sender named by its key (shared/identity.py)."""
         try:
-            ev = m.decode(sample.payload.to_bytes(), m.Event, str(sample.encoding))
+            got = received(sample.key_expr, sample.payload.to_bytes(), model, str(sample.encoding))
         except RainbotError:
-            return
-        self._set_service(ev.service, event={"kind": ev.kind, "op": ev.op, "ts": ev.ts,
-                                             "data": json.dumps(ev.data, default=str)[:200]})
+            return None
+        if got is None or got[0].cell != self.config.cell:
+            return None
+        return got[0].service, got[1]
 
     def _on_observation(self, sample: zenoh.Sample) -> None:
         try:
@@ -244,26 +252,40 @@ class ConsoleService(Service):
         if run and run.get("alive") and (run.get("data") or {}).get("state") in LIVE_RUN:
             raise Refused("a run is live: pause or abort it before moving by hand", code="run_live")
 
-    def _act(self, kind: str, args: Any) -> dict[str, Any]:
+    def _act(self, kind: str, args: Any, session: Session) -> dict[str, Any]:
         lab = self.lab
         assert lab is not None
         if kind == "estop":
             return self._estop()
-        if kind in ("reset", "run", "pause") and args.cell:
-            lab = lab.for_cell(args.cell)
+        if kind == "pause":  # a stop: anyone may, with the console's own credential
+            return (lab.for_cell(args.cell) if args.cell else lab).call("run", "pause", timeout=10)
         if kind == "reset":
-            return lab.reset(args.service)
-        if kind in ("run", "pause"):
-            return lab.call("run", "pause" if kind == "pause" else args.verb, timeout=10)
+            return self._operator(session, args.service, "reset", cell=args.cell, timeout=60)
+        if kind == "run":
+            return self._operator(session, "run", args.verb, cell=args.cell, timeout=10)
         if kind in ("approve", "reject"):
-            return lab.call("ceid", kind, version=args.version, timeout=10)
+            return self._operator(session, "ceid", kind, version=args.version)
         if kind == "edit":
-            return lab.call("ceid", "edit", version=args.version, index=args.index,
-                            candidate=parse_candidate(args.candidate), timeout=10)
+            return self._operator(session, "ceid", "edit", version=args.version, index=args.index,
+                                  candidate=parse_candidate(args.candidate))
         self._idle()
         if kind == "home":
-            return lab.gantry.home()
-        return lab.call("gantry", "to_well", labware=args.labware, well=args.well, where="above", timeout=120)
+            return self._operator(session, "gantry", "home", timeout=120)
+        return self._operator(session, "gantry", "to_well", labware=args.labware, well=args.well, where="above",
+                              timeout=120)
+
+    def _operator(self, session: Session, service: str, verb: str, cell: str | None = None, timeout: float = 10,
+                  **args: Any) -> dict[str, Any]:
+        """An operator's verb, asked of the gate with the operator's session there (services/gate): the
+        console's own credential may not command anything itself."""
+        assert self.lab is not None
+        try:
+            return self.lab.call("gate", "act", timeout=timeout + 5, token=session.gate_token, cell=cell,
+                                 what=f"{service}/{verb}", args=args, timeout_s=timeout)
+        except Refused as exc:
+            if exc.code == "not_logged_in":  # the gate ended it: so does the page
+                self.sessions.logout(session)
+            raise
 
     async def _dispatch(self, session: Session, raw: str) -> dict[str, Any]:
         """One message from a page: validated, allowed, then done; every outcome is a reply, never a drop."""
@@ -280,7 +302,7 @@ class ConsoleService(Service):
         if kind not in ACTIONS:
             raise BadInput(f"type: unknown message type {kind!r} (one of {', '.join(sorted(ACTIONS))})", field="type")
         role, model = ACTIONS[kind]
-        if role == "operator" and session.role != "operator":
+        if role == "operator" and (session.role != "operator" or self.sessions.find(session.token) is not session):
             raise Refused(f"{kind}: needs an operator login", code="not_operator")
         try:
             args = model.model_validate({k: v for k, v in msg.items() if k not in ("type", "id")})
@@ -290,7 +312,7 @@ class ConsoleService(Service):
         pool = self._estop_pool if kind == "estop" else self._cmd_pool
         ok, error = True, None
         try:
-            return await self.loop.run_in_executor(pool, self._act, kind, args)
+            return await self.loop.run_in_executor(pool, self._act, kind, args, session)
         except RainbotError as exc:
             ok, error = False, exc.message
             raise
@@ -303,7 +325,7 @@ class ConsoleService(Service):
         try:
             self.loop = asyncio.new_event_loop()
             asyncio.set_event_loop(self.loop)
-            app = web.Application(client_max_size=64 * 1024)
+            app = web.Application(client_max_size=64 * 1024, middlewares=[self._guard])
             app.add_routes([web.get("/", self._page), web.get("/ws", self._ws), web.post("/login", self._login),
                             web.post("/logout", self._logout), web.post("/api/estop", self._post_estop),
                             web.get("/api/state", self._state), web.get("/static/{name}", self._static)])
@@ -324,6 +346,21 @@ class ConsoleService(Service):
         self.loop.run_forever()
         self.loop.run_until_complete(runner.cleanup())
 
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        """Every request: its Host one this console is opened at (edge.py), and the headers every answer carries."""
+        if not self.edge.host_ok(request.headers.get("Host")):
+            return web.Response(status=421, text="this console answers only at its own addresses "
+                                "([console] public_urls)", headers=self.edge.headers())
+        try:
+            resp = await handler(request)
+        except web.HTTPException as exc:
+            exc.headers.update(self.edge.headers())
+            raise
+        if not resp.prepared:  # a WebSocket's answer went out with its upgrade
+            resp.headers.update(self.edge.headers())
+        return resp
+
     async def _heartbeat(self) -> None:
         while True:
             self._broadcast(json.dumps({"type": "hb", "t": time.time()}))
@@ -336,16 +373,21 @@ class ConsoleService(Service):
         resp.set_cookie(COOKIE, s.token, httponly=True, samesite="Strict", secure=bool(self.cc.tls_cert))
         return resp
 
+    def _browser_origin_ok(self, request: web.Request) -> bool:
+        """No Origin (a client that is not a browser), or one of the console's own."""
+        origin = request.headers.get("Origin")
+        return origin is None or self.edge.origin_ok(origin)
+
     async def _page(self, request: web.Request) -> web.StreamResponse:
         s = self._session(request)
         mode = "login" if self.cc.view_login and s.role != "operator" else "console"
         html = (resources.files(__package__) / "static" / "index.html").read_text()
         for key, value in (("csrf", s.csrf), ("role", s.role), ("user", s.user or ""), ("mode", mode)):
             html = html.replace("{{" + key + "}}", value)
-        resp = web.Response(text=html, content_type="text/html",
-                            headers={"Cache-Control": "no-store", "X-Frame-Options": "DENY",
-                                     "Content-Security-Policy": "default-src 'self'; connect-src 'self' ws: wss:; "
-                                     "frame-src *; img-src 'self' data:; style-src 'self'"})
+        with self._snap_lock:
+            twin = self.snapshot["services"].get("twin") or {}
+        url = (twin.get("data") or {}).get("url") if twin.get("alive") else None
+        resp = web.Response(text=html, content_type="text/html", headers=self.edge.page_headers(url))
         return self._with_cookie(resp, s)
 
     async def _static(self, request: web.Request) -> web.StreamResponse:
@@ -355,35 +397,51 @@ class ConsoleService(Service):
         body = (resources.files(__package__) / "static" / name).read_bytes()
         return web.Response(body=body, content_type="text/javascript" if name.endswith(".js") else "text/css")
 
-    async def _login(self, request: web.Request) -> web.StreamResponse:
-        s = self._session(request)
-        form = await request.post()
+    def _form_checked(self, s: Session, request: web.Request, form: Any) -> None:
+        if not self._browser_origin_ok(request):
+            raise web.HTTPForbidden(text="a form from another site is refused")
         if not s.csrf_ok(form.get("csrf")):
             raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
-        user, password = str(form.get("user", "")), str(form.get("password", ""))
-        assert self.loop is not None
-        fresh = await self.loop.run_in_executor(self._cmd_pool, self.sessions.login, s, user, password)
-        self.emit("operator", {"user": user, "action": "login", "ok": fresh is not None,
-                               "error": None if fresh else "refused"})
-        if fresh is None:
-            raise web.HTTPSeeOther("/?login=failed")
+
+    async def _login(self, request: web.Request) -> web.StreamResponse:
+        """The operator's name and password go to the gate (services/gate), which checks and throttles."""
+        s = self._session(request)
+        form = await request.post()
+        self._form_checked(s, request, form)
+        user, password = str(form.get("user", ""))[:32], str(form.get("password", ""))[:256]
+        assert self.loop is not None and self.lab is not None
+        try:
+            got = await self.loop.run_in_executor(self._cmd_pool, lambda: self.lab.call(
+                "gate", "login", timeout=10, user=user or "?", password=password or "?", source=request.remote or ""))
+        except RainbotError as exc:
+            why = "throttled" if exc.code == "throttled" else "failed" if exc.code == "login_refused" else "gate"
+            self.emit("operator", {"user": user, "action": "login", "ok": False, "error": exc.message})
+            raise web.HTTPSeeOther(f"/?login={why}") from None
+        fresh = self.sessions.logged_in(s, got["user"], got["token"], got["session_s"], got["idle_s"])
+        self.emit("operator", {"user": got["user"], "action": "login", "ok": True, "error": None})
         raise self._with_cookie(web.HTTPSeeOther("/"), fresh)  # type: ignore[misc]
 
     async def _logout(self, request: web.Request) -> web.StreamResponse:
         s = self._session(request)
         form = await request.post()
-        if not s.csrf_ok(form.get("csrf")):
-            raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
+        self._form_checked(s, request, form)
+        token = s.gate_token
         self.sessions.logout(s)
+        if token and self.lab is not None and self.loop is not None:
+            lab = self.lab
+            with contextlib.suppress(RainbotError):
+                await self.loop.run_in_executor(self._cmd_pool, lambda: lab.call("gate", "logout", timeout=5,
+                                                                                  token=token))
         raise web.HTTPSeeOther("/")
 
     async def _post_estop(self, request: web.Request) -> web.StreamResponse:
-        """The page's fallback when its WebSocket is down. A stop must not be refused for a token a restarted
-        gateway forgot: the page's own origin (which browsers send and other sites cannot forge) also passes."""
+        """The page's fallback when its WebSocket is down. A stop is not refused for a token a restarted
+        gateway forgot: a browser's Origin naming this console (other sites cannot forge it) passes too. A
+        request with neither (another site's page, a script) is refused: a stop is also a way to stop
+        someone's experiment. No login is ever asked."""
         s = self.sessions.get_or_new(request.cookies.get(COOKIE))
-        same_origin = request.headers.get("Origin") == _own_origin(request)
-        if not (same_origin or s.csrf_ok(request.headers.get("X-CSRF-Token"))):
-            raise web.HTTPForbidden(text="missing or wrong CSRF token: reload the page")
+        if not (self.edge.origin_ok(request.headers.get("Origin")) or s.csrf_ok(request.headers.get("X-CSRF-Token"))):
+            raise web.HTTPForbidden(text="an e-stop POST needs this console's page (its origin or CSRF token)")
         return web.json_response({"ok": True, "result": await self._dispatch(s, '{"type": "estop"}')})
 
     async def _state(self, request: web.Request) -> web.StreamResponse:
@@ -398,8 +456,8 @@ class ConsoleService(Service):
         return {**self.snapshot, "fleet": self.fleet.snapshot() if self.fleet else None}
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
-        # A browser names the page's origin; it must be this one (clients without a browser send none).
-        if request.headers.get("Origin", _own_origin(request)) != _own_origin(request):
+        # A browser names the page's origin; it must be one of this console's (clients without a browser send none).
+        if not self._browser_origin_ok(request):
             raise web.HTTPForbidden(text="WebSocket from another origin refused")
         s = self.sessions.get_or_new(request.cookies.get(COOKIE)) if request.cookies.get(COOKIE) else None
         if s is None or (self.cc.view_login and s.role != "operator"):

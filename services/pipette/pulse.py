@@ -33,7 +33,8 @@ from .relay import RelayBoard
 
 log = logging.getLogger("rainbot.pipette")
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
+# MCL_ONFAULT: pages are locked as they are first touched, so a thread's unused stack is not made resident.
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 CPU_LATENCY = "/dev/cpu_dma_latency"  # PM QoS: while a request is open, no CPU enters a slower idle state
 
 
@@ -78,7 +79,8 @@ def realtime(priority: int) -> list[str]:
         said.append(f"memory not locked (RLIMIT_MEMLOCK {soft} bytes; the unit's LimitMEMLOCK=infinity permits it)")
     else:
         libc = ctypes.CDLL(None, use_errno=True)
-        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        every = _MCL_CURRENT | _MCL_FUTURE
+        if libc.mlockall(every | _MCL_ONFAULT) == 0 or libc.mlockall(every) == 0:  # ONFAULT: Linux >= 4.4
             said.append("memory locked")
         else:
             said.append(f"memory not locked ({os.strerror(ctypes.get_errno())})")

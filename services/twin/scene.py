@@ -21,6 +21,7 @@ import rerun.blueprint as rrb
 from ...shared.clock import Clock
 from ...shared.deck import Deck, DeckSpec, LabwareSpec
 from ...shared.errors import RainbotError
+from ...shared.identity import FORGERIES
 
 TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
@@ -344,6 +345,10 @@ class Scene:
         if len(parts) < 2 or not isinstance(data, dict):
             return self._unknown(key, data)
         service, kind = parts[0], "/".join(parts[1:])
+        named = data.get("service")
+        if isinstance(named, str) and named != service:  # the key is the sender (shared/identity.py)
+            FORGERIES.note(key, named, kind)
+            return True
         try:
             self._draw(service, kind, data, t_ns / 1e9)
             return True
@@ -363,7 +368,7 @@ class Scene:
             if d["kind"] == "actuation":
                 self._actuation(d["data"], int(t_s * 1e9))
             level = {"estop": "ERROR", "fault": "WARN", "not_a_query": "WARN"}.get(d["kind"], "INFO")
-            self._event(d["service"], d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
+            self._event(service, d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
                         level)
         elif service == "gantry" and kind == "gcode":
             self.rec.log("gcode", rr.TextLog(f"{d['dir']} {d['line']}"))

@@ -131,6 +131,17 @@ class Lan:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
 
 
+def lan_for(tmp_path_factory: Any, name: str) -> Lan:
+    """A LAN of the three hosts for a test module: skipped with the reason where namespaces cannot be made,
+    failed under CI (which runs as root)."""
+    import pytest
+
+    why = why_not()
+    if why:
+        (pytest.fail if os.environ.get("CI") else pytest.skip)(f"no network namespaces here: {why}")
+    return Lan(tmp_path_factory.mktemp(name))
+
+
 def connect(net: Lan, host: str, config: Path, name: str, attempts: int = 30) -> Client:
     """A client on `host`, retried while the router starts."""
     for _ in range(attempts):
@@ -141,13 +152,24 @@ def connect(net: Lan, host: str, config: Path, name: str, attempts: int = 30) ->
     raise RuntimeError(f"{name} could not connect: {client.ready}")
 
 
-def secured_bench(net: Lan, *, deadman_s: float, devices: tuple[str, ...], speed: float) -> SimpleNamespace:
+CONSOLE_PORT = 8443
+
+
+def secured_bench(net: Lan, *, deadman_s: float, devices: tuple[str, ...], speed: float,
+                  gate: dict[str, Any] | None = None) -> SimpleNamespace:
     """`secure init` for the LAN, the TLS router on "lab", the simulator and `devices` on "pi" (each as its
-    own role), an operator and a viewer on "remote"."""
+    own role), an operator and a viewer on "remote". `gate`: also the operators' gate (these [gate]
+    settings in its own role file) and the console on "lab", serving the LAN."""
+    import tomllib
+
+    import tomli_w
     from rainbot.services.bench.simconfig import sim_config
 
     cfg = sim_config(net.tmp / "run", speed=speed, services=list(devices))
     cfg.zenoh.deadman_s = deadman_s
+    if gate is not None:
+        console = cfg.section("console")
+        console.bind, console.port = net.addr("lab"), CONSOLE_PORT
     cfg.save(net.tmp / "bench.toml")
     sec = net.tmp / "sec"
     made = subprocess.run([sys.executable, "-m", "rainbot", "secure", "init", str(sec),
@@ -158,13 +180,37 @@ def secured_bench(net: Lan, *, deadman_s: float, devices: tuple[str, ...], speed
         raise RuntimeError(f"secure init failed: {made.stderr}")
     net.rainbot("lab", "router", "--secure", str(sec), name="router")
     op = connect(net, "remote", sec / "as-operator.toml", "operator")
-    net.rainbot("pi", "bench", "--config", str(sec / "as-bench.toml"), name="bench")
+    procs = {"bench": net.rainbot("pi", "bench", "--config", str(sec / "as-bench.toml"), name="bench")}
     wait_for(lambda: "bench" in op.ask("alive")["alive"], 30, "the simulator on pi")
     for role in devices:
-        net.rainbot("pi", role, "--config", str(sec / f"as-{role}.toml"), name=role)
+        procs[role] = net.rainbot("pi", role, "--config", str(sec / f"as-{role}.toml"), name=role)
     wait_for(lambda: set(devices) <= set(op.ask("alive")["alive"]), 30, "the devices on pi")
+    url = None
+    if gate is not None:
+        role_file = sec / "as-gate.toml"
+        data = tomllib.loads(role_file.read_text())
+        data["gate"] = gate
+        role_file.write_text(tomli_w.dumps(data))
+        procs["gate"] = net.rainbot("lab", "gate", "--config", str(role_file), name="gate")
+        wait_for(lambda: "gate" in op.ask("alive")["alive"], 30, "the gate on lab")
+        procs["console"] = net.rainbot("lab", "console", "--config", str(sec / "as-console.toml"), name="console")
+        wait_for(lambda: "console" in op.ask("alive")["alive"], 30, "the console on lab")
+        url = f"http://{net.addr('lab')}:{CONSOLE_PORT}/"
     viewer = connect(net, "remote", sec / "as-viewer.toml", "viewer")
-    return SimpleNamespace(net=net, sec=sec, op=op, viewer=viewer, tmp=net.tmp)
+    return SimpleNamespace(net=net, sec=sec, op=op, viewer=viewer, tmp=net.tmp, procs=procs, console=url)
+
+
+def operator_run(b: SimpleNamespace, name: str, volume_ul: float) -> tuple[subprocess.Popen, Path]:
+    """A protocol of two transfers of red (plate A1, A2), run on "lab" as the operator; the run and its log."""
+    from ..test_runner import _toml
+
+    proto = b.tmp / f"{name}.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": volume_ul}
+                            for k in (1, 2)], name=name))
+    log = b.tmp / f"{name}.jsonl"
+    run = b.net.rainbot("lab", "run", str(proto), "-c", str(b.sec / "as-operator.toml"), "--log", str(log),
+                        name=name)
+    return run, log
 
 
 class Client:

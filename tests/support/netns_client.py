@@ -8,10 +8,13 @@ answer line per request line {"action": ..., ...}; an error of ours comes back a
 
 from __future__ import annotations
 
+import http.cookiejar
 import json
 import os
 import sys
 import time
+import urllib.error
+import urllib.request
 from typing import Any
 
 from rainbot.lab import Lab
@@ -19,6 +22,8 @@ from rainbot.shared.deadman import LeaseHolder
 from rainbot.shared.errors import RainbotError
 
 from ..conftest import in_background
+
+BROWSER = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
 
 
 def _error(exc: BaseException) -> dict[str, Any]:
@@ -44,6 +49,9 @@ def answer(lab: Lab, req: dict[str, Any], seen: dict[str, list], held: dict[str,
         return {"ok": res.ok, "latched": sorted(n for n, a in res.acks.items() if a.latched),
                 "latency_ms": res.latency_ms, "call_ms": (time.perf_counter() - t0) * 1000,
                 "missing": sorted(res.missing), "unconfirmed": sorted(res.unconfirmed)}
+    if act == "estop_all_cells":
+        return {"cells": {c: sorted(n for n, a in r.acks.items() if a.latched)
+                          for c, r in lab.estop_all_cells(timeout=req.get("timeout", 1.0)).items()}}
     if act == "raw_get":  # a query as any Zenoh client could send it, past our client's own checks
         replies = lab.session.get(req["key"], payload=req.get("payload", "").encode(), timeout=req.get("timeout", 1.0))
         return {"ok_replies": sum(1 for r in replies if r.ok is not None)}
@@ -56,6 +64,22 @@ def answer(lab: Lab, req: dict[str, Any], seen: dict[str, list], held: dict[str,
         return {"watching": req["key"]}
     if act == "seen":
         return {"seen": seen.get(req["key"], [])}
+    if act == "answer":  # a queryable answering every query on `key` with `payload`, on `reply_key`
+        reply_key = req.get("reply_key", req["key"])
+        held[f"answer {req['key']}"] = lab.session.declare_queryable(  # type: ignore[assignment]
+            req["key"], lambda q: q.reply(reply_key, req["payload"].encode(), encoding="application/json"))
+        return {"answering": req["key"]}
+    if act == "status":
+        return {"status": {n: None if st is None else st.estopped for n, st in lab.status().items()}}
+    if act == "http":  # a plain HTTP request from this host, as a browser or a script would send it
+        request = urllib.request.Request(req["url"], data=req.get("body", "").encode() if req.get("method") == "POST"
+                                         else None, headers=req.get("headers", {}), method=req.get("method", "GET"))
+        try:
+            with BROWSER.open(request, timeout=req.get("timeout", 10)) as r:  # its cookies kept, redirects followed
+                return {"status": r.status, "url": r.geturl(), "headers": dict(r.headers),
+                        "body": r.read().decode()[:20000]}
+        except urllib.error.HTTPError as exc:
+            return {"status": exc.code, "headers": dict(exc.headers), "body": exc.read().decode()[:2000]}
     if act == "hold":  # what a run's driver does (lab/engine.py), without the run
         held["run"] = LeaseHolder(lab.session, lab.keys, "run", req["run_id"], lab.config.zenoh.deadman_s)
         return {"held": req["run_id"]}

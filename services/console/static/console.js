@@ -247,4 +247,7 @@ function renderTwin() {
   text($("twin-line"), "the bench in 3D (needs WebGL; everything above works without it)");
 }
 
+const loginSaid = { failed: "login refused: wrong name or password", throttled: "too many failed logins: wait, then try again",
+  gate: "login impossible: the operators' gate (rainbot-svc gate) does not answer" }[new URLSearchParams(location.search).get("login")];
+if (loginSaid) say(loginSaid, true);
 if (document.body.dataset.mode !== "login") connect();  // the login view has no socket: its E-STOP is a POST
