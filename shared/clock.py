@@ -109,12 +109,18 @@ class Clock:
 
 # The shared time's file: a header, then a ring of segments. A segment maps wall time from W on:
 # device = S + (wall - W) * r, capped at H (inf: no cap) until wall time E, after which it runs on
-# from H. Segments are written once, the count last, so a reader that finds the count unchanged after
-# reading a segment read it whole (one writer at a time: the file's lock).
-_MAGIC = b"rbclock1"
-_HEAD = struct.Struct("<8sQ")  # magic, segments written
+# from H. One writer at a time holds the file's lock and marks the write under way (the sequence odd)
+# before it takes W, and ends it (even) once the segment and the count are in; a reader that finds a
+# write under way waits on that lock, so nobody maps a moment by a segment a writer is replacing (a
+# writer descheduled mid-write would otherwise leave readers on the old segment, then jump). Every
+# write is one copy of packed bytes: struct.pack_into zero-fills its target before it writes, and a
+# reader in another process once saw a count of 0 (a relay frame then mapped 527 s into the past).
+_MAGIC = b"rbclock2"
+_HEAD = struct.Struct("<8sQQ")  # magic, segments written, sequence (odd: a write under way)
+_U64 = struct.Struct("<Q")
+_COUNT, _SEQ = slice(8, 16), slice(16, 24)
 _SEG = struct.Struct("<5d")  # W, S, r, H, E
-_RING = 256
+_RING = 256  # segments kept: three a pulse, so the last ~85 pulses (at a demo's rate, 18 s of wall time)
 _SIZE = _HEAD.size + _RING * _SEG.size
 
 
@@ -137,9 +143,11 @@ class SharedClock(Clock):
         self.path = Path(path)
         self._lock = threading.Lock()
         self._holder: int | None = None  # the thread that froze or holds the time, in this process
-        self._fd = self._open()
+        self._fd = self._open()  # the writer's lock and the mapping
+        self._wait_fd = os.open(self.path, os.O_RDONLY)  # a reader waits on the writer's lock through its own
         self._mm = mmap.mmap(self._fd, _SIZE)
-        if self._latest()[2] != scale:  # a bench restarted at another speed: every process follows the file
+        if self._read(lambda: self._seg(self._u64(_COUNT) - 1))[2] != scale:
+            # A bench restarted at another speed: every process follows the file.
             self._append(lambda t, now: (t, now, scale, math.inf, math.inf))
 
     def _open(self) -> int:
@@ -152,7 +160,7 @@ class SharedClock(Clock):
                 tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.{threading.get_ident()}")
                 with open(tmp, "wb") as fh:
                     seg = _SEG.pack(time.perf_counter(), 0.0, self.scale, math.inf, math.inf)
-                    fh.write(_HEAD.pack(_MAGIC, 1) + seg + bytes(_SIZE - _HEAD.size - _SEG.size))
+                    fh.write(_HEAD.pack(_MAGIC, 1, 0) + seg + bytes(_SIZE - _HEAD.size - _SEG.size))
                 try:
                     os.link(tmp, self.path)  # atomic: whoever links first made the one file
                 except FileExistsError:
@@ -171,40 +179,51 @@ class SharedClock(Clock):
             with contextlib.suppress(FileNotFoundError):
                 self.path.unlink()
 
-    def _count(self) -> int:
-        return _HEAD.unpack_from(self._mm, 0)[1]
+    def _u64(self, where: slice) -> int:
+        return _U64.unpack(self._mm[where])[0]
 
     def _seg(self, k: int) -> tuple[float, float, float, float, float]:
-        return _SEG.unpack_from(self._mm, _HEAD.size + k % _RING * _SEG.size)
+        at = _HEAD.size + k % _RING * _SEG.size
+        return _SEG.unpack(self._mm[at:at + _SEG.size])
 
-    def _latest(self) -> tuple[float, float, float, float, float]:
+    def _read(self, read: Any) -> Any:
+        """`read()` of the segments as no write is under way (waiting for one that is)."""
         while True:
-            n = self._count()
-            seg = self._seg(n - 1)
-            if self._count() == n:
-                return seg
+            seq = self._u64(_SEQ)
+            if seq % 2 == 0:
+                value = read()
+                if self._u64(_SEQ) == seq:
+                    return value
+                continue
+            fcntl.flock(self._wait_fd, fcntl.LOCK_SH)  # the writer's lock: free once it has published
+            fcntl.flock(self._wait_fd, fcntl.LOCK_UN)
+            if self._u64(_SEQ) == seq:  # still odd, the lock free: its writer died mid-write
+                return read()  # the count still excludes what it did not finish
 
     def at(self, perf_counter_time: float) -> float:
-        while True:
-            n = self._count()
+        def read() -> float:
+            n = self._u64(_COUNT)
             k = n - 1
             while k > max(0, n - _RING + 1) and self._seg(k)[0] > perf_counter_time:
                 k -= 1  # a moment before the latest change: the segment that held then
-            seg = self._seg(k)
-            if self._count() - k < _RING:
-                return _device(seg, perf_counter_time)
+            return _device(self._seg(k), perf_counter_time)
+
+        return self._read(read)
 
     def _append(self, make: Any) -> float:
         """A new segment from now, made from (wall now, device now); returns device now."""
         with self._lock:
             fcntl.flock(self._fd, fcntl.LOCK_EX)
             try:
+                seq = self._u64(_SEQ) | 1  # odd even if a writer died mid-write
+                self._mm[_SEQ] = _U64.pack(seq)
+                n = self._u64(_COUNT)
                 t = time.perf_counter()
-                now = _device(self._latest(), t)
-                n = self._count()
+                now = _device(self._seg(n - 1), t)
                 at = _HEAD.size + n % _RING * _SEG.size
                 self._mm[at:at + _SEG.size] = _SEG.pack(*make(t, now))
-                _HEAD.pack_into(self._mm, 0, _MAGIC, n + 1)
+                self._mm[_COUNT] = _U64.pack(n + 1)
+                self._mm[_SEQ] = _U64.pack(seq + 1)
                 return now
             finally:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
@@ -230,7 +249,7 @@ class SharedClock(Clock):
 
     def wait_until(self, t: float, abort: threading.Event | None = None) -> bool:
         if self._holder == threading.get_ident():
-            cap = self._latest()[3]
+            cap = self._read(lambda: self._seg(self._u64(_COUNT) - 1))[3]
             if t > cap:  # would wait out MAX_HOLD_WALL_S for time this very thread stopped
                 raise RuntimeError(f"waiting for device time {t:.3f} beyond the hold at {cap:.3f} this thread set")
         return super().wait_until(t, abort)

@@ -65,7 +65,11 @@ def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, bare
 
 
 def test_estop_exit_code_reflects_a_missing_ack(procs, bare_router, lab):
-    path, _ = bare_router
+    path, cfg = bare_router
+    # A frozen process's link is dropped after the lease (deadman_s): make it outlast a slow CLI start,
+    # so act2 is still alive (and silent) when the e-stop asks.
+    cfg.zenoh.deadman_s = 30
+    cfg.save(path)
     p = start_actuators(procs, path, ["act1", "act2"])
     wait_for(lambda: {"act1", "act2"} <= lab.alive(), 15, "actuators alive")
     p["act2"].send_signal(signal.SIGSTOP)  # alive by liveliness, but cannot answer

@@ -237,7 +237,8 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
         lab.gantry.move_to(100, 100, 300)
     assert not any(g.startswith("G1") for g in gcode)
     lab.gantry.home()
-    wait_for(lambda: any(g == "G28" for g in gcode), 2, "G28 seen on the bus")  # positive control
+    # positive control; home() ends with the M114 that reads where it stopped, and the bus delivers it later
+    wait_for(lambda: "M114" in gcode[gcode.index("G28"):] if "G28" in gcode else False, 2, "G28 .. M114 on the bus")
     sent = len(gcode)
     bad = [
         (dict(x=500, y=10, z=300), BadInput, "args.x: 500 is outside"),
