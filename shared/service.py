@@ -316,15 +316,17 @@ class Service:
             log.exception("%s: halt failed", self.name)
         return (time.perf_counter() - t0) * 1000
 
-    def trip(self, why: str) -> None:
-        """The dead-man: halt and latch as for an e-stop, saying why (a service already latched keeps its why)."""
+    def trip(self, why: str, kind: str = "deadman") -> None:
+        """Halt and latch as for an e-stop, saying why, and announce it as a `kind` event: the dead-man, or
+        a device that stopped by itself (a printer shut down by anyone). A service already latched keeps
+        its why."""
         if self.estopped:
             return
         halt_ms = self._halt_and_latch()
         log.warning("%s: %s", self.name, why)
         self._record_latch(why)
         self.ask_publish()
-        self.emit("deadman", {"why": why, "halt_ms": halt_ms})
+        self.emit(kind, {"why": why, "halt_ms": halt_ms})
 
     def _record_latch(self, why: str) -> None:
         """Say why the latch is set, in the state and in the latch file that outlives a crash. The e-stop

@@ -284,6 +284,8 @@ class KlipperSim:
                 (cmd != "SET_KINEMATIC_POSITION" or self.cfg.force_move):
             return handler(c, out) or ""
         if cmd in self.macros:
+            if self.state == "shutdown":  # real klippy refuses a macro while shut down (RAINBOT_REPORT too)
+                raise GcodeError(self.state_message)
             return self._macro(c, out)
         if self.state != "ready":
             raise GcodeError(self.state_message)

@@ -124,11 +124,9 @@ class MoonrakerSim:
             return err
         status = self.sim.status()
         out = {}
-        for obj, fields in args.items():
-            if obj not in status:
-                continue
-            wanted = [f for f in fields.split(",") if f]
-            out[obj] = {k: v for k, v in status[obj].items() if not wanted or k in wanted}
+        for obj, fields in args.items():  # as klippy answers: an unknown object or field is there, empty
+            have, wanted = status.get(obj, {}), [f for f in fields.split(",") if f]
+            out[obj] = {f: have.get(f) for f in wanted} if wanted else dict(have)
         return 200, {"eventtime": self.sim.clock.now(), "status": out}
 
     def _script(self, args: dict) -> tuple[int, Any]:

@@ -16,11 +16,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .printer_options import PrinterConfigError, check
+
 _INCLUDE = re.compile(r"^\[include\s+(?P<file>[^\]]+)\]\s*$", re.MULTILINE)
-
-
-class PrinterConfigError(ValueError):
-    """The config cannot be loaded (klippy would refuse to start with it)."""
 
 
 @dataclass(frozen=True)
@@ -108,20 +106,9 @@ def _parse(parser: configparser.RawConfigParser, chunk: str, path: Path) -> None
         raise PrinterConfigError(f"{path}: {exc}") from exc
 
 
-def _value(text: str) -> Any:
-    """A config value as klippy's getters return it: booleans, numbers, else the text."""
-    low = text.strip().lower()
-    if low in ("true", "false"):
-        return low == "true"
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
 def load_printer_config(path: str | Path) -> PrinterConfig:
     parser, files = read_sections(path)
-    settings = {s.lower(): {k: _value(v) for k, v in parser.items(s)} for s in parser.sections()}
+    settings = check(parser)  # typed, with klippy's defaults; or klippy's own refusal
 
     def get(section: str, option: str, default: Any = None, kind: type = float) -> Any:
         sec = settings.get(section, {})
@@ -129,14 +116,8 @@ def load_printer_config(path: str | Path) -> PrinterConfig:
             if default is None:
                 raise PrinterConfigError(f"Option '{option}' in section '{section}' must be specified")
             return default
-        try:
-            return kind(sec[option])
-        except (TypeError, ValueError) as exc:
-            raise PrinterConfigError(f"Unable to parse option '{option}' in section '{section}'") from exc
+        return kind(sec[option])
 
-    for s in ("printer", "stepper_x", "stepper_y", "stepper_z"):
-        if s not in settings:
-            raise PrinterConfigError(f"Section '{s}' was not found")
     if "homing_override" in settings and "safe_z_home" in settings:
         raise PrinterConfigError("homing_override and safe_z_homing cannot be used simultaneously")
     rails = {ax: _rail(ax, settings, get) for ax in "xyz"}
@@ -161,12 +142,8 @@ def load_printer_config(path: str | Path) -> PrinterConfig:
         )
     if "safe_z_home" in settings:
         sz = settings["safe_z_home"]
-        try:
-            x, y = (float(v) for v in str(sz["home_xy_position"]).split(","))
-        except (KeyError, ValueError) as exc:
-            raise PrinterConfigError("Unable to parse option 'home_xy_position' in section 'safe_z_home'") from exc
-        cfg.safe_z_home = SafeZHome(x, y, float(sz.get("z_hop", 0.0)), float(sz.get("z_hop_speed", 15.0)),
-                                    float(sz.get("speed", 50.0)))
+        x, y = sz["home_xy_position"]
+        cfg.safe_z_home = SafeZHome(x, y, sz["z_hop"], sz["z_hop_speed"], sz["speed"])
     for section in parser.sections():
         name, _, macro = section.partition(" ")
         if name.lower() == "gcode_macro" and macro:
@@ -180,6 +157,8 @@ def _rail(ax: str, settings: dict[str, dict[str, Any]], get: Any) -> Rail:
     pin = str(settings[s].get("endstop_pin", ""))
     # With the probe as Z's endstop, Z homes to the probe's offset above the bed.
     endstop = get("probe", "z_offset", 0.0) if "probe:z_virtual_endstop" in pin else get(s, "position_endstop")
+    if not pmin <= endstop <= pmax:
+        raise PrinterConfigError(f"position_endstop in section '{s}' must be between position_min and position_max")
     positive = settings[s].get("homing_positive_dir")
     if positive is None:  # klippy's rule: an endstop in the top quarter of travel homes upwards
         length = pmax - pmin

@@ -55,8 +55,25 @@ class PrinterDriver(ABC):
     def __init__(self) -> None:
         self.on_traffic: Traffic | None = None
         self.state = "unknown"  # the printer's: ready | startup | shutdown | error
+        self.state_why = ""  # the printer's own words for a shutdown (its message's first line)
+        self._shut = False  # a shutdown this driver caused or saw: it stands until a restart begins
         self.estop_report: dict[str, Any] | None = None  # how the last emergency stop reached the printer
         self.quiet = False  # True while the link is checked: those lines are not the bench's G-code traffic
+
+    def saw(self, state: str, why: str = "") -> str:
+        """Note a state the printer reported; returns the state as it stands. A shutdown this driver caused or
+        saw stands until a restart begins (`startup`): a read that raced the stop (Moonraker answers `ready`
+        for a few ms after emergency_stop returns) never clears it."""
+        if state == "shutdown":
+            if not self._shut or not self.state_why:  # the first reason given stands (ours comes second)
+                self.state_why = why
+            self._shut = True
+        elif state == "startup":
+            self._shut, self.state_why = False, ""
+        elif self._shut:
+            return self.state
+        self.state = state
+        return state
 
     def _log(self, direction: str, line: str) -> None:
         if self.on_traffic is not None and not self.quiet:

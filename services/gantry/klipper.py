@@ -92,11 +92,13 @@ class KlipperDriver(PrinterDriver):
 
     def _note_state(self, st: str) -> None:
         if st == "disconnect":
-            self.restarting, self.state = True, "startup"
+            self.restarting = True
+            self.saw("startup")
         elif st == "ready":
-            self.restarting, self.state = False, "ready"
+            self.restarting = False
+            self.saw("ready")
         elif st == "shutdown":
-            self.state = "shutdown"
+            self.saw("shutdown")
 
     # ----------------------------------------------------------------- staying in step
     def _sync(self) -> None:
@@ -184,7 +186,7 @@ class KlipperDriver(PrinterDriver):
 
     def emergency_stop(self) -> None:
         self._stopped.set()
-        self.state = "shutdown"  # what the printer is once it reads this
+        self.saw("shutdown", "Shutdown due to M112 command")  # what the printer is once it reads this
         t0 = time.perf_counter()
         try:
             self._write("M112")
@@ -198,14 +200,12 @@ class KlipperDriver(PrinterDriver):
         with self._cmd_lock:
             info, error = self._transact("STATUS", timeout=2.0)
         if error is None:
-            self.state = "ready" if "Klipper state: Ready" in info else self.state
-        elif error.startswith("Shutdown") or any("Printer is shutdown" in ln for ln in info):
-            self.state = "shutdown"
-        elif error.startswith("Printer is not ready"):
-            self.state = "startup"
-        else:
-            self.state = "error"
-        return self.state
+            return self.saw("ready") if "Klipper state: Ready" in info else self.state
+        if error.startswith("Shutdown") or any("Printer is shutdown" in ln for ln in info):
+            return self.saw("shutdown", error)
+        if error.startswith("Printer is not ready"):
+            return self.saw("startup")
+        return self.saw("error", error)
 
     def position(self) -> tuple[float, float, float]:
         for line in self.run(["M114"], timeout=2.0):
@@ -234,3 +234,4 @@ class KlipperDriver(PrinterDriver):
             self._transact("FIRMWARE_RESTART", timeout=5.0)
             self.synced = False  # deaf, then it answers what queued: re-synchronise
             self.restarting = True
+            self.saw("startup")

@@ -30,7 +30,6 @@ class MoonrakerDriver(PrinterDriver):
         self._stopped = threading.Event()
         self._estop_wanted = threading.Event()
         self._closing = threading.Event()
-        self._why = ""  # the first line of the printer's state message
         self._estopper = threading.Thread(target=self._estop_loop, name="moonraker-estop", daemon=True)
         self._estopper.start()
 
@@ -57,10 +56,10 @@ class MoonrakerDriver(PrinterDriver):
         if code == 401:
             raise DeviceError(f"Moonraker refused the API key ({msg or 'Unauthorized'})", code="auth")
         if code == 503:
-            self.state = "startup"
+            self.saw("startup")
             raise DeviceError(f"Moonraker: Klippy not connected ({msg})", code="not_ready")
         if code == 400 and self._shut_down():
-            raise EStopped(f"printer is shut down: {self._why}")
+            raise EStopped(f"printer is shut down: {self.state_why}")
         raise DeviceError(f"Klipper: {msg or f'HTTP {code}'}", code="printer")
 
     def _shut_down(self) -> bool:
@@ -76,10 +75,9 @@ class MoonrakerDriver(PrinterDriver):
     def _note_info(self, info: Any) -> str:
         if not isinstance(info, dict) or not isinstance(info.get("state"), str):
             raise DeviceError(f"Moonraker's /printer/info is malformed: {str(info)[:80]}")
-        self.state = info["state"]
         message = info.get("state_message")
-        self._why = message.strip().splitlines()[0] if isinstance(message, str) and message.strip() else ""
-        return self.state
+        why = message.strip().splitlines()[0] if isinstance(message, str) and message.strip() else ""
+        return self.saw(info["state"], why)
 
     # ----------------------------------------------------------------- the interface
     def open(self) -> None:
@@ -104,7 +102,7 @@ class MoonrakerDriver(PrinterDriver):
 
     def emergency_stop(self) -> None:
         self._stopped.set()
-        self.state = "shutdown"
+        self.saw("shutdown", "Shutdown due to webhooks request")
         self.estop_report = {"sent": False, "ms": None, "error": None, "tries": 0}
         self._estop_wanted.set()  # the POST happens on the e-stop thread: this returns at once
 
@@ -158,4 +156,4 @@ class MoonrakerDriver(PrinterDriver):
     def _restart(self) -> None:
         self._request("POST", "/printer/firmware_restart", timeout=5.0)
         self._stopped.clear()
-        self.state = "startup"
+        self.saw("startup")

@@ -77,12 +77,24 @@ class GantryService(Service):
         except RainbotError as exc:
             self.fault = f"printer not answering: {exc.message}"
             return
-        if self.driver.state == "shutdown":
-            self.fault = "printer is shut down: reset (FIRMWARE_RESTART) needed"
+        if self.driver.state == "shutdown":  # latched from the start (start() sees it); the setup is read at reset
+            return
         try:
             self._check_setup()
         except RainbotError as exc:
             self.fault = exc.message
+
+    def start(self) -> None:
+        super().start()
+        self._watch_printer()
+
+    def _watch_printer(self) -> None:
+        """A printer in shutdown is a latched stop, whoever caused it (our e-stop, the guardian's halt, a
+        person at the printer's screen, a thermal fault): latch, and say why and how to clear it."""
+        if self.driver.state == "shutdown" and not self.estopped:
+            why = self.driver.state_why or "shut down"
+            self.trip(f"the printer is shut down ({why}): reset (FIRMWARE_RESTART, then home) to clear it",
+                      kind="printer_shutdown")
 
     def _check_setup(self) -> list[str]:
         """Read the printer's limits and homing setup and compare them with ours (named, every one)."""
@@ -129,6 +141,7 @@ class GantryService(Service):
             self.driver.printer_state()  # keeps printer_state the printer's own, too (its own stop button, say)
         finally:
             self.driver.quiet = False
+        self._watch_printer()
 
     def reopen(self) -> None:
         self.driver.close()
