@@ -26,7 +26,7 @@ def test_lcus_frames_byte_exact_and_status_query(tmp_path):
         board.set(2, True)
         board.set(4, True)
         wait_for(lambda: sim.state == {1: False, 2: True, 3: False, 4: True}, 2, "relays set")
-        assert board.query() == {1: False, 2: True, 3: False, 4: True}
+        assert board.read_back() == {1: False, 2: True, 3: False, 4: True}
         sim.state[3] = True  # the board has a relay on that we believe off (say, after our restart)
         board.all_off()
         assert not any(sim.state.values()) and sim.dropped == 0
@@ -216,3 +216,27 @@ def _catch(fn):
         return fn()
     except Exception as exc:
         return exc
+
+
+def test_a_stale_status_answer_cannot_hide_a_relay_left_on(tmp_path):
+    """An LCUS board's status answer lags its relays (the first answer after a frame is often stale). A
+    relay switched on a moment before our process (re)started must still be found on and switched off."""
+    from rainbot.shared.serialport import open_serial
+
+    sim = LcusSim(8, status_lag_s=0.05)
+    try:
+        before = open_serial(sim.endpoint, 9600, "relay board", timeout=0.2)  # the process that died
+        before.write(lcus_frame(3, True))
+        before.close()
+        wait_for(lambda: sim.state[3], 2, "relay 3 on")
+        board = LcusBoard(sim.endpoint, 8)
+        board.open()
+        try:
+            assert sim.reported(sim.clock.now())[3] is False  # what an early query would be told
+            board.all_off()
+            assert not any(sim.state.values()), sim.state
+            assert board.last_all_off_s >= board.settle_s  # asked once settled
+        finally:
+            board.close()
+    finally:
+        sim.close()

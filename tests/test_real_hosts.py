@@ -13,6 +13,7 @@ below maps exactly those, nothing else.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import os
 import re
@@ -298,21 +299,20 @@ class Bench:
 
 @pytest.fixture(params=["pty", "moonraker"])
 def bench(request, kalico, tmp_path):
-    k = rh.Klippy(kalico, _printer(tmp_path), tmp_path / "klippy")
-    hosts: list = [k.start()]
-    m = None
-    if request.param == "moonraker":
-        from rainbot.up import free_port
+    with contextlib.ExitStack() as stack:  # stopped in reverse, whatever failed to start
+        k = rh.Klippy(kalico, _printer(tmp_path), tmp_path / "klippy")
+        stack.callback(k.stop)
+        k.start()
+        m = None
+        if request.param == "moonraker":
+            from rainbot.up import free_port
 
-        m = rh.Moonraker(request.getfixturevalue("moonraker"), k, free_port(), tmp_path / "moonraker")
-        hosts.append(m.start())
-    b = Bench(tmp_path, k, m)
-    try:
+            m = rh.Moonraker(request.getfixturevalue("moonraker"), k, free_port(), tmp_path / "moonraker")
+            stack.callback(m.stop)
+            m.start()
+        b = Bench(tmp_path, k, m)
+        stack.callback(b.close)
         yield b
-    finally:
-        b.close()
-        for h in reversed(hosts):
-            h.stop()
 
 
 def test_gantry_on_the_real_host_homes_moves_stops_resets_and_stays_in_step(bench):

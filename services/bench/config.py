@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, ClassVar
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import Field
 
@@ -17,6 +17,9 @@ class SimConfig(Section):
     seed: int = 0
     moonraker_port: int | None = None  # also serve the simulated printer over Moonraker's HTTP API
     relay_port: int | None = Field(None, ge=1, le=65535)  # the relay board's loopback UDP port (datagram_device)
+    # The relay board it plays: the published bench's SainSmart FT245R (USB transfers on that port, driven
+    # through pyftdi: ft245r_sim.py) or an LCUS (CH340) board (its serial frames: relay_sim.py).
+    relay_board: Literal["ft245r", "lcus"] = "ft245r"
     dyes: str | None = None  # dye optics TOML; default: the one shipped with the bench
     tip_blockage: float = Field(0.0, ge=0, lt=0.5)  # mean fraction lost per aspiration, erratic (mis-dispense)
     plunger_speed_error: float = Field(0.0, gt=-0.3, lt=0.3)  # the real actuator's speed vs nominal (fraction)

@@ -15,6 +15,7 @@ from ...shared.service import Context, NoArgs, Service, command
 from ..gantry.config import GantryConfig
 from ..pipette.config import PipetteConfig
 from .config import SimConfig
+from .ft245r_sim import Ft245rSim
 from .klipper_pty import KlipperPty
 from .klipper_sim import KlipperSim
 from .printer_cfg import write_bench_printer
@@ -84,7 +85,11 @@ class BenchService(Service):
             self.moonraker = MoonrakerSim(self.printer, sc.moonraker_port, GantryConfig.of(self.config).api_key)
             self.devices.append(self.moonraker)
             self.ports["moonraker"] = self.moonraker.url
-        self.relay = LcusSim(self.pipette.board_channels, self._on_relays, self.clock, port=sc.relay_port or 0)
+        if sc.relay_board == "ft245r":
+            self.relay = Ft245rSim(self.pipette.board_channels, self._on_relays, self.clock,
+                                   bit_map=self.pipette.ft245r_bits(), port=sc.relay_port or 0)
+        else:
+            self.relay = LcusSim(self.pipette.board_channels, self._on_relays, self.clock, port=sc.relay_port or 0)
         self.devices.append(self.relay)
         self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
@@ -140,7 +145,7 @@ class BenchService(Service):
         return {**self.world.truth(), "printer_state": self.printer.state,
                 "printer_shutdown_at": self.printer.shutdown_at, "printer_queued_s": th.queued_s(),
                 "printer_max_queued_s": self.printer.max_queued_s, "printer_late_pieces": th.late_pieces,
-                "relay_frames_lost": self.relay.dropped}
+                "relay_frames_lost": self.relay.dropped, "relays_undriven": getattr(self.relay, "undriven", [])}
 
     @command("weigh", Weigh, motion=False)
     def weigh(self, args: Weigh, ctx: Context) -> dict[str, Any]:

@@ -17,7 +17,7 @@ def example_deck() -> Path:
 def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 20.0, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
                services: list[str] | None = None, relay_port: int | None = None,
-               camera: bool = False) -> BenchConfig:
+               camera: bool = False, relay_board: str = "ft245r") -> BenchConfig:
     """`camera`: the bench also serves a simulated webcam over the deck (and `[camera]` points at it; add
     "camera" to `services` to run the camera service)."""
     from ...up import free_port
@@ -37,13 +37,14 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
         "router": {"listen": [ep]},
         "gantry": gantry,
         # An LCUS board, over a loopback datagram link (its frames' kernel arrival times: datagram_device.py).
-        "pipette": {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"},
+        "pipette": ({"driver": "ft245r", "usb_bus": f"udp://127.0.0.1:{relay_port}"} if relay_board == "ft245r" else
+                    {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"}),
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
         # Simulated seconds per wall second, one time for every process of this bench (shared/clock.py).
         "clock": {"scale": speed, "shared": str(run / "clock")},
         "bench": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
-                  "relay_port": relay_port, "camera_port": camera_port},
+                  "relay_port": relay_port, "relay_board": relay_board, "camera_port": camera_port},
         "base_dir": str(run),
         **({"camera": sim_camera(camera_port)} if camera_port else {}),
     })

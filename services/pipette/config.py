@@ -22,6 +22,9 @@ class PipetteConfig(Section):
     driver: Literal["lcus", "ft245r"] = "ft245r"
     port: str = "/dev/ttyUSB0"
     ftdi_url: str = "ftdi:///1"
+    # FT245R: the USB bus pyftdi looks on. None: this machine's (libusb); "udp://127.0.0.1:<port>": the
+    # simulated bench's FT245R board, each USB transfer a datagram (usb_link.py).
+    usb_bus: str | None = Field(None, pattern=r"^udp://[\w.-]+:\d{1,5}$")
     # Each actuator is on two relays (extend, retract), wired for polarity reversal.
     channels: dict[str, int] = Field(
         default_factory=lambda: {
@@ -32,6 +35,8 @@ class PipetteConfig(Section):
     board_channels: int = Field(8, ge=1, le=8)
     frame_gap_s: float | None = Field(None, ge=0, le=1)  # LCUS: time between frames (default: the board's 10 ms)
     status_query: bool = True  # LCUS: the board answers the 0xFF status query (checked at open, read after all-off)
+    # LCUS: its status answer is trusted this long after the last frame, and only when two in a row agree.
+    status_settle_s: float | None = Field(None, ge=0, le=2)  # default: the driver's 100 ms
     min_ul: float = Field(100.0, gt=0)
     max_ul: float = Field(1000.0, gt=0)
     stroke_mm: float = Field(30.0, gt=0)

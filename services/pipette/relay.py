@@ -125,10 +125,14 @@ class RelayBoard(ABC):
         """The relays as the board reports them; None when it cannot say."""
         return None
 
+    def _settling(self) -> bool:
+        """Is the board too soon after a command to report its relays truly? (default: never)"""
+        return False
+
     def check(self) -> None:
         """Is the board still there? DeviceError(code="link") if it is not (asked about once a second)."""
         with self.lock:
-            if self.pulsing:
+            if self.pulsing or self._settling():  # a board just written to is asked later, not waited for
                 return
             if self.read_back() == {}:
                 raise DeviceError("the relay board does not answer its status query", code="link")
@@ -137,10 +141,14 @@ class RelayBoard(ABC):
 class LcusBoard(RelayBoard):
     frame_gap_s = 0.01  # drivers for these boards space frames 10-100 ms: it handles one at a time
 
+    settle_s = 0.1  # after a frame, the status answer is trusted only this much later (device seconds)
+
     def __init__(self, port: str, channels: int = 8, open_timeout: float = 10.0, status_query: bool = True,
-                 frame_gap_s: float | None = None, clock: Clock | None = None) -> None:
+                 frame_gap_s: float | None = None, clock: Clock | None = None, settle_s: float | None = None) -> None:
         super().__init__(channels, clock)
         self.port = port
+        if settle_s is not None:
+            self.settle_s = settle_s
         self.open_timeout = open_timeout
         self.status_query = status_query
         if frame_gap_s is not None:
@@ -156,6 +164,12 @@ class LcusBoard(RelayBoard):
             raise DeviceError(f"no LCUS relay board answers the status query on {self.port}: if this is the "
                               "SainSmart FT245R board, set pipette.driver = 'ft245r'; if your LCUS board has no "
                               "status query, set pipette.status_query = false", code="wrong_board")
+        # Whoever drove it last (our previous process, just before it died) may have sent a frame a moment
+        # ago: its answers are trusted only once it has settled from now.
+        self._last_frame = self.clock.now()
+
+    def _settling(self) -> bool:
+        return self.clock.now() < self._last_frame + self.settle_s
 
     def close(self) -> None:
         if self._ser is not None:
@@ -179,10 +193,20 @@ class LcusBoard(RelayBoard):
         self._last_frame = self.clock.now()
 
     def read_back(self) -> dict[int, bool] | None:
+        """The board's own report, once it is settled: asked `settle_s` after the last frame (a board's first
+        answer after a frame is often stale), and taken only when two answers in a row agree."""
         if not self.status_query:
             return None
-        self._ready()  # a reply asked while the board still handles a frame could be stale
-        return self._query()
+        wait = self._last_frame + max(self.frame_gap_s, self.settle_s) - self.clock.now()
+        if wait > 0:
+            self.clock.sleep(wait)
+        last = self._query()
+        for _ in range(3):
+            again = self._query()
+            if again == last:
+                return again
+            last = again
+        return {}  # it never said the same twice: nothing it said is confirmed (unreported counts as on)
 
     def query(self) -> dict[int, bool]:
         """0xFF status query: the board's own view of every channel (empty if nothing answered)."""
@@ -204,20 +228,33 @@ class LcusBoard(RelayBoard):
 
 
 class Ft245rBoard(RelayBoard):
-    """SainSmart FT245R boards: one byte sets every relay (async bit-bang through pyftdi)."""
+    """SainSmart FT245R boards: one byte sets every relay (async bit-bang through pyftdi).
+
+    Every USB failure (pyftdi's FtdiError, pyusb's USBError: an unplugged board) is a DeviceError with
+    code "link", so the service latches at once. pyftdi caches the devices it enumerated: each open
+    flushes that cache, or a board plugged in again (a new bus address) would never be found. Closing
+    leaves the pins driven as they are (pyftdi's `freeze`): a reset chip lets D0..D7 float up to its
+    pull-ups, and the board's relays may switch on (docs/devices.md)."""
 
     def __init__(self, url: str, channels: int = 8, bit_map: dict[int, int] | None = None,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, usb_bus: str | None = None) -> None:
         super().__init__(channels, clock)
         self.url = url
+        self.usb_bus = usb_bus  # None: the machine's own USB (libusb); udp://...: the simulated bench's
         self.bit_map = bit_map or {ch: ch - 1 for ch in range(1, channels + 1)}
         self._gpio = None
 
     def open(self) -> None:
         try:
             from pyftdi.gpio import GpioAsyncController  # optional extra: rainbot[ftdi]
+            from pyftdi.usbtools import UsbTools
         except ImportError as exc:
             raise DeviceError("the FT245R driver needs pyftdi: pip install 'rainbot[ftdi]'") from exc
+        if self.usb_bus:
+            from .usb_link import use
+
+            use(self.usb_bus)
+        UsbTools.flush_cache()  # enumerate afresh: a replugged board has a new address (pyftdi #148)
         gpio = GpioAsyncController()
         try:
             gpio.configure(self.url, direction=0xFF, initial=0x00)  # energise nothing while initialising
@@ -227,23 +264,31 @@ class Ft245rBoard(RelayBoard):
         self._gpio = gpio
 
     def close(self) -> None:
-        if self._gpio is not None:
-            self._gpio.close()
-            self._gpio = None
+        gpio, self._gpio = self._gpio, None
+        if gpio is not None:
+            try:
+                gpio.close(freeze=True)  # the pins stay driven (low, after an all-off) instead of floating up
+            except Exception:
+                pass
 
     def byte_for(self, state: dict[int, bool]) -> int:
         return sum(1 << self.bit_map[ch] for ch, on in state.items() if on)
 
-    def _write(self, channel: int, on: bool) -> None:
+    def _put(self, byte: int) -> None:
         if self._gpio is None:
-            raise DeviceError("FT245R board is not open")
-        new = dict(self.state, **{channel: on})  # type: ignore[arg-type]
-        self._gpio.write(self.byte_for(new))
+            raise DeviceError("FT245R board is not open", code="link")
+        try:
+            self._gpio.write(byte)
+        except Exception as exc:  # pyftdi's and pyusb's errors alike: the board is gone or wedged
+            raise DeviceError(f"FT245R board link failed: {exc}", code="link") from exc
+
+    def _write(self, channel: int, on: bool) -> None:
+        new = dict(self.state)
+        new[channel] = on
+        self._put(self.byte_for(new))
 
     def _all_off(self, order: list[int]) -> None:
-        if self._gpio is None:
-            raise DeviceError("FT245R board is not open")
-        self._gpio.write(0x00)  # one byte: every relay at once
+        self._put(0x00)  # one byte: every relay at once
 
     def read_back(self) -> dict[int, bool] | None:
         if self._gpio is None:
@@ -257,6 +302,6 @@ class Ft245rBoard(RelayBoard):
 
 def make_board(cfg, clock: Clock | None = None) -> RelayBoard:  # cfg: PipetteConfig
     if cfg.driver == "ft245r":
-        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.ft245r_bits(), clock=clock)
+        return Ft245rBoard(cfg.ftdi_url, cfg.board_channels, cfg.ft245r_bits(), clock=clock, usb_bus=cfg.usb_bus)
     return LcusBoard(cfg.port, cfg.board_channels, status_query=cfg.status_query, frame_gap_s=cfg.frame_gap_s,
-                     clock=clock)
+                     clock=clock, settle_s=cfg.status_settle_s)

@@ -115,8 +115,8 @@ class PipetteService(Service):
         ch = self._channel(role)
         try:
             actual = self.timer.pulse(self.board, ch, seconds, self._abort).on_s
-        except DeviceError:
-            self._link_failed()
+        except DeviceError as exc:
+            self._link_failed(exc)
             raise
         self.actuations += 1
         self.last_actuation = {"role": role, "channel": ch, "requested_s": seconds, "actual_s": actual,
@@ -125,12 +125,17 @@ class PipetteService(Service):
         self.check_abort()
         return actual
 
-    def _link_failed(self) -> None:
-        self.fault = "relay board link failed: every channel commanded off"
+    def _link_failed(self, exc: DeviceError) -> None:
+        """Every channel commanded off where the board still listens; a board gone (unplugged) latches now,
+        not at the next idle check, and is looked for again in the background."""
         try:
             self.board.all_off()
         except DeviceError:
             pass
+        if exc.code == "link":
+            self.link_lost(exc)
+        else:
+            self.fault = f"relay board failed: {exc.message}; every channel commanded off"
 
     # ----------------------------------------------------------------- commands
     @command("pick_tip", PickTip)
@@ -249,9 +254,10 @@ class PipetteService(Service):
             self.board.all_off()
             self.all_off = {"confirmed": self.board.read_back() is not None, "ms": (self.clock.now() - t0) * 1000,
                             "error": None}
-        except DeviceError as exc:
-            self.fault = str(exc)
-            self.all_off = {"confirmed": False, "ms": (self.clock.now() - t0) * 1000, "error": exc.message}
+        except Exception as exc:
+            message = exc.message if isinstance(exc, DeviceError) else f"{type(exc).__name__}: {exc}"
+            self.fault = message
+            self.all_off = {"confirmed": False, "ms": (self.clock.now() - t0) * 1000, "error": message}
         self.publish_state()
 
     def reset_device(self) -> str:

@@ -92,9 +92,18 @@ class Klippy:
         self._id = 0
 
     def start(self, timeout: float = 60.0, ready: bool = True) -> Klippy:
-        """Start it and wait for its API socket (and, `ready`, for state ready; else any settled state)."""
+        """Start it and wait for its API socket (and, `ready`, for state ready; else any settled state); a
+        start that fails stops what it started."""
         self.proc = subprocess.Popen(self.argv, stdout=open(self.work / "stdout.log", "ab"),  # noqa: SIM115
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        try:
+            return self._wait(timeout, ready)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _wait(self, timeout: float, ready: bool) -> Klippy:
+        assert self.proc is not None
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -161,6 +170,14 @@ class Moonraker:
     def start(self, timeout: float = 60.0) -> Moonraker:
         self.proc = subprocess.Popen(self.argv, stdout=open(self.work / "moonraker.log", "ab"),  # noqa: SIM115
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        try:
+            return self._wait(timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _wait(self, timeout: float) -> Moonraker:
+        assert self.proc is not None
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
