@@ -24,7 +24,7 @@ from rainbot.services.sensor import ryb
 from rainbot.services.sensor.as7341_i2c import As7341I2c
 from rainbot.services.sensor.gy33 import Gy33
 from rainbot.services.sensor.tcs34725 import Tcs34725
-from rainbot.shared.errors import DeviceError
+from rainbot.shared.errors import BadInput, DeviceError, Refused
 
 from .conftest import wait_for
 
@@ -232,6 +232,50 @@ def test_as7341_driver_two_smux_passes_against_the_register_level_chip():
     bus.chips[0x39].regs[0x92] = 0x00
     with pytest.raises(DeviceError, match="WHOAMI"):
         As7341I2c(bus).open()
+
+
+def test_as7341_saturation_from_the_chip_flags_the_reading_and_forbidden_settings_are_refused():
+    """ASTATUS and the data in one burst; STATUS2's digital and analog saturation bits reach the reading;
+    ATIME = ASTEP = 0 (the datasheet forbids it) is refused by name."""
+    from rainbot.services.sensor.service import SensorService
+
+    o = optics(noise=False)
+    sensor = SimSensor(o, as7341_responses(), np.random.default_rng(0))
+    water = mix(o, water=1000)
+    bus = SimBus()
+    chip = As7341Chip(lambda lit: water if lit else None, sensor, Clock(1000))
+    bus.attach(0x39, chip)
+    drv = As7341I2c(bus, atime=255, astep=9999, gain_index=10)  # long and at 512x: clear water saturates
+    drv.open()
+    try:
+        r = drv.read()
+        assert "digital saturation (the chip's status)" in r.saturated and r.flags == ("digital",)
+        with pytest.raises(Refused, match=r"saturated reading .*lower the gain or the integration time"):
+            SensorService._stats("as7341", [r])
+        drv.gain_index = 0
+        bus.write_byte_data(0x39, 0xAA, 0)
+        drv.astep = 99
+        bus.write_i2c_block_data(0x39, 0xCA, [99, 0])
+        assert drv.read().saturated == []  # in range: nothing flagged
+        chip.analog_saturation = True  # light beyond the ADCs' analog range: no count shows it
+        r = drv.read()
+        assert max(r.counts) < r.full_scale and r.saturated == ["analog saturation (the chip's status)"]
+    finally:
+        drv.close()
+    with pytest.raises(BadInput, match="atime, astep: must not both be 0"):
+        As7341I2c(bus, atime=0, astep=0)
+
+
+def test_tcs34725_ripple_saturation_below_150_ms_is_saturation():
+    """ams DN40: integrating under 150 ms, counts stop meaning light at 75 % of 1024 x cycles."""
+    from rainbot.services.sensor import gy33_protocol as p
+    from rainbot.services.sensor.reading import Reading
+
+    assert p.full_scale(50.4) == 21504 and p.saturates_at(50.4) == 16128
+    assert p.saturates_at(153.6) == p.full_scale(153.6) == 65535
+    r = Reading("gy33", 1, p.CHANNELS, p.WAVELENGTHS, (100, 16200, 50, 20000), 50.4, 1.0, p.full_scale(50.4),
+                p.saturates_at(50.4))
+    assert r.saturated == ["g", "clear"]  # under full scale (21504), yet past the ripple limit
 
 
 # ----------------------------------------------------------------- optics

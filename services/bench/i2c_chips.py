@@ -148,6 +148,7 @@ class As7341Chip(Chip):
         self.smux_block_writes = 0  # multi-byte writes into the SMUX RAM (the references write it a byte at a time)
         self._sp_t: float | None = None
         self._latched = False
+        self.analog_saturation = False  # a test fault: light beyond the ADCs' analog range at this gain
 
     @property
     def atime(self) -> int:
@@ -183,7 +184,10 @@ class As7341Chip(Chip):
         counts = self.sensor.observe(adc_ref, t_ms / 280.78, gain / 128.0, fs).astype(int)
         for adc, v in enumerate(counts):
             self.regs[0x95 + 2 * adc:0x97 + 2 * adc] = int(v).to_bytes(2, "little")
-        self.regs[0xA3] |= 0x40
+        digital = bool((counts >= fs).any())
+        # STATUS2: AVALID, ASAT_DIGITAL (a count reached full scale), ASAT_ANALOG; ASTATUS bit 7 either.
+        self.regs[0xA3] |= 0x40 | (0x10 if digital else 0) | (0x08 if self.analog_saturation else 0)
+        self.regs[0x94] = 0x80 if digital or self.analog_saturation else 0
 
     def _update(self) -> None:
         if self._sp_t is not None and not self.regs[0xA3] & 0x40 and \
@@ -231,7 +235,8 @@ class As7341Chip(Chip):
             v &= ~0x10
         if v & 0x02 and not self.regs[0x80] & 0x02:  # SP_EN rising: a new integration starts
             self._sp_t = self.clock.now()
-            self.regs[0xA3] &= ~0x40
+            self.regs[0xA3] &= ~0x58  # AVALID and both saturation bits: this integration's own
+            self.regs[0x94] = 0
         elif not v & 0x02:
             self._sp_t = None
         self.regs[0x80] = v

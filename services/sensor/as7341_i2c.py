@@ -22,6 +22,8 @@ ENABLE, ATIME, WHOAMI, ASTATUS, CH0, STATUS2 = 0x80, 0x81, 0x92, 0x94, 0x95, 0xA
 CFG0, CFG1, CFG6, ASTEP, CONFIG, LED = 0xA9, 0xAA, 0xAF, 0xCA, 0x70, 0x74
 PON, SP_EN, SMUXEN = 0x01, 0x02, 0x10
 AVALID = 0x40
+ASAT = 0x80  # ASTATUS: analog or digital saturation in this measurement
+ASAT_DIGITAL, ASAT_ANALOG = 0x10, 0x08  # STATUS2
 REG_BANK = 0x10  # CFG0: registers 0x60-0x74 are reached with this bit set
 LED_SEL = 0x08  # CONFIG: the LED driver takes the LDR pin
 LED_ACT = 0x80  # LED: the LED is on (bits 6:0: current = 4 + 2 n mA)
@@ -44,11 +46,14 @@ class As7341I2c(PolledSensor):
         for field, v, hi in (("atime", atime, 255), ("astep", astep, 65534), ("gain_index", gain_index, 10)):
             if not 0 <= v <= hi:
                 raise BadInput(f"{field}: must be 0..{hi}, got {v}", field=field)
+        if atime == 0 and astep == 0:  # the datasheet forbids both zero (no integration at all)
+            raise BadInput("atime, astep: must not both be 0 (the AS7341 datasheet forbids it)", field="atime")
         if not 4 <= led_ma <= 258 or led_ma % 2:
             raise BadInput(f"led_ma: the LED current is 4..258 mA in steps of 2, got {led_ma}", field="led_ma")
         self.bus, self.address, self.timeout_s = bus, address, timeout_s
         self.atime, self.astep, self.gain_index, self.led_ma = atime, astep, gain_index, led_ma
         self.seq = 0
+        self._flags: set[str] = set()  # the saturation the chip reported during this reading's passes
 
     @property
     def integration_ms(self) -> float:
@@ -108,16 +113,27 @@ class As7341I2c(PolledSensor):
         self._w(ENABLE, PON | SMUXEN)
         self._wait("the SMUX write", lambda: not self._r(ENABLE) & SMUXEN)
         self._w(ENABLE, PON | SP_EN)
-        self._wait("a spectral measurement (AVALID)", lambda: self._r(STATUS2) & AVALID)
-        self._r(ASTATUS)  # latches the six ADCs
-        raw = bytes(self.bus.read_i2c_block_data(self.address, CH0, 12))
-        return [int.from_bytes(raw[i:i + 2], "little") for i in range(0, 12, 2)]
+        status2 = 0
+
+        def valid() -> int:
+            nonlocal status2
+            status2 = self._r(STATUS2)
+            return status2 & AVALID
+
+        self._wait("a spectral measurement (AVALID)", valid)
+        # ASTATUS and the six ADCs in one burst, as the datasheet recommends: reading ASTATUS latches them.
+        raw = bytes(self.bus.read_i2c_block_data(self.address, ASTATUS, 13))
+        self._flags |= {f for f, bit in (("digital", ASAT_DIGITAL), ("analog", ASAT_ANALOG)) if status2 & bit}
+        if raw[0] & ASAT and not self._flags:
+            self._flags.add("analog or digital")  # ASTATUS says so without STATUS2 saying which
+        return [int.from_bytes(raw[i:i + 2], "little") for i in range(1, 13, 2)]
 
     def read(self) -> Reading:
+        self._flags = set()
         low = self._pass(SMUX_F1_F4)  # F1 F2 F3 F4 Clear NIR
         high = self._pass(SMUX_F5_F8)  # F5 F6 F7 F8 Clear NIR
         self._w(ENABLE, PON)
         self.seq += 1
         counts = (*low[:4], *high[:4], high[4], high[5])
         return Reading("as7341", self.seq, tuple(CHANNELS), tuple(WAVELENGTHS), counts, self.integration_ms,
-                       GAINS[self.gain_index], self.full_scale)
+                       GAINS[self.gain_index], self.full_scale, flags=tuple(sorted(self._flags)))

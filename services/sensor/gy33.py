@@ -106,7 +106,7 @@ class Gy33(SensorDriver):
         if f.kind == p.RAW:
             self.seq += 1
             self._emit(Reading("gy33", self.seq, p.CHANNELS, p.WAVELENGTHS, f.values(), self.integration_ms, 1.0,
-                               p.full_scale(self.integration_ms)))
+                               p.full_scale(self.integration_ms), p.saturates_at(self.integration_ms)))
         elif f.kind == p.LUX:
             lux, kelvin, field = f.values()
             self.last_lux = (lux, kelvin, p.colours(field))

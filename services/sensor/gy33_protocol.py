@@ -71,6 +71,13 @@ def full_scale(integration_ms: float) -> int:
     return min(65535, 1024 * max(1, round(integration_ms / 2.4)))
 
 
+def saturates_at(integration_ms: float) -> int:
+    """Where a TCS34725 count stops meaning light: below 150 ms of integration, ripple saturation sets in at
+    75 % of full scale (ams DN40, "Lux and CCT calculations", saturation); otherwise at full scale."""
+    fs = full_scale(integration_ms)
+    return int(0.75 * fs) if integration_ms < 150 else fs
+
+
 @dataclass(frozen=True)
 class Frame:
     kind: int

@@ -22,6 +22,10 @@ class Reading:
     integration_ms: float
     gain: float
     full_scale: int
+    # A count at or above this is saturated: full scale, or less where the chip says so (the TCS34725's
+    # ripple saturation below 150 ms of integration, ams DN40). None: full scale.
+    saturates_at: int | None = None
+    flags: tuple[str, ...] = ()  # what the chip itself reported (the AS7341's "analog" or "digital" saturation)
 
     @property
     def spectral(self) -> tuple[int, ...]:
@@ -33,9 +37,12 @@ class Reading:
 
     @property
     def saturated(self) -> list[str]:
-        """Spectral or clear channels at the sensor's full scale (their light is unknown)."""
+        """Spectral or clear channels at saturation, and the saturation the chip reported (their light is
+        unknown: such a reading must never reach an objective as a number)."""
         n = len(self.wavelengths) + (1 if "clear" in self.channels else 0)
-        return [ch for ch, c in zip(self.channels[:n], self.counts[:n], strict=True) if c >= self.full_scale]
+        level = self.full_scale if self.saturates_at is None else self.saturates_at
+        over = [ch for ch, c in zip(self.channels[:n], self.counts[:n], strict=True) if c >= level]
+        return over + [f"{flag} saturation (the chip's status)" for flag in self.flags]
 
 Normalisation = Literal["blank", "max", "sum", "l2", "clear"]
 

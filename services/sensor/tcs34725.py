@@ -93,4 +93,4 @@ class Tcs34725(PolledSensor):
         self.seq += 1
         fs = gy33_protocol.full_scale(self.integration_ms)
         return Reading("tcs34725", self.seq, gy33_protocol.CHANNELS, gy33_protocol.WAVELENGTHS, (r, g, b, c),
-                       self.integration_ms, GAINS[self.gain_index], fs)
+                       self.integration_ms, GAINS[self.gain_index], fs, gy33_protocol.saturates_at(self.integration_ms))
