@@ -59,11 +59,10 @@ def _true_homography(cfg) -> np.ndarray:
     """The simulated camera's own image -> deck-plane map (its pose and lens as the simulator has them)."""
     from rainbot.services.bench.camera_sim import look_down
     from rainbot.services.bench.config import SimConfig
-    from rainbot.services.camera.config import CameraConfig
     from rainbot.services.camera.geometry import deck_map
 
     sim = SimConfig.of(cfg)
-    return deck_map(CameraConfig.of(cfg).lens, *look_down(sim.camera_at, sim.camera_tilt_deg))[0]
+    return deck_map(sim.camera_lens, *look_down(sim.camera_at, sim.camera_tilt_deg))[0]
 
 
 @pytest.mark.slow
@@ -199,3 +198,35 @@ def test_the_twin_shows_the_frames_and_plots_commanded_against_measured(tmp_path
     assert len(rows["/camera/image"]) == 3
     assert len(rows["/plots/camera/x_measured"]) == 3 and len(rows["/plots/camera/x_commanded"]) == 3
     assert "/bench/camera_measured" in rows
+
+
+def test_a_wrong_lens_is_refused_at_calibration_not_measured_with():
+    """The deck markers as the simulator's true lens (554 px, barrel distortion) sees them, solved with the
+    lens a config might assume (800 px, none): the fit is millimetres off, and refused."""
+    import cv2
+    from rainbot.services.bench.camera_sim import look_down
+    from rainbot.services.bench.config import SIM_LENS
+    from rainbot.services.bench.simconfig import SIM_MARKERS
+    from rainbot.services.camera.config import DeckMarker, Lens
+    from rainbot.services.camera.geometry import camera_matrix, marker_corners, solve
+    from rainbot.shared.errors import DeviceError
+
+    rvec, tvec = look_down((215.0, 215.0, 900.0), 2.0)
+    markers = [DeckMarker(id=i, x=x, y=y, z=z) for i, (x, y, z) in enumerate(SIM_MARKERS)]
+
+    def seen_through(lens: Lens, believed: Lens) -> dict[int, np.ndarray]:
+        out = {}
+        for mk in markers:
+            px, _ = cv2.projectPoints(marker_corners(mk.x, mk.y, mk.z, 50.0), rvec, tvec, camera_matrix(lens),
+                                      np.array([lens.k1, lens.k2, 0, 0, 0]))
+            und = cv2.undistortPoints(px, camera_matrix(believed), np.array([believed.k1, believed.k2, 0, 0, 0]),
+                                      P=camera_matrix(believed))
+            out[mk.id] = und.reshape(4, 2)
+        return out
+
+    good = solve(seen_through(SIM_LENS, SIM_LENS), markers, 50.0, SIM_LENS, max_residual_mm=1.0)
+    assert good.residual_mm < 0.05  # the right lens: exact
+    wrong = Lens(fx=800.0, fy=800.0, cx=320.0, cy=240.0)
+    with pytest.raises(DeviceError, match=r"fit to .* mm RMS, more than 1 mm .*lens") as ei:
+        solve(seen_through(SIM_LENS, wrong), markers, 50.0, wrong, max_residual_mm=1.0)
+    assert ei.value.code == "residual"

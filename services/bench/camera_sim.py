@@ -17,7 +17,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import cv2
 import numpy as np
 
-from ..camera.config import CameraConfig
+from ..camera.config import CameraConfig, Lens
 from ..camera.geometry import camera_matrix, dictionary, distortion, marker_corners
 
 log = logging.getLogger("rainbot.bench.camera")
@@ -41,10 +41,12 @@ class CameraSim:
     """Renders frames on demand and serves them at `fps` to each HTTP client of /stream.mjpg."""
 
     def __init__(self, cfg: CameraConfig, carriage: Callable[[], tuple[float, float, float]], *,
-                 at: tuple[float, float, float], tilt_deg: float, fps: float, port: int, seed: int = 0) -> None:
+                 at: tuple[float, float, float], tilt_deg: float, fps: float, port: int, seed: int = 0,
+                 lens: Lens | None = None) -> None:
         self.cfg, self.carriage, self.fps = cfg, carriage, fps
         self.rvec, self.tvec = look_down(at, tilt_deg)
-        self.k, self.dist = camera_matrix(cfg.lens), distortion(cfg.lens)
+        self.lens = lens or cfg.lens  # its own, true lens (the bench's camera_lens), not what [camera] believes
+        self.k, self.dist = camera_matrix(self.lens), distortion(self.lens)
         self.rng = np.random.default_rng(seed)
         self._dict = dictionary(cfg.dictionary)
         self._sprites: dict[int, np.ndarray] = {}

@@ -8,6 +8,10 @@ from pydantic import Field
 
 from ...shared.config import Section
 from ...shared.vocab import DyeName
+from ..camera.config import Lens
+
+# A C270-class webcam at 640x480: about 60 degrees across, a little barrel distortion.
+SIM_LENS = Lens(fx=554.0, fy=554.0, cx=320.0, cy=240.0, k1=-0.08, k2=0.01)
 
 
 class SimConfig(Section):
@@ -33,4 +37,7 @@ class SimConfig(Section):
     camera_port: int | None = Field(None, ge=0, le=65535)
     camera_at: tuple[float, float, float] = (215.0, 215.0, 900.0)  # its pinhole, printer coordinates (mm)
     camera_tilt_deg: float = Field(2.0, ge=-20, le=20)  # about X: nobody mounts one perfectly level
-    camera_fps: float = Field(10.0, gt=0, le=30)  # where the carriage is when the bench starts
+    camera_fps: float = Field(10.0, gt=0, le=30)
+    # The simulated webcam's true lens (what it renders with), a C270-class one at 640x480: [camera] lens is
+    # what the camera service believes, so a wrong lens there shows, as it would on a real bench.
+    camera_lens: Lens = Field(default_factory=lambda: SIM_LENS)  # where the carriage is when the bench starts

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ...shared.config import BenchConfig
 from ..sensor.config import SensorConfig
-from .config import SimConfig
+from .config import SIM_LENS, SimConfig
 
 
 def example_deck() -> Path:
@@ -50,16 +50,15 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
     })
 
 
-# The simulated webcam: a C270-class lens (about 60 degrees across 640 px) 900 mm above the deck, and the
+# The simulated webcam 900 mm above the deck ([camera] lens: its true one, as if calibrated), and the
 # calibration markers: six on the deck, three on a 300 mm stand (two heights pin down the camera's centre).
-SIM_LENS = {"fx": 554.0, "fy": 554.0, "cx": 320.0, "cy": 240.0, "k1": -0.08, "k2": 0.01}
 SIM_MARKERS = [(30, 30, 0), (400, 30, 0), (30, 400, 0), (400, 400, 0), (215, 30, 0), (215, 400, 0),
                (120, 215, 300), (310, 215, 300), (215, 215, 300)]
 
 
 def sim_camera(port: int) -> dict:
     """The [camera] section for the bench's simulated webcam (served on `port`)."""
-    return {"source": f"http://127.0.0.1:{port}/stream.mjpg", "lens": SIM_LENS, "marker_mm": 50.0,
+    return {"source": f"http://127.0.0.1:{port}/stream.mjpg", "lens": SIM_LENS.model_dump(), "marker_mm": 50.0,
             "carriage_marker_mm": 40.0,
             "deck_markers": [{"id": i, "x": x, "y": y, "z": z} for i, (x, y, z) in enumerate(SIM_MARKERS)]}
 

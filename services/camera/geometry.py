@@ -97,8 +97,11 @@ def deck_map(lens: Lens, rvec: np.ndarray, tvec: np.ndarray) -> tuple[np.ndarray
     return h / h[2, 2], -r.T @ t
 
 
-def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, lens: Lens) -> Calibration:
-    """The calibration from the deck markers seen (undistorted corners); at least four are needed."""
+def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, lens: Lens,
+          max_residual_mm: float = float("inf")) -> Calibration:
+    """The calibration from the deck markers seen (undistorted corners); at least four are needed, and they
+    must fit within `max_residual_mm` RMS: a worse fit means a wrong lens or misplaced markers, and every
+    position measured with it would be off by as much."""
     known = {m.id: m for m in markers}
     used = sorted(i for i in seen if i in known)
     if len(used) < 4:
@@ -119,4 +122,9 @@ def solve(seen: dict[int, np.ndarray], markers: list[DeckMarker], side: float, l
     fit = np.array([locate(cal, centre(seen[i]), known[i].z) for i in used])
     truth = np.array([[known[i].x, known[i].y] for i in used])
     residual = float(np.sqrt(np.mean(np.sum((fit - truth) ** 2, axis=1))))
+    if residual > max_residual_mm:
+        raise DeviceError(f"calibration: the deck markers fit to {residual:.2f} mm RMS, more than "
+                          f"{max_residual_mm:g} mm (half of camera.fault_mm): the lens (camera.lens: fx "
+                          f"{lens.fx:g}, fy {lens.fy:g}, k1 {lens.k1:g}) or the markers' positions are wrong",
+                          code="residual")
     return cal.model_copy(update={"residual_mm": residual})

@@ -152,6 +152,12 @@ class CameraService(Service):
                     self._lost()
                 continue
             failures = 0
+            if frame.shape[:2] != (self.cfg.height, self.cfg.width):  # the lens is calibrated for one size
+                self._set_camera(f"frames are {frame.shape[1]}x{frame.shape[0]}, camera.width x height say "
+                                 f"{self.cfg.width}x{self.cfg.height} (the lens is calibrated at that size): "
+                                 "not measuring")
+                self._lost()
+                continue
             self._set_camera("ok")
             self.frames += 1
             n_fps += 1
@@ -246,7 +252,7 @@ class CameraService(Service):
             self._collect = 0
             raise DeviceError(f"calibration: no frames from the camera ({self.camera})", code="no_frames")
         seen = {i: np.mean(v, axis=0) for i, v in self._seen.items()}
-        cal = solve(seen, self.cfg.deck_markers, self.cfg.marker_mm, self.cfg.lens)
+        cal = solve(seen, self.cfg.deck_markers, self.cfg.marker_mm, self.cfg.lens, self.cfg.fault_mm / 2)
         self.calibration = cal
         self._rest.clear()
         self.ask_publish()
