@@ -4,6 +4,7 @@ belt-slip fault that pauses a run, and a camera that is not there."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -230,3 +231,66 @@ def test_a_wrong_lens_is_refused_at_calibration_not_measured_with():
     with pytest.raises(DeviceError, match=r"fit to .* mm RMS, more than 1 mm .*lens") as ei:
         solve(seen_through(SIM_LENS, wrong), markers, 50.0, wrong, max_residual_mm=1.0)
     assert ei.value.code == "residual"
+
+
+@pytest.mark.slow
+def test_the_lens_is_measured_from_a_charuco_board_before_anything_is_measured(procs, tmp_path):
+    """No [camera] lens: nothing is measured and the deck calibration is refused, saying how to get one;
+    `camera calibrate-lens` (the real CLI) on views of a board the simulator renders through its own lens
+    measures that lens and saves it; the deck calibration then fits, and a move is measured where it was."""
+    import threading
+
+    from rainbot.lab import Lab
+    from rainbot.services.bench.config import SimConfig
+    from rainbot.services.bench.simconfig import sim_config
+    from rainbot.services.camera.config import CameraConfig
+    from rainbot.shared.config import load_config
+
+    port = free_port()
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
+    CameraConfig.of(cfg).lens = None
+    path = tmp_path / "bench.toml"
+    cfg.save(path)
+    procs.rainbot("router", "--config", str(path), name="router")
+    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
+    with Lab.connect(path) as lab:
+        start_bench(procs, path, lab, services=("gantry", "pipette", "camera"))
+        wait_for(lambda: lab.state("camera").data["camera"] == "ok", 20, "frames from the bench's webcam")
+        assert "run `rainbot-svc camera calibrate-lens`" in lab.state("camera").data["lens"]
+        res = _calibrate(path)
+        assert res.returncode != 0 and "no lens calibration" in res.stderr, res.stderr
+        lab.gantry.home()
+        rng = np.random.default_rng(3)
+        poses = [[215 + rng.uniform(-220, 220), 215 + rng.uniform(-160, 160), rng.uniform(150, 450),
+                  rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(-40, 40)] for _ in range(40)]
+        out: dict = {}
+        cli = threading.Thread(target=lambda: out.update(r=subprocess.run(
+            [sys.executable, "-m", "rainbot", "camera", "calibrate-lens", "--views", "12", "-c", str(path)],
+            capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)))
+        cli.start()
+        wait_for(lambda: lab.state("camera").data["lens_views"] is not None, 30, "the lens calibration listening")
+        for pose in poses:  # a person moving the board between views
+            if not cli.is_alive():
+                break
+            views = lab.state("camera").data["lens_views"]
+            lab.call("bench", "inject", camera_board=pose)
+            with contextlib.suppress(TimeoutError, AssertionError):  # a view it did not keep: the next pose
+                wait_for(lambda n=views: (lab.state("camera").data["lens_views"] or 0) > n or not cli.is_alive(), 3,
+                         "the view kept")
+        cli.join(60)
+        lab.call("bench", "inject", camera_board=[])
+        r = out["r"]
+        assert r.returncode == 0, r.stdout + r.stderr
+        lens = CameraConfig.of(load_config(path)).lens
+        true = SimConfig.of(load_config(path)).camera_lens
+        assert lens is not None and lens.width == 640 and lens.rms_px < 0.5, lens
+        assert lens.fx == pytest.approx(true.fx, rel=0.03) and lens.fy == pytest.approx(true.fy, rel=0.03)
+        assert abs(lens.cx - true.cx) < 8 and abs(lens.cy - true.cy) < 8
+        assert lab.state("camera").data["lens"] == "calibrated"
+        res = _calibrate(path)
+        assert res.returncode == 0, res.stdout + res.stderr
+        cal = CameraConfig.of(load_config(path)).calibration
+        assert cal.residual_mm < 0.5, cal
+        d = measured_at_rest(lab, 150.0, 250.0, 200.0)
+        true_xy = lab.call("bench", "truth")["position"][:2]
+        assert np.hypot(d["measured"][0] - true_xy[0], d["measured"][1] - true_xy[1]) < 1.0, d

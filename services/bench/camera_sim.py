@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..camera.config import CameraConfig, Lens
-from ..camera.geometry import camera_matrix, dictionary, distortion, marker_corners
+from ..camera.geometry import camera_matrix, charuco_board, dictionary, distortion, marker_corners
 
 log = logging.getLogger("rainbot.bench.camera")
 
@@ -52,6 +52,11 @@ class CameraSim:
         self._sprites: dict[int, np.ndarray] = {}
         self.frames = 0
         self.dark = False  # a covered lens: frames keep coming, no marker in them
+        # A ChArUco board held under the camera (lens calibration): its centre (x, y, z, mm) and its tilts
+        # about X, Y and Z (degrees); None: not there.
+        self.board_pose: tuple[float, float, float, float, float, float] | None = None
+        self._board_image: np.ndarray | None = None
+        self._rays: np.ndarray | None = None
         self.garbage = False  # a failing camera: its stream goes on, its frames do not decode
         sim = self
 
@@ -123,6 +128,37 @@ class CameraSim:
         a = mask.astype(np.float32) / 255.0
         frame[y0:y1, x0:x1] = (roi * (1 - a) + patch.astype(np.float32) * a).astype(np.uint8)
 
+    BOARD_PX_PER_MM = 6.0
+
+    def _board(self, frame: np.ndarray) -> None:
+        """The ChArUco board where `board_pose` holds it: each pixel's ray (through the true lens, distortion
+        and all) met with the board's plane, and the board's printed image sampled there."""
+        cfg, (x, y, z, ax, ay, az) = self.cfg.charuco, self.board_pose  # type: ignore[misc]
+        ppmm = self.BOARD_PX_PER_MM
+        w_mm, h_mm = cfg.squares_x * cfg.square_mm, cfg.squares_y * cfg.square_mm
+        if self._board_image is None:
+            self._board_image = charuco_board(cfg).generateImage((round(w_mm * ppmm), round(h_mm * ppmm)))
+        h, w = frame.shape
+        if self._rays is None:  # each pixel's ray in the camera's frame (undistorted, normalised)
+            grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).reshape(-1, 1, 2).astype(np.float64)
+            norm = cv2.undistortPoints(grid, self.k, self.dist).reshape(-1, 2)
+            self._rays = np.column_stack([norm, np.ones(len(norm))])
+        r_cam, _ = cv2.Rodrigues(self.rvec)
+        centre_cam = -r_cam.T @ np.asarray(self.tvec, dtype=np.float64).ravel()
+        dirs = self._rays @ r_cam  # world directions (rows): R^T d
+        rot = cv2.Rodrigues(np.radians([ax, ay, az]))[0] @ np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+        origin = np.array([x, y, z]) - rot @ np.array([w_mm / 2, h_mm / 2, 0.0])  # the board's top-left corner
+        normal = rot[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((origin - centre_cam) @ normal) / (dirs @ normal)
+        local = ((centre_cam + dirs * s[:, None]) - origin) @ rot  # board coordinates, mm
+        map_x = (local[:, 0] * ppmm).reshape(h, w).astype(np.float32)
+        map_y = (local[:, 1] * ppmm).reshape(h, w).astype(np.float32)
+        seen = cv2.remap(self._board_image, map_x, map_y, cv2.INTER_AREA, borderValue=DECK_GREY)
+        inside = (s > 0).reshape(h, w) & (map_x >= 0) & (map_y >= 0) & (map_x < self._board_image.shape[1]) \
+            & (map_y < self._board_image.shape[0])
+        frame[inside] = seen[inside]
+
     def render(self) -> np.ndarray:
         cfg = self.cfg
         frame = np.full((cfg.height, cfg.width), DECK_GREY, dtype=np.uint8)
@@ -131,6 +167,8 @@ class CameraSim:
                 self._draw(frame, mk.id, mk.x, mk.y, mk.z, cfg.marker_mm)
             cx, cy, cz = self.carriage()
             self._draw(frame, cfg.carriage_marker, cx, cy, cz + cfg.carriage_marker_z_mm, cfg.carriage_marker_mm)
+            if self.board_pose is not None:
+                self._board(frame)
         frame = cv2.GaussianBlur(frame, (0, 0), 0.8)
         noisy = frame.astype(np.int16) + self.rng.normal(0, 2.0, frame.shape).astype(np.int16)
         self.frames += 1

@@ -41,6 +41,8 @@ class Inject(m.Args):
     unplug_s: float = Field(2.0, gt=0, le=600, description="... and comes back after this many (wall) seconds")
     camera_dark: bool | None = Field(None, description="the simulated webcam's lens covered (frames, no markers)")
     camera_garbage: bool | None = Field(None, description="the simulated webcam's frames no longer decode")
+    camera_board: list[float] | None = Field(None, description="a ChArUco board held under the webcam: x, y, z "
+                                             "(its centre, mm), tilts about X, Y, Z (degrees); [] takes it away")
     belt_slip_mm: list[float] | None = Field(None, min_length=2, max_length=2,
                                              description="the carriage's true X/Y offset from where the printer "
                                              "thinks it is (a slipped belt); [0, 0] mends it")
@@ -179,6 +181,11 @@ class BenchService(Service):
             self.camera.dark = args.camera_dark
         if args.camera_garbage is not None and hasattr(self, "camera"):
             self.camera.garbage = args.camera_garbage
+        if args.camera_board is not None and hasattr(self, "camera"):
+            if args.camera_board and len(args.camera_board) != 6:
+                raise BadInput("args.camera_board: x, y, z, tilt about X, Y, Z (6 numbers), or [] for none",
+                               field="args.camera_board")
+            self.camera.board_pose = tuple(args.camera_board) if args.camera_board else None  # type: ignore[assignment]
         if args.belt_slip_mm is not None:
             self.slip = (float(args.belt_slip_mm[0]), float(args.belt_slip_mm[1]))
         return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip),

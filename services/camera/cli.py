@@ -1,4 +1,5 @@
-"""`rainbot-svc camera` (the service) and `rainbot-svc camera calibrate` (fit and save the calibration)."""
+"""`rainbot-svc camera` (the service), `camera calibrate-lens` (measure and save the lens from a ChArUco board) and
+`camera calibrate` (fit and save the deck calibration)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Without ACTION: run the camera service. `calibrate`: ask the running camera "
                        "service to fit image -> printer X/Y to the deck markers (park the carriage out of their way, "
                        "e.g. homed), print the residual, and save it into the bench config (--dry-run: only print).")
-    p.add_argument("action", nargs="?", choices=("calibrate",), help="calibrate: fit and save the calibration")
+    p.add_argument("action", nargs="?", choices=("calibrate", "calibrate-lens"),
+                   help="calibrate: fit and save the deck calibration; calibrate-lens: measure and save the lens "
+                   "from views of the ChArUco board (first, and again after changing the camera or its resolution)")
     p.add_argument("--frames", type=int, default=10, help="frames averaged by calibrate (1-200)")
+    p.add_argument("--views", type=int, default=15, help="board views gathered by calibrate-lens (5-60)")
     p.add_argument("--dry-run", action="store_true", help="calibrate: print, do not save")
     add_config(p)
     p.set_defaults(func=run)
@@ -27,17 +31,15 @@ def run(args: argparse.Namespace) -> int:
         from .service import CameraService
 
         return CameraService(load_config(args.config)).run()
-    return calibrate(args)
+    _check_saving(args)
+    return calibrate_lens(args) if args.action == "calibrate-lens" else calibrate(args)
 
 
-def calibrate(args: argparse.Namespace) -> int:
+def _check_saving(args: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from ...lab import Lab
-    from ...shared.config import load_config
     from ...shared.errors import BadInput
     from ...shared.model import read_toml
-    from .config import Calibration, CameraConfig
 
     if not args.dry_run:
         if not args.config:
@@ -45,6 +47,34 @@ def calibrate(args: argparse.Namespace) -> int:
         if "include" in read_toml(Path(args.config)):
             raise BadInput(f"--config: {args.config} includes another file; save into the bench config itself "
                            "(the file it includes), or use --dry-run", field="config")
+
+
+def calibrate_lens(args: argparse.Namespace) -> int:
+    from ...lab import Lab
+    from ...shared.config import load_config
+    from .config import CameraConfig, Lens
+
+    print(f"camera: hold the ChArUco board under the camera and move it between views (places, heights, tilts): "
+          f"{args.views} views")
+    with Lab.connect(args.config) as lab:
+        lens = Lens.model_validate(lab.call("camera", "calibrate_lens", timeout=3700, views=args.views))
+    print(f"camera: lens fx {lens.fx:.1f} fy {lens.fy:.1f} px, centre {lens.cx:.1f}, {lens.cy:.1f}, distortion "
+          f"k1 {lens.k1:.4f} k2 {lens.k2:.4f} p1 {lens.p1:.5f} p2 {lens.p2:.5f} k3 {lens.k3:.4f}; reprojection "
+          f"error {lens.rms_px:.3f} px on {lens.width}x{lens.height}")
+    if not args.dry_run:
+        cfg = load_config(args.config)
+        cam = CameraConfig.of(cfg)
+        cam.lens, cam.calibration = lens, None  # the deck fit was made with the old lens
+        cfg.save(args.config)
+        print(f"camera: lens saved in {args.config} ([camera.lens]); now fit the deck: rainbot-svc camera calibrate")
+    return 0
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    from ...lab import Lab
+    from ...shared.config import load_config
+    from .config import Calibration, CameraConfig
+
     with Lab.connect(args.config) as lab:
         cal = Calibration.model_validate(lab.call("camera", "calibrate", timeout=120, frames=args.frames))
     x, y, z = cal.camera_mm

@@ -23,7 +23,8 @@ class DeckMarker(Model):
 
 
 class Lens(Model):
-    """The webcam's intrinsics (a one-off checkerboard calibration, or the maker's figures): pixels."""
+    """The webcam's intrinsics, pixels: what `rainbot-svc camera calibrate-lens` measures from a ChArUco board
+    (OpenCV's calibration, its five distortion coefficients kept), at the frame size it was measured at."""
 
     fx: float = Field(gt=0)
     fy: float = Field(gt=0)
@@ -31,6 +32,29 @@ class Lens(Model):
     cy: float
     k1: float = 0.0  # radial distortion
     k2: float = 0.0
+    p1: float = 0.0  # tangential
+    p2: float = 0.0
+    k3: float = 0.0
+    width: int | None = Field(None, ge=1)  # the frames it was calibrated on
+    height: int | None = Field(None, ge=1)
+    rms_px: float | None = Field(None, ge=0)  # the calibration's reprojection error
+
+
+class Charuco(Model):
+    """The ChArUco board `calibrate-lens` looks for (print it flat; measure a square): OpenCV's CharucoBoard.
+    Its markers come from another dictionary than the deck's, so neither is mistaken for the other."""
+
+    squares_x: int = Field(7, ge=3, le=20)
+    squares_y: int = Field(5, ge=3, le=20)
+    square_mm: float = Field(30.0, gt=0)
+    marker_mm: float = Field(22.0, gt=0)
+    dictionary: str = "DICT_5X5_100"
+
+    @model_validator(mode="after")
+    def _fits(self) -> Charuco:
+        if self.marker_mm >= self.square_mm:
+            raise ValueError("marker_mm: each marker must be smaller than its square")
+        return self
 
 
 class Calibration(Model):
@@ -61,7 +85,8 @@ class CameraConfig(Section):
     height: int = Field(480, ge=120, le=4096)
     frame_hz: float = Field(2.0, gt=0, le=30)  # JPEG frames published (measurements: every frame read)
     jpeg_quality: int = Field(80, ge=10, le=100)
-    lens: Lens = Lens(fx=800.0, fy=800.0, cx=320.0, cy=240.0)
+    lens: Lens | None = None  # None: not calibrated, nothing is measured (`rainbot-svc camera calibrate-lens`)
+    charuco: Charuco = Charuco()
     dictionary: str = "DICT_4X4_50"
     marker_mm: float = Field(30.0, gt=0)  # the deck markers' side
     carriage_marker: int = Field(10, ge=0, le=49)
@@ -80,4 +105,8 @@ class CameraConfig(Section):
             raise ValueError("deck_markers: each marker id once")
         if self.carriage_marker in ids:
             raise ValueError("carriage_marker: must not be one of the deck markers' ids")
+        lens = self.lens
+        if lens is not None and lens.width is not None and (lens.width, lens.height) != (self.width, self.height):
+            raise ValueError(f"lens: calibrated on {lens.width}x{lens.height} frames, camera.width x height are "
+                             f"{self.width}x{self.height}: calibrate the lens again at this size")
         return self

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from ...shared.errors import BadInput, DeviceError
-from .config import Calibration, DeckMarker, Lens
+from .config import Calibration, Charuco, DeckMarker, Lens
 
 
 def camera_matrix(lens: Lens) -> np.ndarray:
@@ -24,7 +24,58 @@ def camera_matrix(lens: Lens) -> np.ndarray:
 
 
 def distortion(lens: Lens) -> np.ndarray:
-    return np.array([lens.k1, lens.k2, 0.0, 0.0, 0.0])
+    """OpenCV's order: k1, k2, p1, p2, k3."""
+    return np.array([lens.k1, lens.k2, lens.p1, lens.p2, lens.k3])
+
+
+def charuco_board(board: Charuco) -> cv2.aruco.CharucoBoard:
+    return cv2.aruco.CharucoBoard((board.squares_x, board.squares_y), board.square_mm, board.marker_mm,
+                                  dictionary(board.dictionary))
+
+
+class BoardViews:
+    """Views of the ChArUco board gathered for a lens calibration: each kept only when enough corners are
+    seen and the board has moved since the last one kept (the same view twice teaches nothing)."""
+
+    MIN_CORNERS = 12
+    MIN_SHIFT_PX = 15.0
+
+    def __init__(self, board: Charuco) -> None:
+        self.board = charuco_board(board)
+        self._det = cv2.aruco.CharucoDetector(self.board)
+        self.views: list[tuple[np.ndarray, np.ndarray]] = []  # (object points, image points) per view
+        self._last: dict[int, np.ndarray] = {}
+        self.size: tuple[int, int] | None = None
+
+    def offer(self, image: np.ndarray) -> bool:
+        """Detect the board in a frame (distorted pixels, as calibration needs); True if the view was kept."""
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _, _ = self._det.detectBoard(gray)
+        if ids is None or len(ids) < self.MIN_CORNERS:
+            return False
+        now = {int(i): c.ravel() for i, c in zip(ids.ravel(), corners, strict=True)}
+        common = set(now) & set(self._last)
+        if common and np.mean([np.linalg.norm(now[i] - self._last[i]) for i in common]) < self.MIN_SHIFT_PX:
+            return False
+        obj, img = self.board.matchImagePoints(corners, ids)
+        self.views.append((obj, img))
+        self._last, self.size = now, (gray.shape[1], gray.shape[0])
+        return True
+
+    def solve(self, max_rms_px: float = 1.0) -> Lens:
+        """OpenCV's calibration over the views kept: the lens, its five distortion coefficients, its error."""
+        if len(self.views) < 5 or self.size is None:
+            raise DeviceError(f"lens calibration: {len(self.views)} views of the board kept, 5 at least are needed "
+                              "(hold it at different places, heights and tilts)", code="views")
+        rms, k, dist, _, _ = cv2.calibrateCamera([v[0] for v in self.views], [v[1] for v in self.views],
+                                                 self.size, None, None)
+        if rms > max_rms_px:
+            raise DeviceError(f"lens calibration: reprojection error {rms:.2f} px, more than {max_rms_px:g} px "
+                              "(a bent board, motion blur, or a wrong square size)", code="lens")
+        d = dist.ravel()
+        return Lens(fx=float(k[0, 0]), fy=float(k[1, 1]), cx=float(k[0, 2]), cy=float(k[1, 2]), k1=float(d[0]),
+                    k2=float(d[1]), p1=float(d[2]), p2=float(d[3]), k3=float(d[4]), width=self.size[0],
+                    height=self.size[1], rms_px=float(rms))
 
 
 def marker_corners(x: float, y: float, z: float, side: float) -> np.ndarray:

@@ -28,7 +28,7 @@ from ...shared.errors import DeviceError, RainbotError
 from ...shared.identity import received
 from ...shared.service import Context, Service, command
 from .config import CameraConfig
-from .geometry import Detector, centre, locate, solve
+from .geometry import BoardViews, Detector, centre, locate, solve
 
 log = logging.getLogger("rainbot.camera")
 
@@ -41,6 +41,14 @@ class Calibrate(m.Args):
     frames: int = Field(10, ge=1, le=200, description="frames averaged (the corners' noise averages out)")
 
 
+class CalibrateLens(m.Args):
+    views: int = Field(15, ge=5, le=60, description="views of the ChArUco board to gather")
+    timeout_s: float = Field(300.0, gt=0, le=3600, description="how long to wait for them (wall seconds)")
+
+
+NO_LENS = "no lens calibration ([camera] lens): run `rainbot-svc camera calibrate-lens` with the ChArUco board"
+
+
 class CameraService(Service):
     name = "camera"
     actuator = False
@@ -50,7 +58,10 @@ class CameraService(Service):
         super().__init__(config)
         self.cfg = CameraConfig.of(config)
         self.calibration = self.cfg.calibration
-        self.detect = Detector(self.cfg.dictionary, self.cfg.lens)
+        self.detect = Detector(self.cfg.dictionary, self.cfg.lens) if self.cfg.lens else None
+        self._board: BoardViews | None = None  # a lens calibration gathering views of the ChArUco board
+        self._board_done = threading.Event()
+        self._board_wanted = 0
         self.camera = "not opened yet"  # what the source is doing, in words ("ok" when frames come)
         self.frames = 0
         self.fps = 0.0
@@ -89,7 +100,9 @@ class CameraService(Service):
                 "calibration_residual_mm": self.calibration.residual_mm if self.calibration else None,
                 "marker_seen": bool(last and last.marker_seen), "measured": last.measured if last else None,
                 "commanded": last.commanded if last else None, "residual_mm": last.residual_mm if last else None,
-                "at_rest": bool(last and last.at_rest), "required": self.cfg.required}
+                "at_rest": bool(last and last.at_rest), "required": self.cfg.required,
+                "lens": "calibrated" if self.cfg.lens else NO_LENS,
+                "lens_views": len(self._board.views) if self._board else None}
 
     # ----------------------------------------------------------------- the gantry's side
     def _on_gantry(self, sample: zenoh.Sample) -> None:
@@ -180,6 +193,14 @@ class CameraService(Service):
             self.session.put(self.keys.camera_frame(), buf.tobytes(), encoding="image/jpeg")
 
     def _measure(self, frame: np.ndarray) -> None:
+        board = self._board
+        if board is not None:  # a lens calibration: the board's views, in the frame's own (distorted) pixels
+            if board.offer(frame):
+                self.ask_publish()
+            if len(board.views) >= self._board_wanted:
+                self._board_done.set()
+        if self.detect is None:
+            return  # no lens: nothing measured (state says so)
         seen = self.detect(frame)
         if self._collect > 0:  # a calibration is gathering deck markers
             for i, c in seen.items():
@@ -244,6 +265,8 @@ class CameraService(Service):
         if not self.cfg.deck_markers:
             raise DeviceError("calibration needs [[camera.deck_markers]] (id, x, y, z of each marker placed)",
                               code="markers")
+        if self.cfg.lens is None:
+            raise DeviceError(f"calibration: {NO_LENS}", code="no_lens")
         if self.camera != "ok":
             raise DeviceError(f"calibration: the camera is not delivering frames ({self.camera})", code="no_frames")
         self._seen, self._collected = {}, threading.Event()
@@ -258,3 +281,32 @@ class CameraService(Service):
         self.ask_publish()
         ctx.emit("calibrated", residual_mm=cal.residual_mm, markers=cal.markers)
         return cal.model_dump(mode="json")
+
+    @command("calibrate_lens", CalibrateLens, motion=False)
+    def calibrate_lens(self, args: CalibrateLens, ctx: Context) -> dict[str, Any]:
+        """Measure the lens from views of the ChArUco board held under the camera (moved between views: other
+        places, heights, tilts); used at once, and returned for `rainbot-svc camera calibrate-lens` to save.
+        The deck calibration made with the old lens no longer holds: fit it again."""
+        if self.camera != "ok":
+            raise DeviceError(f"lens calibration: the camera is not delivering frames ({self.camera})",
+                              code="no_frames")
+        self._board_wanted, self._board_done = args.views, threading.Event()
+        self._board = BoardViews(self.cfg.charuco)
+        try:
+            deadline = time.monotonic() + args.timeout_s
+            while not self._board_done.wait(0.2):
+                self.check_abort()
+                if time.monotonic() > deadline:
+                    raise DeviceError(f"lens calibration: {len(self._board.views)} of {args.views} views of the "
+                                      f"board in {args.timeout_s:g} s (is the {self.cfg.charuco.squares_x}x"
+                                      f"{self.cfg.charuco.squares_y} board, {self.cfg.charuco.dictionary}, in view?)",
+                                      code="views")
+            lens = self._board.solve()
+        finally:
+            self._board = None
+        self.cfg.lens, self.detect = lens, Detector(self.cfg.dictionary, lens)
+        self.calibration = None
+        self._rest.clear()
+        self.ask_publish()
+        ctx.emit("lens_calibrated", rms_px=lens.rms_px, views=args.views)
+        return lens.model_dump(mode="json")
