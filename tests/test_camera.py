@@ -21,14 +21,18 @@ from .test_runner import _toml
 pytest.importorskip("cv2", reason="the camera needs the [camera] extra (opencv-python-headless)")
 
 
-@pytest.fixture
-def bench(procs, tmp_path):
-    """Router, bench (with its webcam), gantry, pipette and camera, x20."""
+@pytest.fixture(params=["frame"])
+def bench(procs, tmp_path, request):
+    """Router, bench (with its webcam, on the printer's frame unless the test asks for the bed), gantry,
+    pipette and camera, x20."""
     from rainbot.lab import Lab
+    from rainbot.services.bench.config import SimConfig
     from rainbot.services.bench.simconfig import sim_config
+    from rainbot.services.camera.config import CameraConfig
 
     port = free_port()
     cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
+    SimConfig.of(cfg).camera_mount = CameraConfig.of(cfg).mount = request.param
     path = tmp_path / "bench.toml"
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")
@@ -42,6 +46,13 @@ def bench(procs, tmp_path):
 def _calibrate(path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rainbot", "camera", "calibrate", "-c", str(path), *extra],
                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+
+
+def park_for_calibration(lab) -> None:
+    """Homed, then the carriage up at X 0 (out of the markers' way) with the bed mid-travel: a camera on the
+    frame sees all of the bed's markers only there (docs/devices.md)."""
+    lab.gantry.home()
+    lab.gantry.move_to(0.0, 215.0, 505.0)
 
 
 def measured_at_rest(lab, x: float, y: float, z: float) -> dict:
@@ -67,6 +78,7 @@ def _true_homography(cfg) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("bench", ["frame", "bed"], indirect=True)
 def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_commanded(bench):
     from rainbot.services.camera.config import CameraConfig
     from rainbot.services.camera.geometry import to_deck
@@ -74,7 +86,7 @@ def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_com
 
     path, lab = bench
     assert lab.state("camera").data["calibrated"] is False
-    lab.gantry.home()  # the carriage parked up and out of the markers' way (at power-on it sits over one)
+    park_for_calibration(lab)
     res = _calibrate(path)
     assert res.returncode == 0, res.stdout + res.stderr
     cal = CameraConfig.of(load_config(path)).calibration  # saved into the bench config
@@ -83,12 +95,19 @@ def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_com
     # The fitted deck-plane map against the simulator's true one, over the deck: within half a millimetre.
     grid = np.array([[u, v] for u in range(40, 640, 80) for v in range(40, 480, 80)], dtype=float)
     truth = to_deck(_true_homography(load_config(path)), grid)
+    if cal.bed_y is not None:  # on the frame: the bed's markers lay shifted by where the bed was (the sim's frame)
+        from rainbot.services.bench.config import SimConfig
+
+        truth[:, 1] += cal.bed_y - SimConfig.of(load_config(path)).camera_at[1]
     inside = (truth[:, 0] > 0) & (truth[:, 0] < 430) & (truth[:, 1] > 0) & (truth[:, 1] < 430)
     assert np.abs(to_deck(np.asarray(cal.homography), grid) - truth)[inside].max() < 0.5
     assert lab.state("camera").data["calibrated"] is True  # the running service uses it at once
 
     errors = []
-    for x, y, z in ((100.0, 150.0, 250.0), (320.0, 300.0, 150.0), (60.0, 380.0, 50.0)):
+    points = [(100.0, 150.0, 250.0), (320.0, 300.0, 150.0), (60.0, 380.0, 50.0)]
+    if cal.bed_y is not None:  # on the frame, the bed's whole Y travel: no false fault wherever the bed has moved
+        points += [(200.0, 425.0, 300.0), (250.0, 5.0, 300.0)]
+    for x, y, z in points:
         d = measured_at_rest(lab, x, y, z)
         true_xy = lab.call("bench", "truth")["position"][:2]
         errors.append(float(np.hypot(d["measured"][0] - true_xy[0], d["measured"][1] - true_xy[1])))
@@ -112,7 +131,7 @@ def test_calibration_recovers_the_camera_and_a_move_is_measured_where_it_was_com
 @pytest.mark.slow
 def test_a_belt_slip_raises_the_camera_fault_and_pauses_a_running_protocol(bench, procs, tmp_path):
     path, lab = bench
-    lab.gantry.home()
+    park_for_calibration(lab)
     assert _calibrate(path, "--dry-run").returncode == 0
     faults: list[dict] = []
     lab.subscribe("rainbot/bench/camera/event", lambda k, d: faults.append(d) if d["kind"] == "fault" else None)
@@ -128,7 +147,7 @@ def test_a_belt_slip_raises_the_camera_fault_and_pauses_a_running_protocol(bench
     wait_for(lambda: log.exists() and any('"done"' in line for line in log.read_text().splitlines()), 120,
              "a first transfer done")
     assert faults == []  # a true carriage is no fault
-    lab.call("bench", "inject", belt_slip_mm=[3.0, 0.0])
+    lab.call("bench", "inject", belt_slip_mm=[0.0, 3.0])  # the bed's belt: only the bed's markers show it
     wait_for(lambda: faults, 60, "the camera's fault")
     assert faults[0]["data"]["kind"] == "position_mismatch" and faults[0]["data"]["stops_run"] is True
     assert 2.0 < faults[0]["data"]["residual_mm"] < 4.5, faults[0]
@@ -259,7 +278,7 @@ def test_the_lens_is_measured_from_a_charuco_board_before_anything_is_measured(p
         assert "run `rainbot-svc camera calibrate-lens`" in lab.state("camera").data["lens"]
         res = _calibrate(path)
         assert res.returncode != 0 and "no lens calibration" in res.stderr, res.stderr
-        lab.gantry.home()
+        park_for_calibration(lab)
         rng = np.random.default_rng(3)
         poses = [[215 + rng.uniform(-220, 220), 215 + rng.uniform(-160, 160), rng.uniform(150, 450),
                   rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(-40, 40)] for _ in range(40)]

@@ -42,8 +42,10 @@ class CameraSim:
 
     def __init__(self, cfg: CameraConfig, carriage: Callable[[], tuple[float, float, float]], *,
                  at: tuple[float, float, float], tilt_deg: float, fps: float, port: int, seed: int = 0,
-                 lens: Lens | None = None) -> None:
+                 lens: Lens | None = None, mount: str = "bed") -> None:
         self.cfg, self.carriage, self.fps = cfg, carriage, fps
+        self.mount = mount  # its true mount: "frame" (the bed moves in Y beneath it) or "bed"
+        self.frame_y = at[1]  # on the frame: the carriage's Y in the camera's world (under the camera)
         self.rvec, self.tvec = look_down(at, tilt_deg)
         self.lens = lens or cfg.lens  # its own, true lens (the bench's camera_lens), not what [camera] believes
         self.k, self.dist = camera_matrix(self.lens), distortion(self.lens)
@@ -163,10 +165,15 @@ class CameraSim:
         cfg = self.cfg
         frame = np.full((cfg.height, cfg.width), DECK_GREY, dtype=np.uint8)
         if not self.dark:
+            cx, cy, cz = self.carriage()  # the tool's true place on the deck
+            # On the frame, the camera's world is the frame's: the bed (and every deck marker) is shifted by
+            # where it has moved, the carriage stays at the same Y; on the bed, the deck is still.
+            bed = cy - self.frame_y if self.mount == "frame" else 0.0
             for mk in cfg.deck_markers:
-                self._draw(frame, mk.id, mk.x, mk.y, mk.z, cfg.marker_mm)
-            cx, cy, cz = self.carriage()
-            self._draw(frame, cfg.carriage_marker, cx, cy, cz + cfg.carriage_marker_z_mm, cfg.carriage_marker_mm)
+                self._draw(frame, mk.id, mk.x, mk.y - bed, mk.z, cfg.marker_mm)
+            ox, oy = cfg.carriage_marker_offset_mm
+            self._draw(frame, cfg.carriage_marker, cx + ox, cy - bed + oy, cz + cfg.carriage_marker_z_mm,
+                       cfg.carriage_marker_mm)
             if self.board_pose is not None:
                 self._board(frame)
         frame = cv2.GaussianBlur(frame, (0, 0), 0.8)

@@ -40,4 +40,7 @@ class SimConfig(Section):
     camera_fps: float = Field(10.0, gt=0, le=30)
     # The simulated webcam's true lens (what it renders with), a C270-class one at 640x480: [camera] lens is
     # what the camera service believes, so a wrong lens there shows, as it would on a real bench.
-    camera_lens: Lens = Field(default_factory=lambda: SIM_LENS)  # where the carriage is when the bench starts
+    camera_lens: Lens = Field(default_factory=lambda: SIM_LENS)
+    # Where the simulated webcam is fixed ([camera] mount is what the camera service believes): the frame,
+    # over a bed that moves in Y (the Neptune 4's), or the bed itself.
+    camera_mount: Literal["frame", "bed"] = "frame"  # where the carriage is when the bench starts

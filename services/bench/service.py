@@ -101,7 +101,7 @@ class BenchService(Service):
 
             self.camera = CameraSim(CameraConfig.of(self.config), self.world.position, at=sc.camera_at,
                                     tilt_deg=sc.camera_tilt_deg, fps=sc.camera_fps, port=sc.camera_port, seed=sc.seed,
-                                    lens=sc.camera_lens)
+                                    lens=sc.camera_lens, mount=sc.camera_mount)
             self.devices.append(self.camera)
             self.ports["camera"] = self.camera.url
         threading.Thread(target=self._tick, name="bench-world", daemon=True).start()

@@ -58,7 +58,8 @@ SIM_MARKERS = [(30, 30, 0), (400, 30, 0), (30, 400, 0), (400, 400, 0), (215, 30,
 
 def sim_camera(port: int) -> dict:
     """The [camera] section for the bench's simulated webcam (served on `port`)."""
-    return {"source": f"http://127.0.0.1:{port}/stream.mjpg", "lens": SIM_LENS.model_dump(), "marker_mm": 50.0,
+    return {"source": f"http://127.0.0.1:{port}/stream.mjpg", "lens": SIM_LENS.model_dump(), "mount": "frame",
+            "marker_mm": 50.0,
             "carriage_marker_mm": 40.0,
             "deck_markers": [{"id": i, "x": x, "y": y, "z": z} for i, (x, y, z) in enumerate(SIM_MARKERS)]}
 

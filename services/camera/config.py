@@ -3,7 +3,7 @@ calibration `rainbot-svc camera calibrate` writes."""
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field, model_validator
 
@@ -65,6 +65,9 @@ class Calibration(Model):
     camera_mm: tuple[float, float, float]
     residual_mm: float = Field(ge=0)
     markers: int = Field(ge=4)
+    # A camera on the frame: the printer's Y (the bed's position) when it was calibrated; the map is of the
+    # bed's markers as they lay then. None: a camera on the bed.
+    bed_y: float | None = None
 
     @model_validator(mode="after")
     def _square(self) -> Calibration:
@@ -92,6 +95,11 @@ class CameraConfig(Section):
     carriage_marker: int = Field(10, ge=0, le=49)
     carriage_marker_mm: float = Field(25.0, gt=0)
     carriage_marker_z_mm: float = 60.0  # the carriage marker's height above the toolhead's Z
+    carriage_marker_offset_mm: tuple[float, float] = (0.0, 0.0)  # its centre's X/Y from the tool's
+    # Where the camera is fixed. "frame": to the printer's frame, as on a Neptune 4 whose bed moves in Y
+    # under a carriage that moves in X: X is the carriage marker's, Y the bed markers' displacement since
+    # calibration. "bed": to the bed (it travels with the deck): the carriage marker gives X and Y.
+    mount: Literal["frame", "bed"] = "frame"
     deck_markers: list[DeckMarker] = Field(default_factory=list)
     calibration: Calibration | None = None
     fault_mm: float = Field(2.0, gt=0)  # measured vs commanded, at rest, beyond this: a position fault

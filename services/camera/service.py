@@ -212,15 +212,30 @@ class CameraService(Service):
         corners = seen.get(self.cfg.carriage_marker)
         measured = residual = None
         if corners is not None and self.calibration is not None and commanded is not None:
-            xy = locate(self.calibration, centre(corners), commanded[2] + self.cfg.carriage_marker_z_mm)
-            measured = (round(float(xy[0]), 3), round(float(xy[1]), 3))
-            residual = round(float(np.hypot(xy[0] - commanded[0], xy[1] - commanded[1])), 3)
+            xy = self._where(self.calibration, corners, seen, commanded[2])
+            if xy is not None:
+                measured = (round(float(xy[0]), 3), round(float(xy[1]), 3))
+                residual = round(float(np.hypot(xy[0] - commanded[0], xy[1] - commanded[1])), 3)
         pos = m.CameraPosition(frame=self.frames, marker_seen=corners is not None, measured=measured,
                                commanded=commanded, residual_mm=residual, at_rest=at_rest)
         self.last = pos
         if self.session is not None:
             self.session.put(self.keys.camera_position(), m.encode(pos), encoding=m.MSGPACK)
         self._judge(pos)
+
+    def _where(self, cal, corners: np.ndarray, seen: dict[int, np.ndarray], z: float) -> np.ndarray | None:
+        """The tool's X/Y in printer coordinates. On the bed, the carriage marker says both; on the frame, it
+        says X, and the bed's markers say Y: how far they moved since calibration is how far the bed did."""
+        cfg = self.cfg
+        off = np.asarray(cfg.carriage_marker_offset_mm)
+        xy = locate(cal, centre(corners), z + cfg.carriage_marker_z_mm) - off
+        if cfg.mount == "bed" or cal.bed_y is None:
+            return xy
+        known = {mk.id: mk for mk in cfg.deck_markers}
+        shifts = [known[i].y - locate(cal, centre(c), known[i].z)[1] for i, c in seen.items() if i in known]
+        if not shifts:
+            return None  # no bed marker in view: Y cannot be told
+        return np.array([xy[0], cal.bed_y + float(np.median(shifts))])
 
     # ----------------------------------------------------------------- faults
     def _judge(self, pos: m.CameraPosition) -> None:
@@ -275,7 +290,15 @@ class CameraService(Service):
             self._collect = 0
             raise DeviceError(f"calibration: no frames from the camera ({self.camera})", code="no_frames")
         seen = {i: np.mean(v, axis=0) for i, v in self._seen.items()}
+        bed_y = None
+        if self.cfg.mount == "frame":  # the bed's markers lie where they are now: note where the bed is
+            commanded, at_rest = self._commanded()
+            if commanded is None or not at_rest:
+                raise DeviceError("calibration: a camera on the frame sees the bed's markers where the bed is; "
+                                  "home the gantry and let it rest first", code="bed_position")
+            bed_y = commanded[1]
         cal = solve(seen, self.cfg.deck_markers, self.cfg.marker_mm, self.cfg.lens, self.cfg.fault_mm / 2)
+        cal = cal.model_copy(update={"bed_y": bed_y})
         self.calibration = cal
         self._rest.clear()
         self.ask_publish()
