@@ -21,10 +21,10 @@ from .test_runner import _toml
 pytest.importorskip("cv2", reason="the camera needs the [camera] extra (opencv-python-headless)")
 
 
-@pytest.fixture(params=["frame"])
-def bench(procs, tmp_path, request):
-    """Router, bench (with its webcam, on the printer's frame unless the test asks for the bed), gantry,
-    pipette and camera, x20."""
+@contextlib.contextmanager
+def camera_bench(procs, tmp_path, mount: str = "frame", lens: bool = True):
+    """Router, bench (with its webcam on the printer's frame or on its bed), gantry, pipette and camera, x20;
+    `lens`: [camera] lens is the webcam's true one (as if calibrated), else none."""
     from rainbot.lab import Lab
     from rainbot.services.bench.config import SimConfig
     from rainbot.services.bench.simconfig import sim_config
@@ -32,7 +32,9 @@ def bench(procs, tmp_path, request):
 
     port = free_port()
     cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
-    SimConfig.of(cfg).camera_mount = CameraConfig.of(cfg).mount = request.param
+    SimConfig.of(cfg).camera_mount = CameraConfig.of(cfg).mount = mount
+    if not lens:
+        CameraConfig.of(cfg).lens = None
     path = tmp_path / "bench.toml"
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")
@@ -41,6 +43,12 @@ def bench(procs, tmp_path, request):
         start_bench(procs, path, lab, services=("gantry", "pipette", "camera"))
         wait_for(lambda: lab.state("camera").data["camera"] == "ok", 20, "frames from the bench's webcam")
         yield path, lab
+
+
+@pytest.fixture(params=["frame"])
+def bench(procs, tmp_path, request):
+    with camera_bench(procs, tmp_path, request.param) as b:
+        yield b
 
 
 def _calibrate(path, *extra: str) -> subprocess.CompletedProcess:
@@ -259,22 +267,11 @@ def test_the_lens_is_measured_from_a_charuco_board_before_anything_is_measured(p
     measures that lens and saves it; the deck calibration then fits, and a move is measured where it was."""
     import threading
 
-    from rainbot.lab import Lab
     from rainbot.services.bench.config import SimConfig
-    from rainbot.services.bench.simconfig import sim_config
     from rainbot.services.camera.config import CameraConfig
     from rainbot.shared.config import load_config
 
-    port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
-    CameraConfig.of(cfg).lens = None
-    path = tmp_path / "bench.toml"
-    cfg.save(path)
-    procs.rainbot("router", "--config", str(path), name="router")
-    wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
-    with Lab.connect(path) as lab:
-        start_bench(procs, path, lab, services=("gantry", "pipette", "camera"))
-        wait_for(lambda: lab.state("camera").data["camera"] == "ok", 20, "frames from the bench's webcam")
+    with camera_bench(procs, tmp_path, lens=False) as (path, lab):
         assert "run `rainbot-svc camera calibrate-lens`" in lab.state("camera").data["lens"]
         res = _calibrate(path)
         assert res.returncode != 0 and "no lens calibration" in res.stderr, res.stderr
