@@ -52,6 +52,9 @@ class Clock:
         """Device seconds (monotonic)."""
         return self.at(time.perf_counter())
 
+    def _latest(self) -> tuple[float, float, float, float, float]:
+        return self._read(lambda: self._seg(self._u64(_COUNT) - 1))
+
     def at(self, perf_counter_time: float) -> float:
         """The device time of a moment given as time.perf_counter() (e.g. when a byte arrived)."""
         return (perf_counter_time - self._t0) * self.scale
@@ -146,7 +149,7 @@ class SharedClock(Clock):
         self._fd = self._open()  # the writer's lock and the mapping
         self._wait_fd = os.open(self.path, os.O_RDONLY)  # a reader waits on the writer's lock through its own
         self._mm = mmap.mmap(self._fd, _SIZE)
-        if self._read(lambda: self._seg(self._u64(_COUNT) - 1))[2] != scale:
+        if self._latest()[2] != scale:
             # A bench restarted at another speed: every process follows the file.
             self._append(lambda t, now: (t, now, scale, math.inf, math.inf))
 
@@ -249,7 +252,7 @@ class SharedClock(Clock):
 
     def wait_until(self, t: float, abort: threading.Event | None = None) -> bool:
         if self._holder == threading.get_ident():
-            cap = self._read(lambda: self._seg(self._u64(_COUNT) - 1))[3]
+            cap = self._latest()[3]
             if t > cap:  # would wait out MAX_HOLD_WALL_S for time this very thread stopped
                 raise RuntimeError(f"waiting for device time {t:.3f} beyond the hold at {cap:.3f} this thread set")
         return super().wait_until(t, abort)

@@ -27,8 +27,27 @@ def board():
     sim.close()
 
 
+def test_the_chip_model_speaks_pyftdis_protocol_table():
+    """The model's request numbers, modem status and identity are the independent library's, not ours: pyftdi
+    names the FTDI vendor requests, the transmitter-empty bit and the FT232R/FT245R family's bcdDevice."""
+    from pyftdi.ftdi import Ftdi
+    from rainbot.services.bench import ft245r_sim as chip
+
+    assert (chip.RESET, chip.MODEM_CTRL, chip.FLOW_CTRL, chip.BAUDRATE, chip.DATA, chip.POLL_MODEM_STATUS,
+            chip.EVENT_CHAR, chip.ERROR_CHAR, chip.SET_LATENCY, chip.GET_LATENCY, chip.SET_BITMODE,
+            chip.READ_PINS, chip.READ_EEPROM) == (
+        Ftdi.SIO_REQ_RESET, Ftdi.SIO_REQ_SET_MODEM_CTRL, Ftdi.SIO_REQ_SET_FLOW_CTRL, Ftdi.SIO_REQ_SET_BAUDRATE,
+        Ftdi.SIO_REQ_SET_DATA, Ftdi.SIO_REQ_POLL_MODEM_STATUS, Ftdi.SIO_REQ_SET_EVENT_CHAR,
+        Ftdi.SIO_REQ_SET_ERROR_CHAR, Ftdi.SIO_REQ_SET_LATENCY_TIMER, Ftdi.SIO_REQ_GET_LATENCY_TIMER,
+        Ftdi.SIO_REQ_SET_BITMODE, Ftdi.SIO_REQ_READ_PINS, Ftdi.SIO_REQ_READ_EEPROM)
+    assert chip.BITBANG == Ftdi.BitMode.BITBANG
+    assert int.from_bytes(chip.MODEM_STATUS, "little") & Ftdi.MODEM_TEMT
+    assert Ftdi.DEVICE_NAMES[chip.BCD_DEVICE] == "ft232r" and (chip.VENDOR, chip.PRODUCT) == (0x0403, 0x6001)
+
+
 def test_every_relay_switches_by_its_channel_and_the_pins_read_back(board):
     sim, b = board
+    assert b._gpio.ftdi.ic_name == "ft232r"  # pyftdi took the model for the chip it is
     assert sim.chip.mode == BITBANG and sim.chip.direction == 0xFF and sim.chip.latch == 0  # nothing energised
     for ch in range(1, 9):
         b.set(ch, True)

@@ -32,7 +32,7 @@ class SimConfig(Section):
     stock_error: dict[DyeName, Annotated[float, Field(gt=-0.5, lt=0.5)]] = Field(default_factory=dict)
     # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
     printer_cfg: str | None = None
-    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
     # A webcam over the deck ([camera] holds its lens and markers): served as MJPEG on this loopback port.
     camera_port: int | None = Field(None, ge=0, le=65535)
     camera_at: tuple[float, float, float] = (215.0, 215.0, 900.0)  # its pinhole, printer coordinates (mm)
@@ -43,4 +43,4 @@ class SimConfig(Section):
     camera_lens: Lens = Field(default_factory=lambda: SIM_LENS)
     # Where the simulated webcam is fixed ([camera] mount is what the camera service believes): the frame,
     # over a bed that moves in Y (the Neptune 4's), or the bed itself.
-    camera_mount: Literal["frame", "bed"] = "frame"  # where the carriage is when the bench starts
+    camera_mount: Literal["frame", "bed"] = "frame"

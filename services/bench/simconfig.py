@@ -36,7 +36,8 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
         "zenoh": {"mode": "client", "connect": [ep]},
         "router": {"listen": [ep]},
         "gantry": gantry,
-        # An LCUS board, over a loopback datagram link (its frames' kernel arrival times: datagram_device.py).
+        # The relay board over a loopback datagram link (each write's kernel arrival time: datagram_device.py):
+        # the FT245R's USB transfers through pyusb's lowest layer, or an LCUS board's serial frames.
         "pipette": ({"driver": "ft245r", "usb_bus": f"udp://127.0.0.1:{relay_port}"} if relay_board == "ft245r" else
                     {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"}),
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),

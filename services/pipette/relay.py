@@ -19,6 +19,8 @@ from __future__ import annotations
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any
 
 import serial
 
@@ -77,10 +79,11 @@ class RelayBoard(ABC):
             self.state[channel] = on
             return (before + self.clock.now()) / 2
 
-    def all_off(self) -> None:
-        """Every channel OFF, confirmed by the board's own read-back where it has one; DeviceError names any
-        relay still on. The channels believed on go first; the board's report then says which others need
-        a frame (all of them, without a read-back), and each one still on gets one retry."""
+    def all_off(self) -> bool:
+        """Every channel OFF, confirmed by the board's own read-back where it has one (returns whether it
+        was); DeviceError names any relay still on. The channels believed on go first; the board's report
+        then says which others need a frame (all of them, without a read-back), and each one still on gets
+        one retry."""
         t0 = time.perf_counter()
         with self.lock:
             believed_on = [ch for ch, on in self.state.items() if on]
@@ -88,6 +91,7 @@ class RelayBoard(ABC):
                 self.state[ch] = False
             self._all_off(believed_on)
             still: list[int] = []
+            read: dict[int, bool] | None = None
             for attempt in range(3):
                 read = self.read_back()
                 if read is None:  # no read-back: every channel, whatever we believe, and trust the frames
@@ -104,6 +108,7 @@ class RelayBoard(ABC):
                 self.state[ch] = True
             raise DeviceError(f"relay board: channel(s) {', '.join(map(str, still))} still ON after all-off",
                               code="relay_stuck")
+        return read is not None
 
     @abstractmethod
     def open(self) -> None: ...
@@ -168,8 +173,12 @@ class LcusBoard(RelayBoard):
         # ago: its answers are trusted only once it has settled from now.
         self._last_frame = self.clock.now()
 
+    def _settled_at(self) -> float:
+        """The device time from which the board's status answer can be trusted."""
+        return self._last_frame + max(self.frame_gap_s, self.settle_s)
+
     def _settling(self) -> bool:
-        return self.clock.now() < self._last_frame + self.settle_s
+        return self.clock.now() < self._settled_at()
 
     def close(self) -> None:
         if self._ser is not None:
@@ -197,7 +206,7 @@ class LcusBoard(RelayBoard):
         answer after a frame is often stale), and taken only when two answers in a row agree."""
         if not self.status_query:
             return None
-        wait = self._last_frame + max(self.frame_gap_s, self.settle_s) - self.clock.now()
+        wait = self._settled_at() - self.clock.now()
         if wait > 0:
             self.clock.sleep(wait)
         last = self._query()
@@ -274,13 +283,17 @@ class Ft245rBoard(RelayBoard):
     def byte_for(self, state: dict[int, bool]) -> int:
         return sum(1 << self.bit_map[ch] for ch, on in state.items() if on)
 
-    def _put(self, byte: int) -> None:
+    def _usb(self, call: Callable[[Any], Any]) -> Any:
+        """`call(gpio)`, pyftdi's and pyusb's errors alike a link error: the board is gone or wedged."""
         if self._gpio is None:
             raise DeviceError("FT245R board is not open", code="link")
         try:
-            self._gpio.write(byte)
-        except Exception as exc:  # pyftdi's and pyusb's errors alike: the board is gone or wedged
+            return call(self._gpio)
+        except Exception as exc:
             raise DeviceError(f"FT245R board link failed: {exc}", code="link") from exc
+
+    def _put(self, byte: int) -> None:
+        self._usb(lambda gpio: gpio.write(byte))
 
     def _write(self, channel: int, on: bool) -> None:
         new = dict(self.state)
@@ -293,10 +306,7 @@ class Ft245rBoard(RelayBoard):
     def read_back(self) -> dict[int, bool] | None:
         if self._gpio is None:
             return None
-        try:
-            pins = self._gpio.read()
-        except Exception as exc:  # pyftdi's USB errors: the board is gone
-            raise DeviceError(f"FT245R board link failed: {exc}", code="link") from exc
+        pins = self._usb(lambda gpio: gpio.read())
         return {ch: bool(pins >> bit & 1) for ch, bit in self.bit_map.items()}
 
 

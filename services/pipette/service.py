@@ -251,9 +251,8 @@ class PipetteService(Service):
     def _all_off_confirmed(self) -> None:
         t0 = self.clock.now()
         try:
-            self.board.all_off()
-            self.all_off = {"confirmed": self.board.read_back() is not None, "ms": (self.clock.now() - t0) * 1000,
-                            "error": None}
+            confirmed = self.board.all_off()  # its own read-back, where the board has one: not asked twice
+            self.all_off = {"confirmed": confirmed, "ms": (self.clock.now() - t0) * 1000, "error": None}
         except Exception as exc:
             message = exc.message if isinstance(exc, DeviceError) else f"{type(exc).__name__}: {exc}"
             self.fault = message
