@@ -225,7 +225,7 @@ def test_the_twin_shows_the_frames_and_plots_commanded_against_measured(tmp_path
     rows = rrd_rows(tmp_path / "past.rrd")
     assert len(rows["/camera/image"]) == 3
     assert len(rows["/plots/camera/x_measured"]) == 3 and len(rows["/plots/camera/x_commanded"]) == 3
-    assert "/bench/camera_measured" in rows
+    assert "/bench/deck/camera_measured" in rows
 
 
 def test_a_wrong_lens_is_refused_at_calibration_not_measured_with():

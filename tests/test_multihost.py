@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from typing import Any
 
 import pytest
 
@@ -17,6 +18,18 @@ pytestmark = pytest.mark.slow
 
 DEADMAN_S = 1.0
 DEVICES = ("gantry", "pipette")
+
+
+def bench_truth(op: Any, timeout: float = 10.0) -> dict[str, Any]:
+    """The simulator's truth. Its token and its queryable reach the router as two declarations when the pi
+    rejoins, so ask until the queryable answers, and say the last answer if it never does."""
+    deadline = time.monotonic() + timeout
+    while True:
+        answer = op.ask("call", service="bench", verb="truth")
+        if "result" in answer:
+            return answer["result"]
+        assert time.monotonic() < deadline, f"the simulator's truth: {answer}"
+        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -75,18 +88,19 @@ def test_a_cut_link_to_the_pi_mid_move_halts_and_latches_and_the_run_waits_for_t
     net.cut("pi")
     time.sleep(DEADMAN_S + 2.0)
     net.mend("pi")
-    wait_for(lambda: set(DEVICES) <= set(op.ask("alive")["alive"]), 20, "the pi back on the router")
+    # the simulator rejoins on its own session: its queryable can come back after the devices' tokens
+    wait_for(lambda: {"bench", *DEVICES} <= set(op.ask("alive")["alive"]), 20, "the pi back on the router")
     for role in DEVICES:  # each latched by its own dead-man: the run's lease and the router went silent together
         # "alive" can come back before a rejoined service's state does: wait for the state itself
         wait_for(lambda r=role: op.ask("state", service=r)["state"] is not None, 20, f"{role}'s state after the mend")
         st = op.ask("state", service=role)["state"]
         assert st["estopped"] and st["latched_why"].startswith("dead-man: "), st
-    truth = op.ask("call", service="bench", verb="truth")["result"]
+    truth = bench_truth(op)
     assert truth["printer_state"] == "shutdown"
     halted_after = truth["printer_shutdown_at"] - cut_at
     assert 0 < halted_after < DEADMAN_S + 0.5, halted_after  # the printer's M112 (benchmarks/multihost.py times it)
     time.sleep(1.0)
-    assert op.ask("call", service="bench", verb="truth")["result"]["position"] == truth["position"]  # nothing moved
+    assert bench_truth(op)["position"] == truth["position"]  # nothing moved
 
     wait_for(lambda: (op.ask("state", service="run")["state"] or {}).get("data", {}).get("waiting_for_operator"),
              60, "the run waiting for the operator")

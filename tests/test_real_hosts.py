@@ -43,7 +43,9 @@ KALICO = {
     "coord": "a macro renders toolhead coordinates as Coord(x=.., y=.., z=.., e=..), upstream as a tuple",
     "restart": "FIRMWARE_RESTART has no 1 s pause: the STATUS polls upstream answered 'not ready' find it Ready",
     "startup": "one '// Klipper state: Ready' at start where upstream wrote two",
+    "velocity_limit": "SET_VELOCITY_LIMIT's report adds max_z_velocity and max_z_accel lines",
 }
+_Z_LIMITS = ("// max_z_velocity:", "// max_z_accel:")
 _BANNER = ("// Welcome to Kalico", "// For more information, visit https://kalico.gg/telemetry")
 _COORD = re.compile(r"Coord\(x=([^,]+), y=([^,]+), z=([^,]+), e=([^)]+)\)")
 _TUPLE = re.compile(r"\((-?[\d.]+), (-?[\d.]+), (-?[\d.]+), (-?[\d.]+)\)")
@@ -274,8 +276,10 @@ class Bench:
         cfg = sim_config(tmp / "run", router_port=port, services=["gantry"],
                          moonraker_port=moonraker.port if moonraker else None)
         cfg.clock = ClockConfig()  # a real printer's time
+        gantry = GantryConfig.of(cfg)
+        gantry.limits.max_velocity = 200.0  # under the printer's 250: what a liquid hold is undone to is the printer's
         if moonraker is None:
-            GantryConfig.of(cfg).port = str(klippy.pty)
+            gantry.port = str(klippy.pty)
         self.path = tmp / "bench.toml"
         cfg.save(self.path)
         self.klippy = klippy
@@ -324,11 +328,21 @@ def test_gantry_on_the_real_host_homes_moves_stops_resets_and_stays_in_step(benc
     assert not st.fault and not st.estopped, st  # the setup check passed on the real RAINBOT_REPORT
     with pytest.raises(Refused, match="not homed"):
         lab.gantry.move_to(100, 100, 300)
+    traffic: list[tuple[str, str]] = []
+    lab.subscribe(lab.keys.gcode(), lambda key, d: traffic.append((d["dir"], d["line"])))
     home = lab.gantry.home()
     assert home == pytest.approx([0, 0, 505])  # Z to the top (rainbot.cfg), X and Y to 0, no retract
     bench.in_step(home)
     for target in ((60, 60, 500), (120, 20, 495), (30, 90, 500)):  # short: real time
         bench.in_step(lab.gantry.move_to(*target))
+    # Each command's motion under the liquid limits, then the printer's own [printer] values (from the real
+    # RAINBOT_REPORT, or Moonraker's configfile) back: klippy took both without a word, holds its own now.
+    wait_for(lambda: sum(1 for _, ln in traffic if ln.startswith("SET_VELOCITY_LIMIT")) >= 8, 5, "the limits' lines")
+    sent = [ln for d, ln in traffic if d == "tx"]
+    assert sent[:2] == ["SET_VELOCITY_LIMIT VELOCITY=100 ACCEL=1500", "G28"], sent[:4]
+    assert sent.count("SET_VELOCITY_LIMIT VELOCITY=250 ACCEL=3000") == 4, sent
+    assert not any(ln.startswith("!!") for d, ln in traffic if d == "rx"), traffic
+    assert k.query(toolhead=["max_velocity", "max_accel"])["toolhead"] == {"max_velocity": 250.0, "max_accel": 3000.0}
     # e-stop: klippy shut down, the gantry latched
     assert lab.estop().ok
     wait_for(lambda: k.call("info")["state"] == "shutdown", 10, "klippy shut down")
@@ -397,26 +411,45 @@ def test_a_printer_shut_down_by_anyone_latches_the_gantry_and_says_so(bench):
     assert "shut down" in lab.state("gantry").latched_why
 
 
-def test_macros_while_shut_down_answer_as_the_real_host(kalico, tmp_path):
-    """RAINBOT_REPORT after M112: the real host's shutdown answer, from the simulator too (item 3)."""
+def _both(kalico: Path, tmp: Path, lines: list[str]) -> tuple[list[list[str]], list[list[str]]]:
+    """Each line's answer from the real klippy and from the simulator, on their ptys, the same printer.cfg."""
     from rainbot.services.bench.clock import Clock
     from rainbot.services.bench.klipper_pty import KlipperPty
     from rainbot.services.bench.klipper_sim import KlipperSim
 
-    lines = ["M112", "RAINBOT_REPORT", "STATUS"]
-    k = rh.Klippy(kalico, _printer(tmp_path), tmp_path / "klippy")
+    k = rh.Klippy(kalico, _printer(tmp), tmp / "klippy")
     with rh.running(k.start()):
         real = _exchange(str(k.pty), lines)
-    sim = KlipperSim(_printer(tmp_path), clock=Clock(1e9))
-    pty = KlipperPty(sim, tmp_path / "sim-printer")
+    sim = KlipperSim(_printer(tmp), clock=Clock(1e9))
+    pty = KlipperPty(sim, tmp / "sim-printer")
     pty.announce()
     try:
-        ours = _exchange(str(tmp_path / "sim-printer"), lines)
+        ours = _exchange(str(tmp / "sim-printer"), lines)
     finally:
         pty.close()
         sim.close()
+    return real, ours
+
+
+def test_macros_while_shut_down_answer_as_the_real_host(kalico, tmp_path):
+    """RAINBOT_REPORT after M112: the real host's shutdown answer, from the simulator too (item 3)."""
+    real, ours = _both(kalico, tmp_path, ["M112", "RAINBOT_REPORT", "STATUS"])
     assert "!! Shutdown due to M112 command" in real[1]
     assert ours == real
+
+
+def test_set_velocity_limit_answers_as_the_real_host(kalico, tmp_path):
+    """The gantry's liquid limits go out as SET_VELOCITY_LIMIT: set silently, reported when asked with
+    nothing it knows, bad values refused in klippy's words, refused while shut down."""
+    lines = ["SET_VELOCITY_LIMIT ACCEL=800 VELOCITY=60", "SET_VELOCITY_LIMIT", "SET_VELOCITY_LIMIT ACCEL=-5",
+             "SET_VELOCITY_LIMIT VELOCITY=0", "SET_VELOCITY_LIMIT ACCEL=abc",
+             "SET_VELOCITY_LIMIT MINIMUM_CRUISE_RATIO=1", "SET_VELOCITY_LIMIT SQUARE_CORNER_VELOCITY=-1",
+             "SET_VELOCITY_LIMIT SQUARE_CORNER_VELOCITY=2 MINIMUM_CRUISE_RATIO=0.3",
+             "SET_VELOCITY_LIMIT ACCEL_TO_DECEL=100", "M112", "SET_VELOCITY_LIMIT ACCEL=500"]
+    real, ours = _both(kalico, tmp_path, lines)
+    assert real[0] == ["ok"] and "// max_accel: 800.000000" in real[1]
+    upstream = [[ln for ln in answer if not ln.startswith(_Z_LIMITS)] for answer in real]
+    assert ours == upstream
 
 
 def _exchange(port: str, lines: list[str]) -> list[list[str]]:

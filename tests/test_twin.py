@@ -43,6 +43,14 @@ def _reading(i: int) -> bytes:
                           "channels": ["r", "g", "b", "clear"], "counts": [i, 2 * i, 3 * i, 4 * i], "saturated": []})
 
 
+def _vec(row: dict) -> list[float] | None:
+    """A Transform3D row's translation, or None (a row of another component)."""
+    t = row.get("Transform3D:translation")
+    while isinstance(t, list) and t and isinstance(t[0], list):
+        t = t[0]
+    return t or None
+
+
 def rrd_rows(path: Path) -> dict[str, list[dict]]:
     """Every row of an .rrd by entity, read with Rerun's own reader (times as ns integers)."""
     import pyarrow as pa
@@ -229,11 +237,20 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     assert twin.wait(timeout=30) == 0
     wait_for(lambda: not _servers(web), 10, "the twin's rerun server gone with it")
     rows = rrd_rows(out / "bench.rrd")
-    for entity in ("/bench/volume", "/bench/deck/red", "/bench/deck/plate", "/bench/deck/tips/tips",
-                   "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette", "/bench/carriage/tip",
-                   "/bench/trail", "/bench/commanded", "/bench/sensor", "/plots/gantry/z", "/plots/relays/1",
-                   "/events"):
+    for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
+                   "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
+                   "/bench/carriage/tip", "/bench/deck/trail", "/bench/deck/commanded", "/bench/deck/sensor",
+                   "/plots/gantry/z", "/plots/relays/1", "/events"):
         assert entity in rows, (entity, sorted(rows))
+    # The Neptune 4's bed moves in Y: the carriage stays at the bed's mid-travel, the deck moves opposite the
+    # gantry's Y, so the tip is drawn over the deck point it is over.
+    carriage_y = {_vec(r)[1] for r in rows["/bench/carriage"] if _vec(r)}
+    assert carriage_y == {215.0}, carriage_y
+    bed_at = {r["bench_time"]: _vec(r)[1] for r in rows["/bench/deck"] if _vec(r)}
+    gantry_y = {r["bench_time"]: r["Scalars:scalars"][0] for r in rows["/plots/gantry/y"]}
+    both = sorted(set(bed_at) & set(gantry_y))
+    assert len({round(gantry_y[t]) for t in both}) > 3, both[:5]  # it moved in Y while drawn
+    assert all(bed_at[t] == pytest.approx(215.0 - gantry_y[t]) for t in both)
     assert any(k.startswith("/plots/sensor/as7341/") for k in rows)
     assert any(r["Scalars:scalars"][0] == 1.0 for r in rows["/plots/relays/1"])  # the plunger's timed pulses
     events = " ".join(t for r in rows["/events"] for t in r["TextLog:text"])

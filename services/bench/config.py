@@ -32,6 +32,10 @@ class SimConfig(Section):
     stock_error: dict[DyeName, Annotated[float, Field(gt=-0.5, lt=0.5)]] = Field(default_factory=dict)
     # The simulated printer's printer.cfg; default: a stock Neptune 4 Max with deploy/klipper/rainbot.cfg included.
     printer_cfg: str | None = None
+    # A tip's hanging drop falls when the carriage accelerates harder than this (mm/s^2; above the stock
+    # Neptune 4's 3000: a guess until measured on hardware, docs/devices.md), `drop_ul` of what it holds.
+    drop_accel: float = Field(5000.0, gt=0)
+    drop_ul: float = Field(2.0, ge=0, le=50)
     power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
     # A webcam over the deck ([camera] holds its lens and markers): served as MJPEG on this loopback port.
     camera_port: int | None = Field(None, ge=0, le=65535)

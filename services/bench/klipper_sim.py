@@ -37,7 +37,8 @@ READY_MESSAGE = "Printer is ready"
 BUFFER_S = 1.0  # klippy delays a G1's ok while more than about this much motion is queued
 DISCONNECT_NOTICE_S = 0.03  # the restart's "Klipper state: Disconnect" follows its ok by ~30 ms
 NOT_READY_OK = {"M110", "M112", "M115", "RESTART", "FIRMWARE_RESTART", "ECHO", "STATUS", "HELP", "M118", "RESPOND"}
-MOTION = {"G0", "G1", "G4", "G28", "M400", "M18", "M84", "SET_KINEMATIC_POSITION"}
+# Refused while shut down (as klippy's toolhead refuses them), beside the macros
+MOTION = {"G0", "G1", "G4", "G28", "M400", "M18", "M84", "SET_KINEMATIC_POSITION", "SET_VELOCITY_LIMIT"}
 _WORDS = re.compile(r"([A-Z_]+|[A-Z*])")
 _EXTENDED = re.compile(r"^\s*(?:N[0-9]+\s*)?(?P<cmd>[a-zA-Z_][a-zA-Z0-9_]+)(?:\s+|$)(?P<args>[^#*;]*?)\s*(?:[#*;].*)?$")
 _READY = object()
@@ -99,6 +100,23 @@ class Command:
             return {k.upper(): v for k, v in pairs}
         except ValueError as exc:
             raise GcodeError(f"Malformed command '{self.commandline}'") from exc
+
+    def get_float(self, key: str, above: float | None = None, minval: float | None = None,
+                  below: float | None = None) -> float | None:
+        """An extended command's number, checked with klippy's GCodeCommand.get_float words."""
+        raw = self.extended().get(key)
+        if raw is None:
+            return None
+        try:
+            v = float(raw)
+        except ValueError as exc:
+            raise GcodeError(f"Error on '{self.origline.strip()}': unable to parse {raw}") from exc
+        for bad, rule in ((minval is not None and v < minval, f"must have minimum of {minval}"),
+                          (above is not None and v <= above, f"must be above {above}"),
+                          (below is not None and v >= below, f"must be below {below}")):
+            if bad:
+                raise GcodeError(f"Error on '{self.origline.strip()}': {key} {rule}")
+        return v
 
     def raw_params(self) -> str:
         """The text after the command's name (what M118 and a macro's `rawparams` see)."""
@@ -227,6 +245,8 @@ class KlipperSim:
             self.commanded = [0.0, 0.0, 0.0, 0.0]
             self.base = [0.0, 0.0, 0.0, 0.0]
             self.absolute, self.speed = True, 25.0
+            c = self.cfg  # a restart reloads printer.cfg: SET_VELOCITY_LIMIT's values are gone
+            self.toolhead.set_limits(c.max_velocity, c.max_accel, c.square_corner_velocity, 0.5)
 
         def back() -> None:
             self.clock.sleep(self.restart_s)
@@ -300,10 +320,12 @@ class KlipperSim:
         """klippy's status objects (printer.* in macros, objects/query in Moonraker)."""
         lo, hi = self.limits()
         live = self.live_kinematic()
+        th = self.toolhead
         return {
             "toolhead": {"position": Coord(*self.commanded), "homed_axes": "".join(a for a in "xyz" if a in self.homed),
                          "axis_minimum": Coord(*lo, 0), "axis_maximum": Coord(*hi, 0),
-                         "max_velocity": self.cfg.max_velocity, "max_accel": self.cfg.max_accel},
+                         "max_velocity": th.max_v, "max_accel": th.max_a, "square_corner_velocity": th.scv,
+                         "minimum_cruise_ratio": th.min_cruise_ratio},
             "motion_report": {"live_position": Coord(*live, self.commanded[3])},
             "webhooks": {"state": self.state, "state_message": self.state_message},
             "configfile": {"settings": self.cfg.settings},
@@ -373,6 +395,20 @@ class KlipperSim:
         pre = p.get("PREFIX", pre)
         msg = p.get("MSG", "")
         out.append(f"{pre} {msg}" if msg else pre)
+        return ""
+
+    def _cmd_SET_VELOCITY_LIMIT(self, c: Command, out: list[str]) -> str:
+        """klippy's toolhead: set what is given (no ceiling: the config's max is only the start); with
+        nothing it knows (an unknown parameter is ignored), report the limits."""
+        v, a = c.get_float("VELOCITY", above=0.0), c.get_float("ACCEL", above=0.0)
+        scv = c.get_float("SQUARE_CORNER_VELOCITY", minval=0.0)
+        mcr = c.get_float("MINIMUM_CRUISE_RATIO", minval=0.0, below=1.0)
+        th = self.toolhead
+        th.set_limits(v, a, scv, mcr)
+        if (v, a, scv, mcr) == (None, None, None, None):
+            out.extend(_info(f"max_velocity: {th.max_v:.6f}\nmax_accel: {th.max_a:.6f}\n"
+                             f"minimum_cruise_ratio: {th.min_cruise_ratio:.6f}\n"
+                             f"square_corner_velocity: {th.scv:.6f}"))
         return ""
 
     # ----------------------------------------------------------------- state commands

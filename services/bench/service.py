@@ -59,7 +59,8 @@ class BenchService(Service):
         self.pipette = pc
         self.world = World(self.deck, self.clock, seed=self.sim.seed, full_ul=1000.0, stroke_mm=pc.stroke_mm,
                            speed_mm_s=pc.speed_mm_s * (1 + self.sim.plunger_speed_error),
-                           eject_stroke_mm=pc.eject_stroke_mm, pump_ul_s=pc.pump_ul_s)
+                           eject_stroke_mm=pc.eject_stroke_mm, pump_ul_s=pc.pump_ul_s,
+                           drop_accel=self.sim.drop_accel, drop_ul=self.sim.drop_ul)
         self.world.tip_blockage = self.sim.tip_blockage
         self.run_dir = config.path(self.sim.run_dir)
         self.devices: list[Any] = []
@@ -78,6 +79,7 @@ class BenchService(Service):
         self.world.position = lambda: self._slipped(self.printer.position())
         self.world.position_at = lambda t: self._slipped(self.printer.toolhead.position_at(t))
         self.printer.on_line = self.world.tick
+        self.printer.toolhead.on_moved = self.world.moved  # every move shakes the liquid on the bed and the tip
         self.terminal = KlipperPty(self.printer, self.run_dir / "klipper")
         self.devices.append(self.terminal)
         self.ports["klipper"] = str(self.run_dir / "klipper")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 Vec = tuple[float, float, float]
@@ -94,6 +95,9 @@ class Toolhead:
         self.now = now  # () -> simulated seconds
         self.max_v, self.max_a, self.max_z_v, self.max_z_a = max_v, max_a, max_z_v, max_z_a
         self.scv = square_corner_velocity
+        self.min_cruise_ratio = 0.5  # klippy's default; kept only to report it
+        # Each move once the carriage has made it (or an e-stop cut it), outside the lock: the world's physics.
+        self.on_moved: Callable[[Segment], None] | None = None
         self.lock = threading.RLock()
         self._rest: Vec = position  # where the carriage sits when nothing moves
         self.queue: list[Segment] = []
@@ -101,22 +105,37 @@ class Toolhead:
         self.late_pieces = 0  # moves that would have joined the one before but came after it began to slow
         self._last: Segment | None = None  # the latest move queued (kept after it ended)
         self._done: collections.deque[Segment] = collections.deque(maxlen=256)  # recent moves, for position_at
+        self._unreported: list[Segment] = []  # made moves on_moved has not heard of yet
+
+    def _now_at(self) -> Vec:
+        """Where the carriage is now, finished moves retired into the history (call under the lock)."""
+        t = self.now()
+        while self.queue and self.queue[0].t_end <= t:
+            seg = self.queue.pop(0)
+            self._done.append(seg)
+            self._unreported.append(seg)
+            self._rest = seg.end
+        return self.queue[0].at(t) if self.queue and self.queue[0].t0 <= t else self._rest
 
     def position(self) -> Vec:
         with self.lock:
-            t = self.now()
-            while self.queue and self.queue[0].t_end <= t:
-                seg = self.queue.pop(0)
-                self._done.append(seg)
-                self._rest = seg.end
-            if self.queue and self.queue[0].t0 <= t:
-                return self.queue[0].at(t)
-            return self._rest
+            p = self._now_at()
+        self._report()
+        return p
+
+    def _report(self) -> None:
+        """Each made move to on_moved, outside the lock: the world takes its own lock, and holding it asks
+        the toolhead where the carriage was."""
+        with self.lock:
+            moved, self._unreported = self._unreported, []
+        if self.on_moved is not None:
+            for seg in moved:
+                self.on_moved(seg)
 
     def position_at(self, t: float) -> Vec:
         """Where the carriage was at device time `t` (a moment just past: when a relay frame arrived)."""
+        self.position()  # retire finished moves into the history (and report them) before taking the lock
         with self.lock:
-            self.position()  # retire finished moves into the history
             for seg in (*self._done, *self.queue):
                 if seg.t0 <= t < seg.t_end:
                     return seg.at(t)
@@ -132,7 +151,7 @@ class Toolhead:
 
     def end(self) -> Vec:
         with self.lock:
-            return self.queue[-1].end if self.queue else self.position()
+            return self.queue[-1].end if self.queue else self._now_at()
 
     def limits_for(self, start: Vec, end: Vec, speed: float) -> tuple[float, float]:
         """klippy's rule: the speed is capped at max_velocity, and a move's Z share caps speed and accel."""
@@ -168,17 +187,29 @@ class Toolhead:
             self._last = self.queue[-1]
             return self.queue[-1].t_end
 
+    def set_limits(self, velocity: float | None = None, accel: float | None = None,
+                   square_corner_velocity: float | None = None, min_cruise_ratio: float | None = None) -> None:
+        """SET_VELOCITY_LIMIT: moves queued from now on obey the new limits."""
+        with self.lock:
+            self.max_v = self.max_v if velocity is None else velocity
+            self.max_a = self.max_a if accel is None else accel
+            self.scv = self.scv if square_corner_velocity is None else square_corner_velocity
+            self.min_cruise_ratio = self.min_cruise_ratio if min_cruise_ratio is None else min_cruise_ratio
+
     def stop(self) -> Vec:
         """Motion ends where the carriage is now (an emergency stop)."""
         with self.lock:
-            p = self.position()
+            p = self._now_at()
             t = self.now()
             for seg in self.queue:  # what was travelled of the cut move stays in the history
                 if seg.t0 <= t:
-                    self._done.append(Segment(seg.start, p, seg.t0, seg.v, seg.a) if seg.t_end > t else seg)
+                    cut = Segment(seg.start, p, seg.t0, seg.v, seg.a) if seg.t_end > t else seg
+                    self._done.append(cut)
+                    self._unreported.append(cut)
             self.queue.clear()
             self._rest = p
-            return p
+        self._report()
+        return p
 
     def idle_at(self) -> float:
         with self.lock:

@@ -14,6 +14,8 @@ import numpy as np
 
 from ...shared.deck import Deck, Well
 from .clock import Clock
+from .slosh import Slosh
+from .toolhead_sim import Segment
 
 # The simulated vessel's physics: what its drain pump's intake cannot reach. The lab layer books the same
 # figure (lab/vessel.py) as a measured property of the real vessel; the simulator does not import it.
@@ -68,7 +70,7 @@ class Mixing:
 class World:
     def __init__(self, deck: Deck, clock: Clock, seed: int = 0, full_ul: float = 1000.0,
                  stroke_mm: float = 30.0, speed_mm_s: float = 15.0, eject_stroke_mm: float = 50.0,
-                 pump_ul_s: float = 4000.0) -> None:
+                 pump_ul_s: float = 4000.0, drop_accel: float = 5000.0, drop_ul: float = 2.0) -> None:
         self.deck = deck
         self.clock = clock
         # A stream per kind of chance, each drawn in an order the bench's commands fix: the n-th actuation's
@@ -92,6 +94,7 @@ class World:
         self._pump_t = 0.0
         self.pump_ul_s = pump_ul_s
         self.log: list[dict] = []  # what physically happened, for tests and the twin
+        self.slosh = Slosh(deck, drop_accel, drop_ul)
 
     # ----------------------------------------------------------------- geometry
     def _where(self, at: float | None) -> tuple[float, float, float]:
@@ -128,12 +131,14 @@ class World:
     # The relay board says when each change happened (`at`, device time): the travel between two changes
     # is the time between their frames, not between when this process got to read them.
     def set_plunger(self, extend: bool, retract: bool, at: float | None = None) -> None:
+        self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
         with self.lock:
             moved = self.plunger.advance(self.clock.now() if at is None else at)
             self._plunger_moved(moved, at)
             self.plunger.extend, self.plunger.retract = extend, retract
 
     def set_ejector(self, extend: bool, retract: bool, at: float | None = None) -> None:
+        self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
         with self.lock:
             self.ejector.advance(self.clock.now() if at is None else at)
             if self.ejector.pos_mm >= self.ejector.stroke_mm - 1e-6 and self.tip is not None:
@@ -142,6 +147,7 @@ class World:
 
     def set_pumps(self, drain: bool, rinse: bool, at: float | None = None) -> None:
         """Drain (to waste) and rinse (water in) pumps on the sensor's vessel."""
+        self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
         with self.lock:
             now = self.clock.now() if at is None else at
             vessel = self.deck.sensor_vessel()
@@ -157,6 +163,7 @@ class World:
             self._drain, self._rinse, self._pump_t = drain, rinse, now
 
     def set_stirrer(self, on: bool, at: float | None = None) -> None:
+        self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
         with self.lock:
             self._settle_all(at)
             self.stirring = on
@@ -210,6 +217,29 @@ class World:
             well.add(tip.liquid)
         self.log.append({"t": self.clock.now(), "kind": "tip_ejected", "into": well.ref if well else None})
         self.tip = None
+
+    # ----------------------------------------------------------------- the printer's moves shake liquid
+    def moved(self, seg: Segment) -> None:
+        """A move the printer made: liquid over the rims of the vessels on the bed (Y), a drop off the tip (X, Z)."""
+        with self.lock:
+            for ref, ul in self.slosh.spills(seg).items():
+                well = self.deck.well(ref)
+                self._settle(well, seg.t_end)
+                well.take(ul)
+                self._disturb(well, at=seg.t_end)
+                self.log.append({"t": seg.t_end, "kind": "sloshed_out", "from": ref, "ul": ul})
+            tip = self.tip
+            if tip is not None and tip.liquid_ul > 0 and self.slosh.drop_falls(seg):
+                out = min(self.slosh.drop_ul, tip.liquid_ul)
+                parts = {k: v * out / tip.liquid_ul for k, v in tip.liquid.items()}
+                for k, v in parts.items():
+                    tip.liquid[k] -= v
+                    if tip.liquid[k] <= 1e-9:
+                        del tip.liquid[k]
+                below = self.deck.well_at(seg.start[0], seg.start[1])  # it falls as the carriage sets off
+                if below is not None and self.deck.labware[below.labware].kind != "tiprack":
+                    self.add(below, parts, seg.t0)
+                self.log.append({"t": seg.t0, "kind": "drop_fell", "into": below.ref if below else None, "ul": out})
 
     # ----------------------------------------------------------------- mixing (for the optics)
     def mixing_time_s(self, well: Well) -> float:
@@ -274,5 +304,6 @@ class World:
                 "plunger_mm": self.plunger.pos_mm,
                 "ejector_mm": self.ejector.pos_mm,
                 "stirring": self.stirring,
+                "losses": [e for e in self.log if e["kind"] in ("sloshed_out", "drop_fell", "spill")],
                 "time": self.clock.now(),
             }

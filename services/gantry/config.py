@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ...shared.config import Limits, Section
 
@@ -28,3 +28,38 @@ class GantryConfig(Section):
     home_timeout_s: float = Field(180.0, gt=0)  # G28 of all three axes at their homing speeds
     restart_timeout_s: float = Field(60.0, gt=0)  # FIRMWARE_RESTART until Ready
     timeout_margin_s: float = Field(5.0, gt=0)  # wall seconds added to every planned wait
+    # Liquid on the bed (the Neptune 4's bed moves in Y) and in the tip: every command's motion runs under
+    # Klipper's SET_VELOCITY_LIMIT with these (mm/s^2, mm/s, and optionally its square_corner_velocity),
+    # undone to the printer's own [printer] values after. At the stock 3000 mm/s^2 and 150 mm/s a 50 mL
+    # tube filled to 1.4 mm below its rim sloshes over (docs/devices.md). False: the printer's own limits.
+    # What moves the bed: the Neptune 4's bed moves in Y under a carriage that moves in X and Z (its liquid
+    # sloshes on Y moves; the twin draws the deck moving); "none": a printer whose bed stays still (CoreXY).
+    bed_axis: Literal["y", "none"] = "y"
+    liquid_limits: bool = True
+    liquid_accel: float = Field(1500.0, gt=0)
+    liquid_speed: float = Field(100.0, gt=0)
+    liquid_corner_velocity: float | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _liquid_within_the_printer(self) -> GantryConfig:
+        for name, value, lim, what in (("liquid_accel", self.liquid_accel, self.limits.max_accel, "max_accel"),
+                                       ("liquid_speed", self.liquid_speed, self.limits.max_velocity, "max_velocity")):
+            if value > lim:
+                raise ValueError(f"{name}: {value:g} is above gantry.limits.{what} ({lim:g}): a liquid limit "
+                                 "may only slow the printer down")
+        return self
+
+    def motion(self) -> tuple[float, float]:
+        """(max velocity, max accel) the gantry plans with: the printer's, capped by the liquid limits."""
+        lim = self.limits
+        if not self.liquid_limits:
+            return lim.max_velocity, lim.max_accel
+        return min(lim.max_velocity, self.liquid_speed), min(lim.max_accel, self.liquid_accel)
+
+    def liquid_command(self) -> str | None:
+        """The SET_VELOCITY_LIMIT that holds the liquid limits; None without them."""
+        if not self.liquid_limits:
+            return None
+        words = [f"{k}={v:g}" for k, v in (("VELOCITY", self.liquid_speed), ("ACCEL", self.liquid_accel),
+                                            ("SQUARE_CORNER_VELOCITY", self.liquid_corner_velocity)) if v is not None]
+        return "SET_VELOCITY_LIMIT " + " ".join(words)

@@ -26,6 +26,9 @@ class PrinterSetup:
     homing_override: str | None  # the override's gcode, or None without one
     safe_z_home: bool
     respond: bool
+    # [printer]'s max_velocity, max_accel, square_corner_velocity: what a SET_VELOCITY_LIMIT is undone to
+    # (None: an older rainbot.cfg's report, without them)
+    motion_limits: tuple[float, float, float] | None = None
 
     @classmethod
     def from_status(cls, toolhead: dict[str, Any], settings: dict[str, Any]) -> PrinterSetup:
@@ -35,7 +38,8 @@ class PrinterSetup:
         return cls(tuple(float(v) for v in toolhead["axis_minimum"][:3]),  # type: ignore[arg-type]
                    tuple(float(v) for v in toolhead["axis_maximum"][:3]),  # type: ignore[arg-type]
                    z.get("homing_positive_dir"), _float(z.get("position_endstop")), z.get("endstop_pin"),
-                   None if ho is None else str(ho.get("gcode", "")), "safe_z_home" in settings, "respond" in settings)
+                   None if ho is None else str(ho.get("gcode", "")), "safe_z_home" in settings, "respond" in settings,
+                   _motion(settings.get("printer", {})))
 
     @classmethod
     def from_report(cls, report: dict[str, Any]) -> PrinterSetup:
@@ -44,7 +48,15 @@ class PrinterSetup:
                    tuple(float(v) for v in report["axis_maximum"][:3]),  # type: ignore[arg-type]
                    report.get("z_homing_positive_dir"), _float(report.get("z_position_endstop")),
                    report.get("z_endstop_pin"), report.get("homing_override"), bool(report.get("safe_z_home")),
-                   bool(report.get("respond")))
+                   bool(report.get("respond")), _motion(report.get("printer") or {}))
+
+
+def _motion(printer: dict[str, Any]) -> tuple[float, float, float] | None:
+    try:
+        return (float(printer["max_velocity"]), float(printer["max_accel"]),
+                float(printer.get("square_corner_velocity", 5.0)))
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _float(v: Any) -> float | None:

@@ -10,9 +10,11 @@ dies the carriage stops within that time even when nothing else acts.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import threading
+from collections.abc import Iterator
 from typing import Any, Literal
 
 from pydantic import Field, model_validator
@@ -24,7 +26,7 @@ from ...shared.errors import BadInput, DeviceError, EStopped, RainbotError, Refu
 from ...shared.service import Context, NoArgs, Service, command
 from . import setup_check
 from .config import GantryConfig
-from .driver import PrinterDriver, make_driver
+from .driver import PrinterDriver, PrinterSetup, make_driver
 from .kinematics import Move, plan
 
 Vec = tuple[float, float, float]
@@ -65,8 +67,10 @@ class GantryService(Service):
         self.homed: set[str] = set()
         self.pos: Vec | None = None  # last known position; None before the first home
         self.setup_problems: list[str] | None = None  # None: not checked yet (printer not answering)
+        self.setup_report: PrinterSetup | None = None  # the printer's own report of its setup
         self._plan: list[Move] = []  # the moves of the command in progress, in device time, for interpolation
         self._plan_lock = threading.Lock()
+        self._liquid_held = False  # the printer runs under the liquid limits (one command's motion)
 
     # ----------------------------------------------------------------- lifecycle hooks
     def open(self) -> None:
@@ -103,6 +107,7 @@ class GantryService(Service):
         except RainbotError as exc:
             self.setup_problems = None
             raise DeviceError(f"cannot read the printer's setup: {exc.message}", code="printer_setup") from exc
+        self.setup_report = setup
         self.setup_problems = setup_check.problems(setup, self.cfg.limits, self.deck)
         if self.setup_problems:
             self.fault = "printer setup: " + "; ".join(self.setup_problems)
@@ -242,11 +247,12 @@ class GantryService(Service):
     def _plan_moves(self, points: list[Vec], speed: float) -> list[Move]:
         """The trapezoids Klipper will run (from t=0), refused when the whole plan is too long."""
         lim = self.cfg.limits
+        max_v, max_a = self.cfg.motion()
         moves, t, prev = [], 0.0, self.pos
         assert prev is not None
         for p in points:
             v = min(speed, self.cfg.z_speed) if (p[0], p[1]) == (prev[0], prev[1]) else speed
-            mv = plan(prev, p, t, v, lim.max_velocity, lim.max_accel, lim.max_z_velocity, lim.max_z_accel)
+            mv = plan(prev, p, t, v, max_v, max_a, lim.max_z_velocity, lim.max_z_accel)
             moves.append(mv)
             t, prev = mv.t_end, p
         if t > self.cfg.max_move_s:
@@ -255,8 +261,44 @@ class GantryService(Service):
         return moves
 
     # ----------------------------------------------------------------- execution
+    @contextlib.contextmanager
+    def _liquid_limits(self) -> Iterator[None]:
+        """The command's motion under the liquid limits; the printer's own [printer] values after (a shut-down
+        printer is restarted before it moves again, and a restart reloads them)."""
+        hold = self.cfg.liquid_command()
+        if hold is None or self._liquid_held:
+            yield
+            return
+        margin = self.cfg.timeout_margin_s
+        self.driver.run([hold], timeout=margin)
+        self._liquid_held, done = True, False
+        try:
+            yield
+            done = True
+        finally:
+            self._liquid_held = False
+            if not self.estopped and self.driver.state != "shutdown":
+                try:
+                    self.driver.run([self._printer_limits()], timeout=margin)
+                except RainbotError:
+                    if done:  # else the command's own error is the one to report
+                        raise
+
+    def _printer_limits(self) -> str:
+        """SET_VELOCITY_LIMIT back to the printer's own values (from its setup report; ours if it had none)."""
+        own = self.setup_report.motion_limits if self.setup_report is not None else None
+        v, a, scv = own or (self.cfg.limits.max_velocity, self.cfg.limits.max_accel, None)
+        words = f"SET_VELOCITY_LIMIT VELOCITY={v:g} ACCEL={a:g}"
+        if self.cfg.liquid_corner_velocity is not None and scv is not None:  # only what the hold changed
+            words += f" SQUARE_CORNER_VELOCITY={scv:g}"
+        return words
+
     def _execute(self, points: list[Vec], speed: float, ctx: Context) -> Vec:
-        moves = self._plan_moves(points, speed)
+        moves = self._plan_moves(points, speed)  # refused before any byte is sent
+        with self._liquid_limits():
+            return self._send(moves, points, ctx)
+
+    def _send(self, moves: list[Move], points: list[Vec], ctx: Context) -> Vec:
         cfg, clock = self.cfg, self.clock
         piece_s = cfg.lookahead_s / 2
         pieces: list[tuple[Vec, float, float]] = []  # (end, planned end time, speed)
@@ -306,16 +348,17 @@ class GantryService(Service):
         self._require_setup()
         ctx.emit("home_started")
         margin = self.cfg.timeout_margin_s
-        self.driver.run(["G28"], timeout=self.clock.wall(self.cfg.home_timeout_s) + margin)
-        self.driver.run(["M400"], timeout=margin)
-        self.check_abort()
-        self.pos = self.driver.position()
-        self.homed = {"x", "y", "z"}
-        lim = self.cfg.limits
-        inside = (min(max(self.pos[0], lim.x.min), lim.x.max), min(max(self.pos[1], lim.y.min), lim.y.max),
-                  self.pos[2])
-        if inside != self.pos:  # a printer homing beyond our limits (X -7, say): into them, at the top
-            self._execute([inside], self.cfg.travel_speed, ctx)
+        with self._liquid_limits():  # homing moves the bed too
+            self.driver.run(["G28"], timeout=self.clock.wall(self.cfg.home_timeout_s) + margin)
+            self.driver.run(["M400"], timeout=margin)
+            self.check_abort()
+            self.pos = self.driver.position()
+            self.homed = {"x", "y", "z"}
+            lim = self.cfg.limits
+            inside = (min(max(self.pos[0], lim.x.min), lim.x.max), min(max(self.pos[1], lim.y.min), lim.y.max),
+                      self.pos[2])
+            if inside != self.pos:  # a printer homing beyond our limits (X -7, say): into them, at the top
+                self._execute([inside], self.cfg.travel_speed, ctx)
         ctx.emit("home_done", position=list(self.pos))
         return {"position": list(self.pos)}
 

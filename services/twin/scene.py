@@ -1,8 +1,9 @@
 """The twin's one rendering path: bus samples (live, from a log, or replayed) into a Rerun scene.
 
-Static, once: the printer's working volume, the deck's labware as shapes (tubes, vessel, wells, each
-tip of a rack), the sensor and what it looks at. Live: the carriage as a transform, the tip and the
-liquid it holds, every well's liquid level and colour from the tracked deck, the tip's trail, the
+Static, once: the printer's working volume, the bed and the deck's labware as shapes (tubes, vessel,
+wells, each tip of a rack), the sensor and what it looks at. Live: the carriage and, on a printer whose
+bed moves in Y (the Neptune 4), the bed with everything on it, as transforms; the tip and the liquid it
+holds, every well's liquid level and colour from the tracked deck, the tip's trail over the deck, the
 commanded beside the reported position; time series (gantry X/Y/Z, each sensor channel, the
 campaign's value and best, relays); the target and latest spectra as bars; an event log.
 Everything is stamped with the sample's own time (its Zenoh timestamp), so replays draw as live.
@@ -110,8 +111,11 @@ class Scene:
     """Draws samples into one RecordingStream. `draw(key, t_ns, data)` for every decoded sample."""
 
     def __init__(self, rec: rr.RecordingStream, limits: Any, deck_spec: DeckSpec | None,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, bed_axis: str = "y") -> None:
         self.rec, self.limits = rec, limits
+        # On a bed slinger the carriage stays at one Y (the bed's mid-travel) and the bed moves under it: the
+        # tip over deck Y = y puts the bed (bench/deck, and all on it) at carriage_y - y.
+        self.carriage_y = (limits.y.min + limits.y.max) / 2 if bed_axis == "y" else None
         self.clock = clock or Clock()  # device seconds in events (a relay's on-time) to the timeline's seconds
         self.deck: Deck | None = None
         self.colors: dict[str, tuple[int, int, int]] = {}
@@ -133,10 +137,12 @@ class Scene:
         lim = self.limits
         mins = [lim.x.min, lim.y.min, lim.z.min]
         sizes = [lim.x.max - lim.x.min, lim.y.max - lim.y.min, lim.z.max - lim.z.min]
-        self.rec.log("bench/volume", rr.Boxes3D(mins=[mins], sizes=[sizes], colors=[(90, 90, 110)],
+        self.rec.log("bench/deck/volume", rr.Boxes3D(mins=[mins], sizes=[sizes], colors=[(90, 90, 110)],
                                                 fill_mode="MajorWireframe", labels=["working volume"]), static=True)
         self.rec.log("bench/carriage/pipette", rr.Cylinders3D(
             centers=[[0, 0, TIP_LENGTH_MM + 40]], lengths=[80], radii=[8], colors=[(220, 220, 230)]), static=True)
+        self.rec.log("bench/deck/bed", rr.Boxes3D(mins=[[mins[0], mins[1], -4]], sizes=[[sizes[0], sizes[1], 4]],
+                                                  colors=[(60, 60, 70)], labels=["bed"]), static=True)
 
     def set_deck(self, spec: DeckSpec) -> None:
         """The labware as shapes (again only when the deck file changed)."""
@@ -196,10 +202,10 @@ class Scene:
         for lw in looked:
             hx = lw.half_extent[0]
             at = [lw.x + hx + 12, lw.y, lw.z_bottom + lw.depth / 3]
-            self.rec.log("bench/sensor", rr.Boxes3D(centers=[at], sizes=[[10, 14, 14]], colors=[(40, 160, 90)],
-                                                    labels=["sensor"]), static=True)
-            self.rec.log("bench/sensor/view", rr.Arrows3D(origins=[at], vectors=[[-(hx + 7), 0, 0]],
-                                                          colors=[(40, 160, 90)]), static=True)
+            self.rec.log("bench/deck/sensor", rr.Boxes3D(centers=[at], sizes=[[10, 14, 14]], colors=[(40, 160, 90)],
+                                                         labels=["sensor"]), static=True)  # beside its vessel
+            self.rec.log("bench/deck/sensor/view", rr.Arrows3D(origins=[at], vectors=[[-(hx + 7), 0, 0]],
+                                                               colors=[(40, 160, 90)]), static=True)
 
     # ----------------------------------------------------------------- live
     def _mix(self, contents: dict[str, float]) -> tuple[int, int, int]:
@@ -256,15 +262,20 @@ class Scene:
         self.last_gantry = t_s
         if d.get("position"):
             x, y, z = (float(v) for v in d["position"])
-            self.rec.log("bench/carriage", rr.Transform3D(translation=[x, y, z]))
+            if self.carriage_y is None:
+                self.rec.log("bench/carriage", rr.Transform3D(translation=[x, y, z]))
+            else:  # the bed moves in Y under the carriage
+                self.rec.log("bench/carriage", rr.Transform3D(translation=[x, self.carriage_y, z]))
+                self.rec.log("bench/deck", rr.Transform3D(translation=[0.0, self.carriage_y - y, 0.0]))
             for axis, v in zip("xyz", (x, y, z), strict=True):
                 self.rec.log(f"plots/gantry/{axis}", rr.Scalars(v))
             if not self.trail or self.trail[-1] != [x, y, z]:
                 self.trail.append([x, y, z])
-                self.rec.log("bench/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)], radii=[0.6]))
+                self.rec.log("bench/deck/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)],
+                                                                 radii=[0.6]))
         if d.get("target"):
-            self.rec.log("bench/commanded", rr.Points3D([d["target"]], radii=[2.5], colors=[(60, 140, 255)],
-                                                        labels=["commanded"]))
+            self.rec.log("bench/deck/commanded", rr.Points3D([d["target"]], radii=[2.5], colors=[(60, 140, 255)],
+                                                             labels=["commanded"]))
 
     def _pipette(self, d: dict[str, Any]) -> None:
         tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
@@ -331,7 +342,7 @@ class Scene:
         if d.get("residual_mm") is not None:
             self.rec.log("plots/camera/residual", rr.Scalars(float(d["residual_mm"])))
         if measured is not None and commanded is not None:
-            self.rec.log("bench/camera_measured", rr.Points3D([[measured[0], measured[1], commanded[2]]],
+            self.rec.log("bench/deck/camera_measured", rr.Points3D([[measured[0], measured[1], commanded[2]]],
                                                               radii=3.0, colors=[(255, 60, 200)]))
 
     def _event(self, service: str, op: str | None, kind: str, text: str, level: str = "INFO") -> None:

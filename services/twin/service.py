@@ -53,13 +53,14 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
     from ...shared.deck import load_deck
     from .scene import Scene
 
-    limits = GantryConfig.of(config).limits
+    gantry = GantryConfig.of(config)
+    limits = gantry.limits
     deck_path, state_path = config.path(config.deck), config.path(config.deck_state)
     spec = None
     if deck_path.exists():
         deck = load_deck(deck_path, limits, state_path if state_path.exists() else None)
         spec = deck.spec
-    scene = Scene(rec, limits, spec, Clock.of(config))
+    scene = Scene(rec, limits, spec, Clock.of(config), bed_axis=gantry.bed_axis)
     if spec is not None and state_path.exists():
         snap = deck.snapshot()
         scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
@@ -198,8 +199,9 @@ class TwinService(Service):
             from ...shared.clock import Clock
             from .scene import CellStream, Scene, blueprint
 
-            scene = self.scenes[cell] = Scene(CellStream(self.rec, cell), GantryConfig.of(self.config).limits,
-                                              None, Clock.of(self.config))
+            gantry = GantryConfig.of(self.config)
+            scene = self.scenes[cell] = Scene(CellStream(self.rec, cell), gantry.limits, None, Clock.of(self.config),
+                                              bed_axis=gantry.bed_axis)
             if cell not in self.cells:
                 self.cells.append(cell)
                 self.rec.send_blueprint(blueprint(sorted(self.cells)))
