@@ -271,6 +271,58 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
                                                                                                       drawn[-3:])
 
 
+def _blueprint_rows(path: Path) -> dict[str, list[dict]]:
+    """The blueprint store's rows of an .rrd, by entity (the layout and the time panel the viewer starts with)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    out: dict[str, list[dict]] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        rb = chunk.to_record_batch()
+        cols = {n: rb.column(n).to_pylist() for n in rb.schema.names if ":" in n}
+        out.setdefault(chunk.entity_path, []).extend(dict(zip(cols, v, strict=True)) for v in zip(*cols.values(),
+                                                                                                 strict=True))
+    return out
+
+
+@pytest.mark.parametrize("live,camera", [(True, False), (False, True)])
+def test_the_live_view_follows_the_newest_data_and_shows_a_camera_only_where_there_is_one(tmp_path, live, camera):
+    from rainbot.services.twin.service import open_recording
+
+    rec = open_recording("bench", tmp_path / "b.rrd", None, camera=camera)
+    if live:  # what a served twin sends (its gRPC sink aside)
+        from rainbot.services.twin.scene import blueprint
+
+        rec.send_blueprint(blueprint(live=True, camera=camera))
+    rec.flush()
+    del rec
+    rows = _blueprint_rows(tmp_path / "b.rrd")
+    states = [r["TimePanelBlueprint:play_state"] for r in rows["/time_panel"] if r.get("TimePanelBlueprint:play_state")]
+    assert states[-1] == [3 if live else 1], states  # Rerun's PlayState: 1 paused, 3 following
+    kinds = [r["ViewBlueprint:class_identifier"][0] for k, rs in rows.items() if k.startswith("/view/")
+             for r in rs if r.get("ViewBlueprint:class_identifier")]
+    assert ("2D" in kinds) == camera and "3D" in kinds, kinds  # the views' class names
+
+
+def test_a_runs_lease_shows_as_taken_and_released_not_as_unknown_samples(tmp_path):
+    from rainbot.services.twin.scene import Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+
+    rec = open_recording("bench", tmp_path / "b.rrd", None)
+    scene = Scene(rec, Limits(), None)
+    lease = {"v": 1, "ts": "2026-12-22T05:16:55Z", "holder": "run", "run_id": "R1", "ttl_s": 2.0, "held": True}
+    for i in range(10):  # renewed twice a second
+        assert scene.draw("rainbot/bench/lease/run", 10**18 + i * 5 * 10**8, lease)
+    assert scene.draw("rainbot/bench/lease/run", 10**18 + 10**10, dict(lease, held=False))
+    rec.flush()
+    del rec
+    rows = rrd_rows(tmp_path / "b.rrd")
+    said = [t for r in rows["/events"] for t in r["TextLog:text"]]
+    assert said == ["[run] lease: held (run R1)", "[run] lease: released (run R1)"], said
+    assert "/events/unknown" not in rows and scene.unknown == 0
+
+
 def test_log_files_are_named_by_run_and_rotate_by_size(tmp_path):
     log = BusLog(tmp_path, "bench", max_bytes=4000)
     first = [Record("rainbot/bench/gantry/state", None, i, "application/msgpack", _state(i)) for i in range(40)]

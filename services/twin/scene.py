@@ -33,17 +33,21 @@ TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
 
 
-def bench_layout(root: str = "", name: str | None = None) -> rrb.Container:
-    """One bench: in 3D, the plots beside it, the event log below (`root`: a fleet's `<cell>/`)."""
+def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -> rrb.Container:
+    """One bench: in 3D, the plots beside it, the event log below (`root`: a fleet's `<cell>/`); the camera's
+    panels only on a bench with a camera."""
+    scene: rrb.View | rrb.Container = rrb.Spatial3DView(origin=f"{root}bench", name="bench")
+    if camera:
+        scene = rrb.Vertical(
+            scene,
+            rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
+                           rrb.TimeSeriesView(origin=f"{root}plots/camera",
+                                              name="camera: commanded vs measured (mm)")),
+            row_shares=[3, 1],
+        )
     return rrb.Vertical(
         rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial3DView(origin=f"{root}bench", name="bench"),
-                rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
-                               rrb.TimeSeriesView(origin=f"{root}plots/camera",
-                                                  name="camera: commanded vs measured (mm)")),
-                row_shares=[3, 1],
-            ),
+            scene,
             rrb.Vertical(
                 rrb.TimeSeriesView(origin=f"{root}plots/gantry", name="gantry X/Y/Z (mm)"),
                 rrb.TimeSeriesView(origin=f"{root}plots/sensor", name="sensor channels (counts)"),
@@ -60,11 +64,13 @@ def bench_layout(root: str = "", name: str | None = None) -> rrb.Container:
     )
 
 
-def blueprint(cells: list[str] | None = None) -> rrb.Blueprint:
+def blueprint(cells: list[str] | None = None, live: bool = False, camera: bool = True) -> rrb.Blueprint:
     """What a newcomer sees: one bench; for a fleet, an overview tab (every cell's campaign, progress and
-    status, the fleet's stops and faults) and a tab per cell."""
+    status, the fleet's stops and faults) and a tab per cell. Live, the time cursor follows the newest
+    data (scrubbing back is the person's; the time panel's follow button returns); a recording plays."""
+    panel = rrb.TimePanel(timeline=TIMELINE, play_state="following" if live else "paused")
     if cells is None:
-        return rrb.Blueprint(bench_layout(), collapse_panels=True)
+        return rrb.Blueprint(bench_layout(camera=camera), panel, collapse_panels=True)
     overview = rrb.Horizontal(
         rrb.Vertical(rrb.TimeSeriesView(origin="fleet/best", name="best distance per cell"),
                      rrb.TimeSeriesView(origin="fleet/progress", name="run progress per cell")),
@@ -72,7 +78,8 @@ def blueprint(cells: list[str] | None = None) -> rrb.Blueprint:
                      rrb.TextLogView(origin="fleet/events", name="stops and faults")),
         name="fleet",
     )
-    return rrb.Blueprint(rrb.Tabs(overview, *[bench_layout(f"{c}/", c) for c in cells]), collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(overview, *[bench_layout(f"{c}/", c, camera) for c in cells]), panel,
+                         collapse_panels=True)
 
 
 class CellStream:
@@ -128,6 +135,7 @@ class Scene:
         self.measured: dict[str, tuple[int, int, int]] = {}  # a well's colour from its last measured spectrum
         self.wavelengths: list[float] = []
         self.unknown = 0  # samples of no shape the scene knows (kept in the log, drawn as text)
+        self.leases: dict[str, bool] = {}  # each lease holder's last state drawn
         self._draw_volume()
         if deck_spec is not None:
             self.set_deck(deck_spec)
@@ -367,6 +375,13 @@ class Scene:
             return self._unknown(key, data)
 
     def _draw(self, service: str, kind: str, d: dict[str, Any], t_s: float) -> None:
+        if service == "lease":  # a run's lease, renewed twice a second: an event when it is taken or let go
+            held = bool(d["held"])
+            if self.leases.get(kind) != held:
+                self.leases[kind] = held
+                self._event(kind, None, "lease", f"{'held' if held else 'released'} "
+                                                 f"(run {d.get('run_id') or '-'})")
+            return
         if kind == "state":
             data = d["data"]
             if service == "gantry":

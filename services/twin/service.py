@@ -30,8 +30,10 @@ from .viewer import RerunServer, ServeOptions
 LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
 
 
-def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None) -> Any:
-    """A Rerun recording to the file (and the served viewer), with the default layout (a fleet's: `cells`)."""
+def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None,
+                   camera: bool = True) -> Any:
+    """A Rerun recording to the file (and the served viewer: live, its cursor following the newest data), with
+    the default layout (a fleet's: `cells`; the camera's panels only with a camera)."""
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     import rerun as rr
 
@@ -42,7 +44,7 @@ def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] 
     sinks: list[Any] = [rr.FileSink(str(rrd))]
     if grpc_url:
         sinks.append(rr.GrpcSink(grpc_url))
-    rec.set_sinks(*sinks, default_blueprint=blueprint(cells))
+    rec.set_sinks(*sinks, default_blueprint=blueprint(cells, live=grpc_url is not None, camera=camera))
     return rec
 
 
@@ -104,6 +106,11 @@ class TwinService(Service):
         self.draw_errors = 0
         self._renderer: threading.Thread | None = None
 
+    @property
+    def _camera(self) -> bool:
+        """A camera on this bench (a fleet's twin: on this host's bench config) gets the camera's panels."""
+        return "camera" in self.config.services
+
     # ----------------------------------------------------------------- lifecycle
     def open(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -114,10 +121,10 @@ class TwinService(Service):
         if self.fleet:
             from .overview import Overview
 
-            self.rec = open_recording("fleet", self.rrd, grpc, self.cells)
+            self.rec = open_recording("fleet", self.rrd, grpc, self.cells, camera=self._camera)
             self.overview = Overview(self.rec)
         else:
-            self.rec = open_recording(self.config.cell, self.rrd, grpc)
+            self.rec = open_recording(self.config.cell, self.rrd, grpc, camera=self._camera)
             self.scenes[self.config.cell] = make_scene(self.rec, self.config)
             self.buslogs[self.config.cell] = BusLog(self.out / "buslog", self.config.cell, self.max_log_bytes)
         self._renderer = threading.Thread(target=self._render, name="twin-render", daemon=True)
@@ -204,7 +211,8 @@ class TwinService(Service):
                                               bed_axis=gantry.bed_axis)
             if cell not in self.cells:
                 self.cells.append(cell)
-                self.rec.send_blueprint(blueprint(sorted(self.cells)))
+                self.rec.send_blueprint(blueprint(sorted(self.cells), live=self.server is not None,
+                                                  camera=self._camera))
         return scene
 
     def _render(self) -> None:
