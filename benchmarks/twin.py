@@ -7,9 +7,14 @@
   the twin's log holds afterwards (read back from the files), for each rate.
 - demo: `rainbot-svc demo` with the twin; the twin's and its rerun server's CPU (% of one core) and
   RSS, sampled every second with psutil.
+- browser (--browser): the same 25 Hz states and 20 Hz sensor, and after 5 s Rerun's web viewer opened
+  in the distribution's headless Chromium (software WebGL); every 0.5 s the viewer's own state
+  (tests/support/viewer.py): how far the newest data it has taken in is behind now (the timeline is the
+  router's wall time), and whether its cursor is at that newest data.
 
     .venv/bin/python benchmarks/twin.py               # all three
     .venv/bin/python benchmarks/twin.py --skip-demo
+    .venv/bin/python benchmarks/twin.py --browser     # the viewer in Chromium only
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -101,6 +107,58 @@ def latency(tmp: Path, seconds: float) -> dict:
         b.close()
 
 
+def _publish(b: Bench, stop: threading.Event) -> threading.Thread:
+    """Gantry states at 25 Hz and a 20 Hz sensor until `stop`."""
+    def run() -> None:
+        pub_state = b.lab.session.declare_publisher("rainbot/bench/gantry/state")
+        pub_reading = b.lab.session.declare_publisher("rainbot/bench/sensor/reading")
+        t0, i = time.monotonic(), 0
+        while not stop.is_set():
+            pub_state.put(state(i, time.monotonic() - t0))
+            if i % 5 != 4:
+                pub_reading.put(reading(i))
+            i += 1
+            time.sleep(max(0.0, t0 + i / 25 - time.monotonic()))
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def browser(tmp: Path, seconds: float, size: tuple[int, int]) -> dict:
+    from rainbot.services.twin.scene import TIMELINE
+
+    from tests.support.browser import chromium
+    from tests.support.viewer import look, open_viewer
+
+    b = Bench(tmp)
+    stop = threading.Event()
+    th = _publish(b, stop)
+    drv = None
+    try:
+        time.sleep(5.0)  # opened in the middle of a run
+        drv = chromium(*size, webgl=True)
+        loaded = open_viewer(drv, b.lab.state("twin").data["url"], TIMELINE)
+        looks = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            looks.append(look(drv, TIMELINE))
+            time.sleep(0.5)
+        behind = [s.behind_s for s in looks if s.behind_s is not None]
+        live = next((i * 0.5 for i, s in enumerate(looks) if s.behind_s is not None and s.behind_s < 1.0), None)
+        last = sorted(behind[len(behind) // 2:])
+        return {"loaded_s": loaded, "first_behind_s": behind[0], "to_live_s": live,
+                "last_half_p50": statistics.median(last),
+                "last_half_p99": last[min(len(last) - 1, int(.99 * len(last)))],
+                "following": sum(s.cursor == s.newest for s in looks) / len(looks)}
+    finally:
+        stop.set()
+        th.join(5)
+        if drv is not None:
+            drv.quit()
+        b.close()
+
+
 def throughput(tmp: Path, rate: int, seconds: float) -> dict:
     b = Bench(tmp, serve=True)
     try:
@@ -164,9 +222,20 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rates", default="10000,20000,40000")
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--browser", action="store_true", help="only the viewer in Chromium")
+    ap.add_argument("--size", default="1600,1000", help="the browser window, px (a phone: 390,844)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rainbot-twin-bench-") as d:
         tmp = Path(d)
+        if a.browser:
+            w, h = (int(v) for v in a.size.split(","))
+            r = browser(tmp / "browser", max(a.seconds, 30.0), (w, h))
+            live = "never" if r["to_live_s"] is None else f"{r['to_live_s']:.1f} s after"
+            print(f"viewer in Chromium {w}x{h}: data shown {r['loaded_s']:.1f} s after opening, then "
+                  f"{r['first_behind_s']:.1f} s behind; within 1 s of now: {live}; last half behind p50 "
+                  f"{r['last_half_p50']:.2f} s, p99 {r['last_half_p99']:.2f} s; cursor at the newest data in "
+                  f"{r['following']:.0%} of looks", flush=True)
+            return 0
         lat = latency(tmp / "lat", a.seconds)
         print(f"draw latency, gantry state publication -> log call, 25 Hz + a 20 Hz sensor, {lat['states']} states: "
               f"p50 {lat['p50']} ms, p99 {lat['p99']} ms", flush=True)

@@ -43,6 +43,21 @@ def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condi
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+def bench_truth(lab, timeout: float = 10.0) -> dict:
+    """The simulator's truth. After a link's return its liveliness token and its queryable reach the router
+    as two declarations, so a first ask can find no one to answer: ask again until it does."""
+    from rainbot.shared.errors import CommandTimeout, NotAlive
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return lab.call("bench", "truth", timeout=5.0)
+        except (NotAlive, CommandTimeout):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def dead_man_tripped(lab, services: tuple[str, ...], timeout: float = 10.0) -> None:
     """The run's driver is gone: each of `services` halts and latches, and says it was the dead-man."""
     wait_for(lambda: all(lab.state(s).estopped for s in services), timeout, f"the dead-man to latch {services}")

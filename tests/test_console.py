@@ -4,7 +4,6 @@ approvals, bad input, the gateway's loss and recovery; its edge (Origin, CSRF) o
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import time
@@ -18,6 +17,7 @@ from rainbot.shared.errors import EStopped, Refused
 from rainbot.up import free_port, port_open
 
 from .conftest import start_long_move, wait_for
+from .support.browser import chromium
 from .test_campaign import _campaign_file
 from .test_pipette_bench import start_bench
 
@@ -27,19 +27,7 @@ PASSWORD = "correct horse battery"
 
 @pytest.fixture
 def browser():
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    driver = shutil.which("chromedriver")
-    if not (chromium and driver):
-        if os.environ.get("CI"):
-            pytest.fail("CI runs the browser tests: chromium and chromium-driver are missing (.ci/run installs them)")
-        pytest.skip("needs the distribution's chromium and chromium-driver (apt install chromium chromium-driver)")
-    from selenium import webdriver
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=480,1400"):
-        opts.add_argument(arg)
-    drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
+    drv = chromium(480, 1400)
     drv.set_page_load_timeout(30)
     yield drv
     drv.quit()

@@ -16,7 +16,7 @@ from rainbot.shared.errors import EStopped, RainbotError
 
 from rainbot.up import free_port, port_open
 
-from .conftest import dead_man_tripped, start_long_move, wait_for
+from .conftest import bench_truth, dead_man_tripped, start_long_move, wait_for
 from .test_pipette_bench import start_bench
 
 DEADMAN_S = 0.5
@@ -62,7 +62,7 @@ def _driver(procs, path, mode: str):
 
 
 def _position(lab) -> list[float]:
-    return lab.call("bench", "truth")["position"]
+    return bench_truth(lab)["position"]
 
 
 def test_a_killed_driver_halts_and_latches_every_actuator_and_nothing_moves_after(procs, bench):

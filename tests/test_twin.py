@@ -178,7 +178,7 @@ def test_sigkilled_twin_keeps_every_sample_and_replay_republishes_them_in_order(
     assert res.returncode == 0 and f"{len(recs)} samples rendered" in res.stdout, res.stdout + res.stderr
     drawn = rrd_rows(past)
     assert any("weird/thing" in t for r in drawn["/events/unknown"] for t in r["TextLog:text"])
-    xs = [r["Scalars:scalars"][0] for r in drawn["/plots/gantry/x"]]
+    xs = [r["Scalars:scalars"][0] for r in drawn["/plots/gantry"] if r.get("Scalars:scalars")]  # x, y, z
     published = [i * 0.1 for i in range(1, 3000, 2)]
     assert xs[0] == pytest.approx(published[0]) and 1 <= len(xs) < len(published)  # drawn at <= 50 Hz, logged all
     it = iter(published)
@@ -240,18 +240,21 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
                    "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
                    "/bench/carriage/tip", "/bench/deck/trail", "/bench/deck/commanded", "/bench/deck/sensor",
-                   "/plots/gantry/z", "/plots/relays/1", "/events"):
+                   "/plots/gantry", "/plots/relays/1", "/events"):
         assert entity in rows, (entity, sorted(rows))
     # The Neptune 4's bed moves in Y: the carriage stays at the bed's mid-travel, the deck moves opposite the
     # gantry's Y, so the tip is drawn over the deck point it is over.
     carriage_y = {_vec(r)[1] for r in rows["/bench/carriage"] if _vec(r)}
     assert carriage_y == {215.0}, carriage_y
     bed_at = {r["bench_time"]: _vec(r)[1] for r in rows["/bench/deck"] if _vec(r)}
-    gantry_y = {r["bench_time"]: r["Scalars:scalars"][0] for r in rows["/plots/gantry/y"]}
+    gantry_y = {r["bench_time"]: r["Scalars:scalars"][1] for r in rows["/plots/gantry"] if r.get("Scalars:scalars")}
     both = sorted(set(bed_at) & set(gantry_y))
     assert len({round(gantry_y[t]) for t in both}) > 3, both[:5]  # it moved in Y while drawn
     assert all(bed_at[t] == pytest.approx(215.0 - gantry_y[t]) for t in both)
-    assert any(k.startswith("/plots/sensor/as7341/") for k in rows)
+    named = [r["SeriesLines:names"] for r in rows["/plots/sensor/as7341"] if r.get("SeriesLines:names")]
+    assert named and "f1" in named[0] and "nir" in named[0], named  # one entity, its lines named
+    assert all(len(r["Scalars:scalars"]) == len(named[0]) for r in rows["/plots/sensor/as7341"]
+               if r.get("Scalars:scalars"))
     assert any(r["Scalars:scalars"][0] == 1.0 for r in rows["/plots/relays/1"])  # the plunger's timed pulses
     events = " ".join(t for r in rows["/events"] for t in r["TextLog:text"])
     for word in ("move_started", "aspirate", "dispense", "eject", "measurement"):

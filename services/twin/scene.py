@@ -28,6 +28,7 @@ TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
 READING_DRAW_S = 0.1  # sensors stream fast: each is drawn at most 10 times per second (the log keeps all)
 GANTRY_DRAW_S = 0.02  # the gantry's 25 Hz drawn in full; a faster stream at most 50 per second
+TRAIL_DRAW_S = 0.5  # the trail (its whole polyline each time) at most twice a second, and when the carriage stops
 TIP_LENGTH_MM = 50.0
 TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
@@ -136,6 +137,10 @@ class Scene:
         self.wavelengths: list[float] = []
         self.unknown = 0  # samples of no shape the scene knows (kept in the log, drawn as text)
         self.leases: dict[str, bool] = {}  # each lease holder's last state drawn
+        self.series: dict[str, tuple[str, ...]] = {}  # plot entities and the names of their lines
+        self.last_trail = -1e18
+        self.drawn_to: list[float] | None = None  # the trail's last point drawn
+        self.target: list[float] | None = None  # the commanded point drawn
         self._draw_volume()
         if deck_spec is not None:
             self.set_deck(deck_spec)
@@ -265,7 +270,8 @@ class Scene:
                 self._draw_tips(lw, used)
 
     def _gantry(self, d: dict[str, Any], t_s: float) -> None:
-        if t_s - self.last_gantry < GANTRY_DRAW_S and d.get("moving"):
+        moving = bool(d.get("moving"))
+        if t_s - self.last_gantry < GANTRY_DRAW_S and moving:
             return  # drawn often enough; the one that says it stopped always is
         self.last_gantry = t_s
         if d.get("position"):
@@ -275,15 +281,25 @@ class Scene:
             else:  # the bed moves in Y under the carriage
                 self.rec.log("bench/carriage", rr.Transform3D(translation=[x, self.carriage_y, z]))
                 self.rec.log("bench/deck", rr.Transform3D(translation=[0.0, self.carriage_y - y, 0.0]))
-            for axis, v in zip("xyz", (x, y, z), strict=True):
-                self.rec.log(f"plots/gantry/{axis}", rr.Scalars(v))
+            self._series("plots/gantry", ("x", "y", "z"), (x, y, z))
             if not self.trail or self.trail[-1] != [x, y, z]:
                 self.trail.append([x, y, z])
+            if self.trail and (not moving or t_s - self.last_trail >= TRAIL_DRAW_S) and self.trail[-1] != self.drawn_to:
+                self.last_trail, self.drawn_to = t_s, self.trail[-1]
                 self.rec.log("bench/deck/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)],
                                                                  radii=[0.6]))
-        if d.get("target"):
-            self.rec.log("bench/deck/commanded", rr.Points3D([d["target"]], radii=[2.5], colors=[(60, 140, 255)],
+        target = d.get("target")
+        if target and target != self.target:
+            self.target = target
+            self.rec.log("bench/deck/commanded", rr.Points3D([target], radii=[2.5], colors=[(60, 140, 255)],
                                                              labels=["commanded"]))
+
+    def _series(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float]) -> None:
+        """Several plot lines as one entity (one log call a sample, not one per line), named once."""
+        if self.series.get(path) != names:
+            self.series[path] = names
+            self.rec.log(path, rr.SeriesLines(names=list(names)), static=True)
+        self.rec.log(path, rr.Scalars([float(v) for v in values]))
 
     def _pipette(self, d: dict[str, Any]) -> None:
         tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
@@ -320,8 +336,10 @@ class Scene:
         if t_s - self.last_reading.get(name, -1e18) < READING_DRAW_S:
             return
         self.last_reading[name] = t_s
-        for ch, c in zip(d["channels"], d["counts"], strict=True):
-            self.rec.log(f"plots/sensor/{name}/{ch}", rr.Scalars(float(c)))
+        channels = tuple(str(c) for c in d["channels"])
+        if len(channels) != len(d["counts"]):
+            raise ValueError("a reading's channels and counts differ in number")
+        self._series(f"plots/sensor/{name}", channels, d["counts"])
 
     def _spectrum(self, path: str, values: list[float]) -> None:
         self.rec.log(path, rr.BarChart(np.asarray(values, float), abscissa=np.asarray(self.wavelengths, float)
@@ -397,7 +415,7 @@ class Scene:
             self._event(service, d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
                         level)
         elif service == "gantry" and kind == "gcode":
-            self.rec.log("gcode", rr.TextLog(f"{d['dir']} {d['line']}"))
+            return  # every line is in the bus log; the viewer has no use for a line a piece of motion
         elif service == "sensor" and kind == "reading":
             self._reading(d, t_s)
         elif service == "ceid" and kind == "observation":

@@ -51,10 +51,11 @@ def _die_with_parent() -> None:
 
 
 def urls(opts: ServeOptions) -> tuple[str, str]:
-    """The web viewer's page (the stream it opens given in the URL) and the gRPC stream's URL."""
+    """The web viewer's page (the stream it opens given in the URL; no welcome screen, whose examples would be
+    fetched from the internet) and the gRPC stream's URL."""
     host = "127.0.0.1" if opts.bind in ("0.0.0.0", "::") else opts.bind
     grpc = f"rerun+http://{host}:{opts.grpc_port}/proxy"
-    return f"http://{host}:{opts.web_port}/?url={quote(grpc, safe='')}", grpc
+    return f"http://{host}:{opts.web_port}/?url={quote(grpc, safe='')}&hide_welcome_screen", grpc
 
 
 class RerunServer:

@@ -1,0 +1,29 @@
+"""The distribution's headless Chromium, driven by Selenium: skipped with the reason on a user's machine
+without it, failed under CI (.ci/run installs chromium and chromium-driver)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from typing import Any
+
+import pytest
+
+
+def chromium(width: int, height: int, webgl: bool = False) -> Any:
+    """A headless Chromium window; `webgl`: software WebGL, which Rerun's web viewer needs to render."""
+    browser, driver = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("chromedriver")
+    if not (browser and driver):
+        if os.environ.get("CI"):
+            pytest.fail("CI runs the browser tests: chromium and chromium-driver are missing (.ci/run installs them)")
+        pytest.skip("needs the distribution's chromium and chromium-driver (apt install chromium chromium-driver)")
+    from selenium import webdriver
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = browser
+    gl = ("--enable-unsafe-swiftshader", "--use-angle=swiftshader") if webgl else ("--disable-gpu",)
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={width},{height}", *gl):
+        opts.add_argument(arg)
+    drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
+    drv.set_page_load_timeout(60)
+    return drv
