@@ -290,18 +290,12 @@ def _blueprint_rows(path: Path) -> dict[str, list[dict]]:
 
 @pytest.mark.parametrize("live,camera", [(True, False), (False, True)])
 def test_the_live_view_follows_the_newest_data_and_shows_a_camera_only_where_there_is_one(tmp_path, live, camera):
-    from rainbot.services.twin.service import open_recording
+    from rainbot.services.twin.scene import blueprint
 
-    rec = open_recording("bench", tmp_path / "b.rrd", None, camera=camera)
-    if live:  # what a served twin sends (its gRPC sink aside)
-        from rainbot.services.twin.scene import blueprint
-
-        rec.send_blueprint(blueprint(live=True, camera=camera))
-    rec.flush()
-    del rec
-    rows = _blueprint_rows(tmp_path / "b.rrd")
+    blueprint(live=live, camera=camera).save("rainbot", tmp_path / "layout.rbl")  # what the viewer is sent
+    rows = _blueprint_rows(tmp_path / "layout.rbl")
     states = [r["TimePanelBlueprint:play_state"] for r in rows["/time_panel"] if r.get("TimePanelBlueprint:play_state")]
-    assert states[-1] == [3 if live else 1], states  # Rerun's PlayState: 1 paused, 3 following
+    assert states == [[3 if live else 1]], states  # Rerun's PlayState: 1 paused, 3 following
     kinds = [r["ViewBlueprint:class_identifier"][0] for k, rs in rows.items() if k.startswith("/view/")
              for r in rs if r.get("ViewBlueprint:class_identifier")]
     assert ("2D" in kinds) == camera and "3D" in kinds, kinds  # the views' class names
