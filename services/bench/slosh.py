@@ -109,9 +109,12 @@ class Slosh:
         mode = self.modes.setdefault(well.ref, Mode())
         sign = math.copysign(1.0, seg.end[1] - seg.start[1])
         _ring(mode, w, seg.t0)
+        # speeding up and slowing down each add at most twice their steady tilt to the ringing there is
+        reach = math.hypot(mode.eta, mode.rate / w) + 4 * shape.half_y * seg.a * share / G_MM_S2
+        watch = reach > freeboard
         peak = 0.0
         for dur, acc in _phases(seg):
-            peak = max(peak, _run(mode, w, shape.half_y, sign * share * acc, dur))
+            peak = max(peak, _run(mode, w, shape.half_y, sign * share * acc, dur, watch))
         peak = max(peak, math.hypot(mode.eta, mode.rate / w))  # the ringing after the move ends
         if peak <= freeboard:
             return 0.0
@@ -151,14 +154,21 @@ def _step(mode: Mode, w: float, forcing: float, dt: float) -> None:
     mode.rate = decay * ((-ZETA * w) * (x0 * c + b * s) + (-x0 * wd * s + b * wd * c))
 
 
-def _run(mode: Mode, w: float, half: float, accel: float, dur: float) -> float:
-    """Drive the mode for `dur` s at a steady acceleration; the largest |wall rise| on the way."""
+def _run(mode: Mode, w: float, half: float, accel: float, dur: float, watch: bool = True) -> float:
+    """Drive the mode for `dur` s at a steady acceleration; the largest |wall rise| on the way (`watch`: else
+    only advanced, exactly, for a vessel that cannot reach its rim)."""
     forcing = half * accel / G_MM_S2
-    peak, left = abs(mode.eta), dur
+    peak = abs(mode.eta)
+    # A damped ringing's largest excursion about its steady tilt comes within its first period: step through
+    # that, then advance the rest of the phase exactly in one go.
+    stepped = min(dur, 2 * math.pi / w) if watch else 0.0
+    left = stepped
     while left > 1e-12:
         dt = min(STEP_S, left)
         _step(mode, w, forcing, dt)
         peak = max(peak, abs(mode.eta))
         left -= dt
+    if dur > stepped:
+        _step(mode, w, forcing, dur - stepped)
     mode.t += dur
     return peak
