@@ -39,6 +39,7 @@ import zenoh
 from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.services.twin.buslog import LogReader
+from rainbot.shared.messages import raw_decode
 
 from rainbot.up import free_port, port_open
 from tests.conftest import wait_for
@@ -125,7 +126,26 @@ def _publish(b: Bench, stop: threading.Event) -> threading.Thread:
     return th
 
 
-def browser(tmp: Path, seconds: float, size: tuple[int, int]) -> dict:
+def tab_mb(drv) -> dict[str, float]:
+    """Chromium's memory by kind of process (MB of RSS): the page's renderer (the tab: the viewer's Wasm heap is
+    in it) and the GPU process (software WebGL renders there)."""
+    out: dict[str, float] = {}
+    for p in psutil.Process(drv.service.process.pid).children(recursive=True):
+        try:
+            kind = next((a.split("=", 1)[1] for a in p.cmdline() if a.startswith("--type=")), "browser")
+            out[kind] = out.get(kind, 0.0) + p.memory_info().rss / 2**20
+        except psutil.Error:
+            continue
+    return out
+
+
+def pct(values: list[float], q: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, int(q * len(v)))]
+
+
+def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = False,
+            memory_log: Path | None = None, late: float = 5.0) -> dict:
     from rainbot.services.twin.scene import TIMELINE
 
     from tests.support.browser import chromium
@@ -136,27 +156,108 @@ def browser(tmp: Path, seconds: float, size: tuple[int, int]) -> dict:
     th = _publish(b, stop)
     drv = None
     try:
-        time.sleep(5.0)  # opened in the middle of a run
+        time.sleep(late)  # opened in the middle of a run
         drv = chromium(*size, webgl=True)
-        loaded = open_viewer(drv, b.lab.state("twin").data["url"], TIMELINE)
-        looks = []
+        loaded = open_viewer(drv, b.lab.state("twin").data["phone_url" if phone else "url"], TIMELINE)
+        looks, memory = [], []
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             looks.append(look(drv, TIMELINE))
+            if len(looks) % 20 == 1:  # every 10 s
+                memory.append((time.monotonic() - t0, tab_mb(drv)))
+                if memory_log is not None:
+                    with memory_log.open("a") as f:  # a long run's figures kept as they come
+                        f.write(f"{memory[-1][0]:.0f} {memory[-1][1].get('renderer', 0):.0f} "
+                                f"{memory[-1][1].get('gpu-process', 0):.0f} {looks[-1].behind_s}\n")
             time.sleep(0.5)
         behind = [s.behind_s for s in looks if s.behind_s is not None]
         live = next((i * 0.5 for i, s in enumerate(looks) if s.behind_s is not None and s.behind_s < 1.0), None)
-        last = sorted(behind[len(behind) // 2:])
+        last = behind[len(behind) // 2:]
         return {"loaded_s": loaded, "first_behind_s": behind[0], "to_live_s": live,
-                "last_half_p50": statistics.median(last),
-                "last_half_p99": last[min(len(last) - 1, int(.99 * len(last)))],
-                "following": sum(s.cursor == s.newest for s in looks) / len(looks)}
+                "last_half_p50": statistics.median(last), "last_half_p99": pct(last, .99),
+                "following": sum(s.cursor == s.newest for s in looks) / len(looks),
+                "tab_mb_first": memory[0][1].get("renderer", 0.0), "tab_mb_max": max(m.get("renderer", 0.0)
+                                                                                    for _, m in memory),
+                "gpu_mb_max": max(m.get("gpu-process", 0.0) for _, m in memory)}
     finally:
         stop.set()
         th.join(5)
         if drv is not None:
             drv.quit()
         b.close()
+
+
+def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: float = 10.0) -> dict:
+    """The issue's try: `up --sim`, `run ryb-poc`, the viewer opened `late` s into the run. Each motion's completion
+    (the gantry's state saying it stopped, as this process receives it) against the first look of the viewer
+    holding data from then on (looks every 0.1 s): how long a finished move takes to appear."""
+    from rainbot.services.twin.scene import TIMELINE
+
+    from tests.support.browser import chromium
+    from tests.support.viewer import look, open_viewer
+
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    port = free_port()
+    up = subprocess.Popen([sys.executable, "-m", "rainbot", "up", "--sim", "--no-console", "--port", str(port),
+                           "--run-dir", str(tmp / "sim")], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                          text=True, env=env)
+    procs, drv = [up], None
+    try:
+        url = phone_url = None
+        for line in up.stdout:  # type: ignore[union-attr]
+            if line.startswith("twin: open"):
+                url = line.split()[2]
+            if line.startswith("Ctrl-C"):
+                break
+        cfg = tmp / "sim" / "bench.toml"
+        lab = Lab.connect(cfg)
+        phone_url = lab.state("twin").data["phone_url"]
+        stopped: list[float] = []
+        was = {"moving": False}
+
+        def on_state(sample: zenoh.Sample) -> None:
+            moving = bool(raw_decode(sample.payload.to_bytes(), str(sample.encoding))["data"].get("moving"))
+            if was["moving"] and not moving:
+                stopped.append(time.time())
+            was["moving"] = moving
+
+        sub = lab.session.declare_subscriber("rainbot/bench/gantry/state", on_state)
+        procs.append(subprocess.Popen([sys.executable, "-m", "rainbot", "run", "ryb-poc", "-c", str(cfg)],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        time.sleep(late)
+        drv = chromium(*size, webgl=True)
+        t_open = time.time()
+        loaded = open_viewer(drv, phone_url if phone else url, TIMELINE)
+        looks = []
+        while procs[-1].poll() is None and time.time() - t_open < 600:
+            looks.append(look(drv, TIMELINE))
+            time.sleep(0.1)
+        sub.undeclare()
+        lab.close()
+        shown = [(s.at, s.newest / 1e9) for s in looks if s.newest is not None]
+        live = next((s.at for s in looks if s.behind_s is not None and s.behind_s < 1.0), None)
+        delays = []
+        for t in stopped:
+            if t < shown[0][0]:
+                continue  # before the viewer had loaded
+            seen_at = next((at for at, newest in shown if newest >= t - 0.05), None)  # the stop, +-1 sample
+            if seen_at is not None:
+                delays.append(seen_at - t)
+        return {"loaded_s": loaded, "to_live_s": None if live is None else live - t_open,
+                "motions": len(delays), "p50": statistics.median(delays) if delays else None,
+                "p99": pct(delays, .99) if delays else None,
+                "following": sum(s.cursor == s.newest for s in looks) / max(1, len(looks)),
+                "tab_mb_max": tab_mb(drv).get("renderer", 0.0), "run_rc": procs[-1].returncode}
+    finally:
+        if drv is not None:
+            drv.quit()
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
 
 
 def throughput(tmp: Path, rate: int, seconds: float) -> dict:
@@ -224,17 +325,36 @@ def main() -> int:
     ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--browser", action="store_true", help="only the viewer in Chromium")
     ap.add_argument("--size", default="1600,1000", help="the browser window, px (a phone: 390,844)")
+    ap.add_argument("--phone", action="store_true", help="with --browser: the twin's phone layout")
+    ap.add_argument("--bench", action="store_true", help="with --browser: a whole simulated bench and a run")
+    ap.add_argument("--late", type=float, help="with --browser: open the viewer this many seconds in (default: 5; "
+                    "with --bench 10 s into the run)")
+    ap.add_argument("--memory-log", help="with --browser: append the tab's memory every 10 s to this file")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rainbot-twin-bench-") as d:
         tmp = Path(d)
         if a.browser:
             w, h = (int(v) for v in a.size.split(","))
-            r = browser(tmp / "browser", max(a.seconds, 30.0), (w, h))
+            layout = "phone layout" if a.phone else "desktop layout"
+            if a.bench:
+                r = bench_browser(tmp / "bench", (w, h), a.phone, a.late or 10.0)
+                live = "never" if r["to_live_s"] is None else f"{r['to_live_s']:.1f} s after opening"
+                print(f"up --sim + run ryb-poc, viewer in Chromium {w}x{h} ({layout}) opened {a.late or 10:.0f} s "
+                      f"in: data shown {r['loaded_s']:.1f} s after opening, within 1 s of now {live}; "
+                      f"{r['motions']} motions' "
+                      f"completion to the viewer: p50 {r['p50']:.2f} s, p99 {r['p99']:.2f} s; cursor at the newest "
+                      f"data in {r['following']:.0%} of looks; tab {r['tab_mb_max']:.0f} MB (run exit "
+                      f"{r['run_rc']})", flush=True)
+                return 0
+            r = browser(tmp / "browser", max(a.seconds, 30.0), (w, h), a.phone,
+                        Path(a.memory_log) if a.memory_log else None, a.late or 5.0)
             live = "never" if r["to_live_s"] is None else f"{r['to_live_s']:.1f} s after"
-            print(f"viewer in Chromium {w}x{h}: data shown {r['loaded_s']:.1f} s after opening, then "
-                  f"{r['first_behind_s']:.1f} s behind; within 1 s of now: {live}; last half behind p50 "
-                  f"{r['last_half_p50']:.2f} s, p99 {r['last_half_p99']:.2f} s; cursor at the newest data in "
-                  f"{r['following']:.0%} of looks", flush=True)
+            print(f"viewer in Chromium {w}x{h} ({layout}) opened {a.late or 5:.0f} s in, {a.seconds:.0f} s: data "
+                  f"shown {r['loaded_s']:.1f} s after opening, then {r['first_behind_s']:.1f} s behind; within 1 s of "
+                  f"now: {live}; last half "
+                  f"behind p50 {r['last_half_p50']:.2f} s, p99 {r['last_half_p99']:.2f} s; cursor at the newest "
+                  f"data in {r['following']:.0%} of looks; tab {r['tab_mb_first']:.0f} MB at first, at most "
+                  f"{r['tab_mb_max']:.0f} MB (GPU process at most {r['gpu_mb_max']:.0f} MB)", flush=True)
             return 0
         lat = latency(tmp / "lat", a.seconds)
         print(f"draw latency, gantry state publication -> log call, 25 Hz + a 20 Hz sensor, {lat['states']} states: "

@@ -4,6 +4,7 @@ simulated bench read back with Rerun's own reader and served to a real rerun cli
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import signal
 import subprocess
@@ -240,7 +241,7 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
                    "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
                    "/bench/carriage/tip", "/bench/deck/trail", "/bench/deck/commanded", "/bench/deck/sensor",
-                   "/plots/gantry", "/plots/relays/1", "/events"):
+                   "/plots/gantry", "/plots/relays", "/events"):
         assert entity in rows, (entity, sorted(rows))
     # The Neptune 4's bed moves in Y: the carriage stays at the bed's mid-travel, the deck moves opposite the
     # gantry's Y, so the tip is drawn over the deck point it is over.
@@ -255,7 +256,9 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     assert named and "f1" in named[0] and "nir" in named[0], named  # one entity, its lines named
     assert all(len(r["Scalars:scalars"]) == len(named[0]) for r in rows["/plots/sensor/as7341"]
                if r.get("Scalars:scalars"))
-    assert any(r["Scalars:scalars"][0] == 1.0 for r in rows["/plots/relays/1"])  # the plunger's timed pulses
+    relays = [r["SeriesLines:names"] for r in rows["/plots/relays"] if r.get("SeriesLines:names")][-1]
+    plunger = relays.index("1")  # the plunger's timed pulses, on and off where each happened
+    assert {r["Scalars:scalars"][plunger] for r in rows["/plots/relays"] if r.get("Scalars:scalars")} == {0.0, 1.0}
     events = " ".join(t for r in rows["/events"] for t in r["TextLog:text"])
     for word in ("move_started", "aspirate", "dispense", "eject", "measurement"):
         assert word in events, word
@@ -301,6 +304,99 @@ def test_the_live_view_follows_the_newest_data_and_shows_a_camera_only_where_the
     assert ("2D" in kinds) == camera and "3D" in kinds, kinds  # the views' class names
 
 
+def test_the_phone_layout_is_the_scene_large_with_the_plots_a_tab_away(tmp_path):
+    from rainbot.services.twin.scene import blueprint
+
+    blueprint(live=True, camera=False, phone=True).save("rainbot", tmp_path / "phone.rbl")
+    rows = _blueprint_rows(tmp_path / "phone.rbl")
+    states = [r["TimePanelBlueprint:play_state"] for r in rows["/time_panel"] if r.get("TimePanelBlueprint:play_state")]
+    assert states == [[3]], states  # following the live edge, as on a laptop
+    kinds = {r["ViewBlueprint:display_name"][0]: r["ViewBlueprint:class_identifier"][0] for k, rs in rows.items()
+             if k.startswith("/view/") for r in rs if r.get("ViewBlueprint:class_identifier")}
+    assert kinds["bench"] == "3D" and "relays" not in kinds and "camera" not in kinds, kinds
+    containers = {k.lstrip("/"): r for k, rs in rows.items() if k.startswith("/container/") for r in rs
+                  if r.get("ContainerBlueprint:container_kind")}
+    views = {k.lstrip("/"): r["ViewBlueprint:class_identifier"][0] for k, rs in rows.items()
+             if k.startswith("/view/") for r in rs if r.get("ViewBlueprint:class_identifier")}
+    tabs = [c for c in containers.values() if c["ContainerBlueprint:container_kind"] == [1]]  # ContainerKind 1: tabs
+    assert len(tabs) == 1 and len(tabs[0]["ContainerBlueprint:contents"]) == 2, tabs  # the bench, the plots
+    shown = containers[tabs[0]["ContainerBlueprint:active_tab"][0]]  # the tab it opens on
+    assert shown["ContainerBlueprint:display_name"] == ["bench"]
+    assert [views[v] for v in shown["ContainerBlueprint:contents"]] == ["3D", "TextLog"]
+
+
+def test_plots_and_events_go_out_once_a_second_as_one_chunk_each_keeping_every_row_and_its_time(tmp_path):
+    from rainbot.services.twin.scene import Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+    from rerun.chunk import RrdReader
+
+    rec = open_recording("bench", tmp_path / "b.rrd", None)
+    scene = Scene(rec, Limits(), None)
+    t0, n = 10**18, 250  # 10 s of a 25 Hz gantry and a sensor at 10 draws a second
+    for i in range(n):
+        t = t0 + i * 40_000_000
+        assert scene.draw("rainbot/bench/gantry/state", t, msgpack.unpackb(_state(i)))
+        assert scene.draw("rainbot/bench/sensor/reading", t, msgpack.unpackb(_reading(i)))
+        assert scene.draw("rainbot/bench/gantry/event", t, {"v": 1, "ts": "x", "service": "gantry", "kind": "note",
+                                                           "op": None, "data": {"i": i}})
+    scene.flush()
+    rec.flush()
+    del rec
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chunks = [c.entity_path for c in RrdReader(str(tmp_path / "b.rrd")).stream().to_chunks()]
+    for entity in ("/plots/gantry", "/plots/sensor/gy33", "/events"):
+        assert 10 <= chunks.count(entity) <= 11, (entity, chunks.count(entity))  # a chunk a second of samples
+    rows = rrd_rows(tmp_path / "b.rrd")
+    gantry = [(r["bench_time"], r["Scalars:scalars"]) for r in rows["/plots/gantry"] if r.get("Scalars:scalars")]
+    assert gantry == [(t0 + i * 40_000_000, [i * 0.1, 2.0, 3.0]) for i in range(n)]  # every one, at its time
+    sensor = [r["bench_time"] for r in rows["/plots/sensor/gy33"] if r.get("Scalars:scalars")]
+    assert sensor[0] == t0 and len(sensor) == 84  # at most 10 a second: each 0.12 s of 40 ms samples
+    assert all(b - a == 120_000_000 for a, b in itertools.pairwise(sensor))
+    said = [t for r in rows["/events"] for t in r["TextLog:text"]]
+    assert said == [f'[gantry] note: {{"i": {i}}}' for i in range(n)]
+
+
+def test_a_viewer_opened_late_finds_the_levels_racks_and_tip_drawn_again_within_a_keyframe(tmp_path):
+    """The server keeps a late viewer only the last minute or so: what changes seldom is drawn again as it is."""
+    from rainbot.services.bench.simconfig import example_deck
+    from rainbot.services.twin.scene import KEYFRAME_S, Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+    from rainbot.shared.deck import load_deck
+
+    deck = load_deck(example_deck())
+    spec = deck.spec
+    full = next(w for w in deck.all_wells() if w.contents)
+    rack = next(lw for lw in spec.labware if lw.kind == "tiprack")
+    taken = f"{rack.name}:A1"
+    rec = open_recording("bench", tmp_path / "k.rrd", None)
+    scene = Scene(rec, Limits(), spec)
+    t0 = 10**18
+    contents = {w.ref: dict(w.contents) for w in deck.all_wells() if w.contents}
+    contents[full.ref] = {k: v / 2 for k, v in contents[full.ref].items()}  # half of it taken, once
+    assert scene.draw("rainbot/bench/lab/deck", t0, {"used": [taken], "contents": contents,
+                                                   "spec": spec.model_dump(mode="json")})
+    pipette = {"v": 1, "ts": "x", "service": "pipette", "estopped": False, "data": {
+        "tip": True, "tip_volume_ul": 200.0, "tip_liquid": next(iter(spec.liquids)), "relays": {}}}
+    period = int(KEYFRAME_S * 1e9)
+    for i in range(int(3 * KEYFRAME_S * 2) + 1):  # the pipette's state twice a second for three keyframes
+        assert scene.draw("rainbot/bench/pipette/state", t0 + i * 500_000_000, pipette)
+    scene.flush()
+    rec.flush()
+    del rec
+    rows = rrd_rows(tmp_path / "k.rrd")
+    lw = full.ref.split(":")[0]
+    for entity in (f"/bench/deck/{lw}/liquid", f"/bench/deck/{rack.name}/tips", "/bench/carriage/tip/liquid"):
+        times = [r["bench_time"] for r in rows[entity] if r.get("bench_time")]
+        assert all(b - a <= period for a, b in itertools.pairwise(times)) and times[-1] >= t0 + 3 * period - period, \
+            (entity, times)  # never longer than a keyframe without it, through to the end
+    last = rows[f"/bench/deck/{rack.name}/tips"][-1]["Cylinders3D:colors"]
+    assert len(last) == len(deck.wells[rack.name]) and len(set(last)) == 2  # the one taken tip still shown dark
+    assert [len(r["Cylinders3D:lengths"]) for r in rows[f"/bench/deck/{lw}/liquid"]][-1] == len(deck.wells[lw])
+
+
 def test_a_runs_lease_shows_as_taken_and_released_not_as_unknown_samples(tmp_path):
     from rainbot.services.twin.scene import Scene
     from rainbot.services.twin.service import open_recording
@@ -312,6 +408,7 @@ def test_a_runs_lease_shows_as_taken_and_released_not_as_unknown_samples(tmp_pat
     for i in range(10):  # renewed twice a second
         assert scene.draw("rainbot/bench/lease/run", 10**18 + i * 5 * 10**8, lease)
     assert scene.draw("rainbot/bench/lease/run", 10**18 + 10**10, dict(lease, held=False))
+    scene.flush()
     rec.flush()
     del rec
     rows = rrd_rows(tmp_path / "b.rrd")

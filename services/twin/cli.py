@@ -9,6 +9,7 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ...cli import add_config
+    from .viewer import SERVER_MEMORY
 
     p = sub.add_parser("twin", help="the live twin: a 3D Rerun scene of the bench in any browser, and the bus log",
                        description="Serves Rerun's web viewer and gRPC stream (loopback unless --bind says "
@@ -19,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--web-port", type=int, default=9090, help="the web viewer's HTTP port")
     p.add_argument("--grpc-port", type=int, default=9876, help="the Rerun gRPC stream's port (native viewers)")
     p.add_argument("--bind", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
-    p.add_argument("--memory-limit", default="512MiB", help="what the server buffers for late viewers")
+    p.add_argument("--memory-limit", default=SERVER_MEMORY, help="what the server buffers for late viewers "
+                   f"(default {SERVER_MEMORY}: a viewer opened late starts this far back)")
     p.add_argument("--no-serve", action="store_true", help="record only (no viewer server)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--cell", help="watch this cell instead of the config's (e.g. 'replay')")
@@ -95,6 +97,7 @@ def _render_offline(cfg, args: argparse.Namespace) -> int:
     scene = make_scene(rec, cfg)
     for r in reader:
         scene.draw(r.key, r.t_ns, decoded(r))
+    scene.flush()
     rec.flush()
     rec.disconnect()
     print(f"twin: {reader.records} samples rendered to {out} ({scene.unknown} of unknown shape, drawn as text)")

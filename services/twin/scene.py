@@ -23,6 +23,7 @@ from ...shared.clock import Clock
 from ...shared.deck import Deck, DeckSpec, LabwareSpec
 from ...shared.errors import RainbotError
 from ...shared.identity import FORGERIES
+from .gather import Gathered
 
 TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
@@ -32,6 +33,17 @@ TRAIL_DRAW_S = 0.5  # the trail (its whole polyline each time) at most twice a s
 TIP_LENGTH_MM = 50.0
 TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
+PLOT_WINDOW_S = 60.0
+# A live viewer's server keeps only the last few seconds (viewer.SERVER_MEMORY): what changes seldom (liquid
+# levels, used tips, the tip, the commanded point) is drawn again this often, so a viewer opened late has it.
+KEYFRAME_S = 10.0
+
+
+def plot(origin: str, name: str) -> rrb.TimeSeriesView:
+    """A fast stream's plot: the last PLOT_WINDOW_S before the cursor (all of it would be drawn every frame)."""
+    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=rrb.VisibleTimeRange(
+        TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-PLOT_WINDOW_S),
+        end=rrb.TimeRangeBoundary.cursor_relative()))
 
 
 def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -> rrb.Container:
@@ -42,20 +54,19 @@ def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -
         scene = rrb.Vertical(
             scene,
             rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
-                           rrb.TimeSeriesView(origin=f"{root}plots/camera",
-                                              name="camera: commanded vs measured (mm)")),
+                           plot(f"{root}plots/camera", "camera: commanded vs measured (mm)")),
             row_shares=[3, 1],
         )
     return rrb.Vertical(
         rrb.Horizontal(
             scene,
             rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"{root}plots/gantry", name="gantry X/Y/Z (mm)"),
-                rrb.TimeSeriesView(origin=f"{root}plots/sensor", name="sensor channels (counts)"),
+                plot(f"{root}plots/gantry", "gantry X/Y/Z (mm)"),
+                plot(f"{root}plots/sensor", "sensor channels (counts)"),
                 rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best"),
                 rrb.Horizontal(rrb.BarChartView(origin=f"{root}spectra/target", name="target spectrum"),
                                rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum")),
-                rrb.TimeSeriesView(origin=f"{root}plots/relays", name="relays"),
+                plot(f"{root}plots/relays", "relays"),
             ),
             column_shares=[3, 2],
         ),
@@ -65,13 +76,40 @@ def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -
     )
 
 
-def blueprint(cells: list[str] | None = None, live: bool = False, camera: bool = True) -> rrb.Blueprint:
+def phone_layout(root: str = "", name: str | None = None, camera: bool = True) -> rrb.Container:
+    """One bench on a phone's narrow screen: the 3D scene large with the last events under it, and the plots
+    (and the camera) each one tap away in tabs of their own."""
+    plots = rrb.Vertical(
+        plot(f"{root}plots/gantry", "gantry X/Y/Z (mm)"),
+        plot(f"{root}plots/sensor", "sensor channels (counts)"),
+        rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best"),
+        rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum"),
+        name="plots",
+    )
+    tabs: list[rrb.View | rrb.Container] = [
+        rrb.Vertical(rrb.Spatial3DView(origin=f"{root}bench", name="bench"),
+                     rrb.TextLogView(origin=f"{root}events", name="events"), row_shares=[3, 1], name="bench"),
+        plots,
+    ]
+    if camera:
+        tabs.append(rrb.Vertical(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
+                                 plot(f"{root}plots/camera", "camera vs commanded (mm)"),
+                                 name="camera"))
+    return rrb.Tabs(*tabs, active_tab=0, name=name)
+
+
+def blueprint(cells: list[str] | None = None, live: bool = False, camera: bool = True,
+              phone: bool = False) -> rrb.Blueprint:
     """What a newcomer sees: one bench; for a fleet, an overview tab (every cell's campaign, progress and
-    status, the fleet's stops and faults) and a tab per cell. Live, the time cursor follows the newest
-    data (scrubbing back is the person's; the time panel's follow button returns); a recording plays."""
-    panel = rrb.TimePanel(timeline=TIMELINE, play_state="following" if live else "paused")
+    status, the fleet's stops and faults) and a tab per cell; `phone`: each bench as phone_layout. Live, the
+    time cursor follows the newest data (scrubbing back is the person's; the time panel's follow button
+    returns); a recording opens paused."""
+    # a phone's time panel is its one row of controls (the follow button among them): the scene keeps the height
+    panel = rrb.TimePanel(timeline=TIMELINE, play_state="following" if live else "paused",
+                          state="collapsed" if phone else None)
+    layout = phone_layout if phone else bench_layout
     if cells is None:
-        return rrb.Blueprint(bench_layout(camera=camera), panel, collapse_panels=True)
+        return rrb.Blueprint(layout(camera=camera), panel, collapse_panels=True)
     overview = rrb.Horizontal(
         rrb.Vertical(rrb.TimeSeriesView(origin="fleet/best", name="best distance per cell"),
                      rrb.TimeSeriesView(origin="fleet/progress", name="run progress per cell")),
@@ -79,7 +117,7 @@ def blueprint(cells: list[str] | None = None, live: bool = False, camera: bool =
                      rrb.TextLogView(origin="fleet/events", name="stops and faults")),
         name="fleet",
     )
-    return rrb.Blueprint(rrb.Tabs(overview, *[bench_layout(f"{c}/", c, camera) for c in cells]), panel,
+    return rrb.Blueprint(rrb.Tabs(overview, *[layout(f"{c}/", c, camera) for c in cells]), panel,
                          collapse_panels=True)
 
 
@@ -94,6 +132,9 @@ class CellStream:
 
     def set_time(self, *args: Any, **kw: Any) -> None:
         self.rec.set_time(*args, **kw)
+
+    def send_columns(self, path: str, *args: Any, **kw: Any) -> None:
+        self.rec.send_columns(self.root + path, *args, **kw)
 
 
 def rgb(color: str) -> tuple[int, int, int]:
@@ -141,6 +182,11 @@ class Scene:
         self.last_trail = -1e18
         self.drawn_to: list[float] | None = None  # the trail's last point drawn
         self.target: list[float] | None = None  # the commanded point drawn
+        self.tips_drawn: dict[str, frozenset[str]] = {}  # each rack's used tips as drawn
+        self.used: set[str] = set()  # the deck's used tips
+        self.last_keyframe: int | None = None
+        self.gathered = Gathered(rec, TIMELINE)  # the plots and the event log, sent once a second
+        self.t_ns = 0  # the sample being drawn
         self._draw_volume()
         if deck_spec is not None:
             self.set_deck(deck_spec)
@@ -162,6 +208,7 @@ class Scene:
         if self.deck is not None and self.deck.spec == spec:
             return
         self.deck = Deck(spec, self.limits, source="bus")
+        self.tips_drawn = {}
         self.colors = {name: rgb(liq.color) for name, liq in spec.liquids.items()}
         for lw in spec.labware:
             self._draw_labware(lw)
@@ -195,9 +242,13 @@ class Scene:
                                           colors=[outline], fill_mode="MajorWireframe",
                                           labels=[lw.name] + [""] * (len(wells) - 1)), static=True)
 
-    def _draw_tips(self, lw: LabwareSpec, used: set[str] | None = None) -> None:
+    def _draw_tips(self, lw: LabwareSpec, used: set[str] | None = None, again: bool = False) -> None:
         wells = self._wells(lw)
-        used = used or set()
+        mine = frozenset(w.ref for w in wells) & frozenset(used or ())
+        if self.tips_drawn.get(lw.name) == mine and not again:
+            return  # a deck message a second: a rack of 96 is drawn again only when a tip was taken or refilled
+        self.tips_drawn[lw.name] = mine
+        used = set(mine)
         colors = [(60, 60, 60) if w.ref in used else (235, 235, 225) for w in wells]
         self.rec.log(f"bench/deck/{lw.name}/tips", rr.Cylinders3D(
             centers=[[w.x, w.y, lw.z_bottom + TIP_LENGTH_MM / 2] for w in wells],
@@ -264,10 +315,10 @@ class Scene:
             self.measured.pop(ref, None)  # its liquid changed since it was measured
         self.contents = new
         self._draw_liquids({ref.split(":")[0] for ref in changed if ref.split(":")[0] in self.deck.labware})
-        used = set(d["used"])
+        self.used = set(d["used"])
         for lw in spec.labware:
             if lw.kind == "tiprack":
-                self._draw_tips(lw, used)
+                self._draw_tips(lw, self.used)
 
     def _gantry(self, d: dict[str, Any], t_s: float) -> None:
         moving = bool(d.get("moving"))
@@ -286,50 +337,69 @@ class Scene:
                 self.trail.append([x, y, z])
             if self.trail and (not moving or t_s - self.last_trail >= TRAIL_DRAW_S) and self.trail[-1] != self.drawn_to:
                 self.last_trail, self.drawn_to = t_s, self.trail[-1]
-                self.rec.log("bench/deck/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)],
-                                                                 radii=[0.6]))
+                self._draw_trail()
         target = d.get("target")
         if target and target != self.target:
             self.target = target
-            self.rec.log("bench/deck/commanded", rr.Points3D([target], radii=[2.5], colors=[(60, 140, 255)],
-                                                             labels=["commanded"]))
+            self._draw_target()
+
+    def _draw_trail(self) -> None:
+        self.rec.log("bench/deck/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)], radii=[0.6]))
+
+    def _draw_target(self) -> None:
+        self.rec.log("bench/deck/commanded", rr.Points3D([self.target], radii=[2.5], colors=[(60, 140, 255)],
+                                                         labels=["commanded"]))
 
     def _series(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float]) -> None:
-        """Several plot lines as one entity (one log call a sample, not one per line), named once."""
+        """Several plot lines as one entity (one row a sample, not one per line), named once; gathered."""
         if self.series.get(path) != names:
             self.series[path] = names
             self.rec.log(path, rr.SeriesLines(names=list(names)), static=True)
-        self.rec.log(path, rr.Scalars([float(v) for v in values]))
+        self.gathered.scalar(path, self.t_ns, [float(v) for v in values])
+
+    def _plot(self, path: str, value: float) -> None:
+        self.gathered.scalar(path, self.t_ns, [float(value)])
+
+    def _relays_row(self, t_ns: int) -> None:
+        """Every relay's on/off as one row of one entity, a line a channel."""
+        names = tuple(sorted(self.relays))
+        if self.series.get("plots/relays") != names:
+            self.series["plots/relays"] = names
+            self.rec.log("plots/relays", rr.SeriesLines(names=list(names)), static=True)
+        self.gathered.scalar("plots/relays", t_ns, [1.0 if self.relays[ch] else 0.0 for ch in names])
 
     def _pipette(self, d: dict[str, Any]) -> None:
         tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
         if tip != self.tip:
             self.tip = tip
-            present, ul, liquid = tip
-            if not present:
-                self.rec.log("bench/carriage/tip", rr.Clear(recursive=True))
-            else:
-                self.rec.log("bench/carriage/tip", rr.Cylinders3D(
-                    centers=[[0, 0, TIP_LENGTH_MM / 2]], lengths=[TIP_LENGTH_MM], radii=[3.0],
-                    colors=[(235, 235, 225, 120)], fill_mode="MajorWireframe"))
-                h = TIP_LENGTH_MM * 0.8 * min(ul / TIP_FULL_UL, 1.0)
-                color = self._mix({str(liquid): ul}) if liquid else GREY
-                self.rec.log("bench/carriage/tip/liquid", rr.Cylinders3D(
-                    centers=[[0, 0, h / 2]], lengths=[max(h, 0.05)], radii=[2.6], colors=[color]))
-        for ch, on in (d.get("relays") or {}).items():
-            if self.relays.get(ch) != bool(on):
-                self.relays[ch] = bool(on)
-                self.rec.log(f"plots/relays/{ch}", rr.Scalars(1.0 if on else 0.0))
+            self._draw_tip()
+        relays = {str(ch): bool(on) for ch, on in (d.get("relays") or {}).items()}
+        if any(self.relays.get(ch) != on for ch, on in relays.items()):
+            self.relays.update(relays)
+            self._relays_row(self.t_ns)
+
+    def _draw_tip(self) -> None:
+        assert self.tip is not None
+        present, ul, liquid = self.tip
+        if not present:
+            self.rec.log("bench/carriage/tip", rr.Clear(recursive=True))
+            return
+        self.rec.log("bench/carriage/tip", rr.Cylinders3D(
+            centers=[[0, 0, TIP_LENGTH_MM / 2]], lengths=[TIP_LENGTH_MM], radii=[3.0],
+            colors=[(235, 235, 225, 120)], fill_mode="MajorWireframe"))
+        h = TIP_LENGTH_MM * 0.8 * min(ul / TIP_FULL_UL, 1.0)
+        color = self._mix({str(liquid): ul}) if liquid else GREY
+        self.rec.log("bench/carriage/tip/liquid", rr.Cylinders3D(
+            centers=[[0, 0, h / 2]], lengths=[max(h, 0.05)], radii=[2.6], colors=[color]))
 
     def _actuation(self, d: dict[str, Any], t_ns: int) -> None:
         """A timed relay pulse (too short for the pipette's state to show it), drawn where it happened."""
         ch = str(d["channel"])
         start = t_ns - int(self.clock.wall(float(d["actual_s"])) * 1e9)
-        self.rec.set_time(TIMELINE, timestamp=np.datetime64(start, "ns"))
-        self.rec.log(f"plots/relays/{ch}", rr.Scalars(1.0))
-        self.rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
-        self.rec.log(f"plots/relays/{ch}", rr.Scalars(0.0))
+        self.relays[ch] = True
+        self._relays_row(start)
         self.relays[ch] = False
+        self._relays_row(t_ns)
 
     def _reading(self, d: dict[str, Any], t_s: float) -> None:
         name = str(d["sensor"])
@@ -346,8 +416,8 @@ class Scene:
                                        if len(self.wavelengths) == len(values) else None))
 
     def _observation(self, d: dict[str, Any]) -> None:
-        self.rec.log("plots/ceid/distance", rr.Scalars(float(d["value"])))
-        self.rec.log("plots/ceid/best", rr.Scalars(float(d["best"])))
+        self._plot("plots/ceid/distance", d["value"])
+        self._plot("plots/ceid/best", d["best"])
         self._spectrum("spectra/latest", d["spectrum"])
         looked = [lw.name for lw in self.deck.spec.labware if lw.sensor] if self.deck else []
         if looked and len(self.wavelengths) == len(d["spectrum"]):
@@ -362,21 +432,53 @@ class Scene:
         commanded, measured = d.get("commanded"), d.get("measured")
         for i, axis in enumerate("xy"):
             if commanded is not None:
-                self.rec.log(f"plots/camera/{axis}_commanded", rr.Scalars(float(commanded[i])))
+                self._plot(f"plots/camera/{axis}_commanded", commanded[i])
             if measured is not None:
-                self.rec.log(f"plots/camera/{axis}_measured", rr.Scalars(float(measured[i])))
+                self._plot(f"plots/camera/{axis}_measured", measured[i])
         if d.get("residual_mm") is not None:
-            self.rec.log("plots/camera/residual", rr.Scalars(float(d["residual_mm"])))
+            self._plot("plots/camera/residual", d["residual_mm"])
         if measured is not None and commanded is not None:
             self.rec.log("bench/deck/camera_measured", rr.Points3D([[measured[0], measured[1], commanded[2]]],
                                                               radii=3.0, colors=[(255, 60, 200)]))
 
     def _event(self, service: str, op: str | None, kind: str, text: str, level: str = "INFO") -> None:
-        self.rec.log("events", rr.TextLog(f"[{service}] {kind}{f' op={op}' if op else ''}: {text}", level=level))
+        self.gathered.text("events", self.t_ns, f"[{service}] {kind}{f' op={op}' if op else ''}: {text}", level)
 
     # ----------------------------------------------------------------- every sample
     def draw(self, key: str, t_ns: int, data: Any) -> bool:
         """Draw one decoded sample; False (and drawn as text) when its shape is not one the scene knows."""
+        try:
+            return self._draw_sample(key, t_ns, data)
+        finally:
+            if self.gathered.due(t_ns):
+                self.gathered.send(t_ns)
+            if self.last_keyframe is None:
+                self.last_keyframe = t_ns
+            elif t_ns - self.last_keyframe >= KEYFRAME_S * 1e9:
+                self.keyframe(t_ns)
+
+    def keyframe(self, t_ns: int) -> None:
+        """What changes seldom, drawn again as it is (at t_ns): the levels, the racks, the tip, the commanded
+        point and the trail."""
+        self.last_keyframe = t_ns
+        if self.deck is not None:
+            self._draw_liquids(set(self.deck.wells))
+            for lw in self.deck.spec.labware:
+                if lw.kind == "tiprack":
+                    self._draw_tips(lw, self.used, again=True)
+        if self.tip is not None:
+            self._draw_tip()
+        if self.target is not None:
+            self._draw_target()
+        if self.drawn_to is not None:
+            self._draw_trail()
+
+    def flush(self) -> None:
+        """Send what is gathered now (the twin between samples, and before it closes)."""
+        self.gathered.send(self.t_ns)
+
+    def _draw_sample(self, key: str, t_ns: int, data: Any) -> bool:
+        self.t_ns = t_ns
         self.rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
         parts = key.split("/")[2:]
         if len(parts) < 2 or not isinstance(data, dict):
@@ -407,7 +509,7 @@ class Scene:
             elif service == "pipette":
                 self._pipette(data)
             elif service == "run":
-                self.rec.log("plots/run/progress", rr.Scalars(float(data["progress"])))
+                float(data["progress"])  # a run's state: its progress is the fleet overview's, no bench view's
         elif kind == "event":
             if d["kind"] == "actuation":
                 self._actuation(d["data"], int(t_s * 1e9))
@@ -437,5 +539,5 @@ class Scene:
 
     def _unknown(self, key: str, data: Any) -> bool:
         self.unknown += 1
-        self.rec.log("events/unknown", rr.TextLog(f"{key}: {json.dumps(data, default=str)[:300]}", level="WARN"))
+        self.gathered.text("events/unknown", self.t_ns, f"{key}: {json.dumps(data, default=str)[:300]}", "WARN")
         return False

@@ -13,8 +13,10 @@ import queue
 import threading
 import time
 from collections import deque
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import zenoh
 
@@ -25,9 +27,13 @@ from ...shared.keys import PREFIX
 from ...shared.service import Service
 from ..gantry.config import GantryConfig
 from .buslog import BusLog, Record
-from .viewer import RerunServer, ServeOptions
+from .viewer import LayoutServer, RerunServer, ServeOptions
 
 LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
+# Rerun's web viewer takes in chunks for ~10 ms a frame, and software WebGL draws one to four frames a second; a
+# stream to a viewer is cut into chunks every 8 ms by default, nearly one per log call. Cut every 500 ms, each
+# entity that changes is at most 2 chunks a second (at 200 ms a whole bench's viewer at 1280x800 fell behind).
+FLUSH_TICK_S = 0.5
 
 
 def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None,
@@ -40,7 +46,8 @@ def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] 
     from .scene import blueprint
 
     rrd.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("rainbot", recording_id=f"{cell}-{int(time.time())}")
+    rec = rr.RecordingStream("rainbot", recording_id=f"{cell}-{int(time.time())}",
+                             batcher_config=rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=FLUSH_TICK_S)))
     sinks: list[Any] = [rr.FileSink(str(rrd))]
     if grpc_url:
         sinks.append(rr.GrpcSink(grpc_url))
@@ -98,6 +105,8 @@ class TwinService(Service):
         self.serve_opts = serve
         self.max_log_bytes = max_log_bytes
         self.server: RerunServer | None = None
+        self.layouts: LayoutServer | None = None
+        self.phone_url: str | None = None  # the served viewer with the phone layout
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue[Record | None] = queue.SimpleQueue()
         self._lag_ms: deque[float] = deque(maxlen=LAG_WINDOW)
@@ -117,6 +126,8 @@ class TwinService(Service):
         self._closed = False
         if self.serve_opts is not None:
             self.server = RerunServer(self.serve_opts, self.out / "rerun-server.log")
+            self.layouts = LayoutServer(self.serve_opts.bind, self.serve_opts.layout_port)
+            self._serve_phone_layout()
         grpc = self.server.grpc_url if self.server else None
         if self.fleet:
             from .overview import Overview
@@ -130,14 +141,26 @@ class TwinService(Service):
         self._renderer = threading.Thread(target=self._render, name="twin-render", daemon=True)
         self._renderer.start()
 
+    def _serve_phone_layout(self) -> None:
+        """The phone's layout served beside the viewer (again when a fleet's tabs change), and the page that
+        opens the stream with it."""
+        from .scene import blueprint
+
+        assert self.server is not None and self.layouts is not None
+        path = self.out / "phone.rbl"
+        blueprint(sorted(self.cells) if self.fleet else None, live=True, camera=self._camera,
+                  phone=True).save("rainbot", str(path))
+        rbl = self.layouts.put("phone", path.read_bytes())
+        self.phone_url = f"{self.server.web_url}&url={quote(rbl, safe='')}"
+
     def start(self) -> None:
         super().start()
         assert self.session is not None
         watched = f"{PREFIX}/*/**" if self.fleet else self.keys.everything
         self._declared.append(self.session.declare_subscriber(watched, self._on_sample))
         if self.server is not None:
-            print(f"twin: open {self.server.web_url}\n      (a native viewer: rerun {self.server.grpc_url})",
-                  flush=True)
+            print(f"twin: open {self.server.web_url}\n      (on a phone: {self.phone_url})\n"
+                  f"      (a native viewer: rerun {self.server.grpc_url})", flush=True)
         print(f"twin: recording {self.rrd}; bus log in {self.out / 'buslog'}", flush=True)
 
     def close(self) -> None:
@@ -150,6 +173,8 @@ class TwinService(Service):
             self._renderer.join(timeout=10)
         self.rec.flush()
         self.rec.disconnect()
+        if self.layouts is not None:
+            self.layouts.close()
         if self.server is not None:
             self.server.close()
 
@@ -160,7 +185,7 @@ class TwinService(Service):
         return {"log": str(logs[0].path) if len(logs) == 1 else str(self.out / "buslog"),
                 "log_records": sum(x.records for x in logs), "log_bytes": sum(x.bytes for x in logs),
                 "cells": sorted(list(self.scenes)), "rrd": str(self.rrd),
-                "url": self.server.web_url if self.server else None,
+                "url": self.server.web_url if self.server else None, "phone_url": self.phone_url,
                 "grpc": self.server.grpc_url if self.server else None,
                 "unknown": sum(sc.unknown for sc in list(self.scenes.values())),
                 "undecodable": self.undecodable, "write_errors": self.write_errors,
@@ -213,12 +238,21 @@ class TwinService(Service):
                 self.cells.append(cell)
                 self.rec.send_blueprint(blueprint(sorted(self.cells), live=self.server is not None,
                                                   camera=self._camera))
+                if self.server is not None:
+                    self._serve_phone_layout()
         return scene
 
     def _render(self) -> None:
+        from .gather import GATHER_S
+
         while True:
-            rec = self._queue.get()
+            try:
+                rec = self._queue.get(timeout=GATHER_S)
+            except queue.Empty:  # a quiet bus: what the scenes gathered goes out anyway
+                self._flush_scenes()
+                continue
             if rec is None:
+                self._flush_scenes()
                 return
             data = decoded(rec)
             if isinstance(data, dict) and "undecodable" in data:
@@ -233,3 +267,11 @@ class TwinService(Service):
                 self.fault = f"drawing failed on {rec.key}: {exc}"
             if rec.key.endswith("/gantry/state") and rec.zenoh_ts:
                 self._lag_ms.append((time.time_ns() - rec.t_ns) / 1e6)
+
+    def _flush_scenes(self) -> None:
+        for scene in list(self.scenes.values()):
+            try:
+                scene.flush()
+            except Exception as exc:  # as a drawing's: counted, and the drawing goes on
+                self.draw_errors += 1
+                self.fault = f"drawing failed: {exc}"

@@ -26,4 +26,8 @@ def chromium(width: int, height: int, webgl: bool = False) -> Any:
         opts.add_argument(arg)
     drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
     drv.set_page_load_timeout(60)
+    # a window is at least 500 px wide: a phone's screen is emulated as Chromium's device mode does (its user
+    # agent kept, so a page's own mobile check does not stop the test)
+    drv.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {"width": width, "height": height,
+                                                               "deviceScaleFactor": 1, "mobile": width < 600})
     return drv

@@ -4,7 +4,8 @@ The bundled viewer page keeps its Wasm handle as `window._handle`; `viewer_state
 Control API's GetStateResponse (protobuf), computed at once. It is read here by field number, as Rerun
 0.41's viewer writes it (checked against the Python ViewerClient's reading of the same message):
 recordings (3), each with its timelines (2: name, type, time_range start/end) and its time cursor (3:
-timeline name, time). So a test sees the newest data the viewer has taken in and where its cursor is.
+timeline name, time); the layout's views (5: id, class, name, origin). So a test sees the newest data the
+viewer has taken in, where its cursor is, and which layout it shows.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ class Seen:
     newest: int | None
     cursor: int | None
     cursor_timeline: str | None
+    views: tuple[tuple[str, str], ...] = ()  # the layout's views: (class, name)
 
     @property
     def behind_s(self) -> float | None:
@@ -67,6 +69,7 @@ def _name(tl: bytes) -> str:
 
 def seen(raw: bytes, timeline: str, at: float) -> Seen:
     state = message(raw)
+    views = tuple((v[2][0].decode(), v[3][0].decode()) for v in map(message, state.get(5, [])) if 2 in v and 3 in v)
     for rec in state.get(3, []):
         r = message(rec)
         newest = None
@@ -77,8 +80,8 @@ def seen(raw: bytes, timeline: str, at: float) -> Seen:
                 newest = rng.get(2, rng.get(1, [None]))[0]
         cur = message(r[3][0]) if 3 in r else {}
         cursor = message(cur[3][0]).get(1, [None])[0] if 3 in cur else None
-        return Seen(at, newest, cursor, _name(r[3][0]) if 3 in r else None)
-    return Seen(at, None, None, None)
+        return Seen(at, newest, cursor, _name(r[3][0]) if 3 in r else None, views)
+    return Seen(at, None, None, None, views)
 
 
 def look(drv: Any, timeline: str, frame: Any = None) -> Seen:

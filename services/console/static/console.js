@@ -235,9 +235,13 @@ function renderPlot() {
 $("home").addEventListener("click", () => send({ type: "home" }));
 $("to-well").addEventListener("click", () => send({ type: "to_well", labware: $("labware").value.trim(), well: $("well").value.trim() || "A1" }));
 
+const phone = window.matchMedia("(max-width: 600px)");  // a phone: the twin's own phone layout
+phone.addEventListener("change", () => renderTwin());
+
 function renderTwin() {
   const t = snap.services.twin, box = $("twin"); if (!box) return;
-  const url = t && t.alive && t.data && /^https?:\/\//.test(t.data.url || "") ? t.data.url : null;  // never a script URL
+  const d = (t && t.alive && t.data) || {}, pick = (phone.matches && d.phone_url) || d.url;
+  const url = /^https?:\/\//.test(pick || "") ? pick : null;  // never a script URL
   const frame = box.querySelector("iframe");
   if (!url) { if (frame) frame.remove(); text($("twin-line"), "the twin is not running"); return; }
   if (frame && frame.dataset.url === url) return;
