@@ -236,16 +236,20 @@ def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: f
         lab.close()
         shown = [(s.at, s.newest / 1e9) for s in looks if s.newest is not None]
         live = next((s.at for s in looks if s.behind_s is not None and s.behind_s < 1.0), None)
-        delays = []
+        delays, once_live = [], []
         for t in stopped:
             if t < shown[0][0]:
                 continue  # before the viewer had loaded
             seen_at = next((at for at, newest in shown if newest >= t - 0.05), None)  # the stop, +-1 sample
             if seen_at is not None:
                 delays.append(seen_at - t)
+                if live is not None and t >= live:
+                    once_live.append(seen_at - t)
         return {"loaded_s": loaded, "to_live_s": None if live is None else live - t_open,
                 "motions": len(delays), "p50": statistics.median(delays) if delays else None,
-                "p99": pct(delays, .99) if delays else None,
+                "p99": pct(delays, .99) if delays else None, "live_motions": len(once_live),
+                "live_p50": statistics.median(once_live) if once_live else None,
+                "live_p99": pct(once_live, .99) if once_live else None,
                 "following": sum(s.cursor == s.newest for s in looks) / max(1, len(looks)),
                 "tab_mb_max": tab_mb(drv).get("renderer", 0.0), "run_rc": procs[-1].returncode}
     finally:
@@ -342,7 +346,9 @@ def main() -> int:
                 print(f"up --sim + run ryb-poc, viewer in Chromium {w}x{h} ({layout}) opened {a.late or 10:.0f} s "
                       f"in: data shown {r['loaded_s']:.1f} s after opening, within 1 s of now {live}; "
                       f"{r['motions']} motions' "
-                      f"completion to the viewer: p50 {r['p50']:.2f} s, p99 {r['p99']:.2f} s; cursor at the newest "
+                      f"completion to the viewer: p50 {r['p50']:.2f} s, p99 {r['p99']:.2f} s (the {r['live_motions']} "
+                      f"after it was first live: p50 {r['live_p50'] or 0:.2f} s, p99 {r['live_p99'] or 0:.2f} s); "
+                      f"cursor at the newest "
                       f"data in {r['following']:.0%} of looks; tab {r['tab_mb_max']:.0f} MB (run exit "
                       f"{r['run_rc']})", flush=True)
                 return 0
