@@ -3,6 +3,6 @@ procedures that span devices (a transfer, the sensor vessel's pumps) with the de
 keep in step. `shared/` imports nothing from here or from `services/`; the procedure processes
 (runner, CEID campaigns) and the operator's tools use it."""
 
-from .client import EStopResult, Lab
+from .client import EStopResult, Lab, confirmed
 
-__all__ = ["EStopResult", "Lab"]
+__all__ = ["EStopResult", "Lab", "confirmed"]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import importlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,7 +55,27 @@ class EStopResult:
 
     @property
     def ok(self) -> bool:
+        """The one definition of an e-stop confirmed (the CLI's, the console's, a fleet's: `confirmed`)."""
         return not self.unconfirmed and not self.missing
+
+    @property
+    def waiting(self) -> set[str]:
+        """Who could still confirm if asked again: running actuators without a latched ack, and the silent."""
+        return (self.unconfirmed - set(self.down)) | self.missing
+
+    def merged(self, later: EStopResult) -> EStopResult:
+        """This round's answers and a later round's as one e-stop (asked again until every one confirmed); a
+        later ack stands for its sender."""
+        acks = {**self.acks, **later.acks}
+        return EStopResult(acks=acks, latency_ms={**self.latency_ms, **later.latency_ms},
+                           missing=(self.missing | later.missing) - set(acks),
+                           down={n: why for n, why in {**self.down, **later.down}.items() if n not in acks},
+                           actuators=self.actuators | later.actuators, dropped=self.dropped + later.dropped)
+
+
+def confirmed(results: Mapping[str, EStopResult]) -> bool:
+    """An e-stop of one cell or many is confirmed when each cell's is (EStopResult.ok)."""
+    return all(r.ok for r in results.values())
 
 
 class Lab:
@@ -258,11 +278,6 @@ class Lab:
         for n in sorted(declared - alive - set(res.acks)):
             info = service_info(n)
             res.down[n] = info.when_down if info and info.when_down else f"{n} not running"
-
-    def declared_down(self) -> list[str]:
-        """Services the bench config declares that are not running."""
-        alive = self.alive()
-        return [n for n in self.config.services if n not in alive]
 
     def reset(self, service: str, timeout: float = 60.0) -> dict[str, Any]:
         return self.call(service, "reset", timeout=timeout)

@@ -15,12 +15,14 @@ abort), runs them one at a time:
   run stops there instead, its log resumable.
 - Every record is appended to the fsynced run log before the engine goes on; a run resumed from its log
   skips the units the log records as done.
-- What is shown (the terminal's progress, a protocol's RYB verdict, the twin) subscribes to the
-  documents the engine emits (`subscribe`); none of it is engine code.
+- What is shown (the terminal's progress, a protocol's RYB verdict) subscribes to the documents the
+  engine emits (`subscribe`); none of it is engine code, and a subscriber that fails is logged and
+  counted (`subscriber_errors` in the state), never the run's end. The twin reads the bus, not these.
 """
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 import time
@@ -37,6 +39,8 @@ from ..shared.identity import received
 from ..shared.jsonlog import JsonLog, file_part
 from ..shared.service import Context, NoArgs, Service, command
 from .transfer import clear_cone
+
+log = logging.getLogger("rainbot.engine")
 
 Document = dict[str, Any]
 Subscriber = Callable[[Document], None]
@@ -94,6 +98,7 @@ class Engine(Service):
         self.message = ""
         self.error: str | None = None
         self._subscribers: list[Subscriber] = []
+        self.subscriber_errors = 0  # documents a subscriber failed on (each logged with its traceback)
         self._go = threading.Event()
         self._pause_req = threading.Event()
         self._abort_req = threading.Event()
@@ -111,8 +116,9 @@ class Engine(Service):
         for fn in self._subscribers:
             try:
                 fn(doc)
-            except Exception:  # a renderer's bug must not stop the bench work
-                pass
+            except Exception:  # a renderer's bug must not stop the bench work, nor go unseen
+                self.subscriber_errors += 1
+                log.exception("a subscriber (%r) failed on a %r document; the run log has it", fn, doc.get("kind"))
 
     def record(self, doc: Document) -> None:
         """Append to the run log (first), then tell the subscribers."""
@@ -125,13 +131,14 @@ class Engine(Service):
 
     # ----------------------------------------------------------------- bus side
     def state_data(self) -> dict[str, Any]:
-        n = max(1, self.plan.size())
+        n = max(1, self.plan.size())  # an adaptive plan's size is an estimate: progress stops at 1
+        done = min(n, self.index - 1 if self.run_state != "done" else n)
         return {"plan": self.plan.name, "state": self.run_state, "step": self.index, "steps": self.plan.size(),
-                "kind": self.kind, "progress": round((self.index - 1 if self.run_state != "done" else n) / n, 4),
+                "kind": self.kind, "progress": round(done / n, 4),
                 "paused": self.run_state == "paused", "waiting_for_operator": self.run_state == "waiting",
                 "pause_requested": self._pause_req.is_set(), "abort_requested": self._abort_req.is_set(),
                 "message": self.message, "error": self.error, "log": str(self.log.path),
-                "run_id": self.run_id}
+                "run_id": self.run_id, "subscriber_errors": self.subscriber_errors}
 
     def halt(self) -> None:
         """The devices stop themselves; the unit in hand fails and the run waits for an operator."""
@@ -207,8 +214,9 @@ class Engine(Service):
         """For a plan that waits between units (an approval): has the operator aborted?"""
         return self._abort_req.is_set() or self._stop.is_set()
 
-    def sleep(self, seconds: float) -> None:
-        """Wait `seconds` of bench time; an abort ends it (Aborted)."""
+    def bench_sleep(self, seconds: float) -> None:
+        """Wait `seconds` of bench time; an abort ends it (Aborted). (Service.sleep is another thing: wall
+        seconds that an e-stop ends with EStopped.)"""
         if not self.clock.sleep(seconds, self._abort_req):
             raise Aborted
 

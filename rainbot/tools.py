@@ -162,7 +162,7 @@ def _status(lab, deadline: float, prefix: str) -> int:  # lab: Lab
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
-    from .lab import Lab
+    from .lab import Lab, confirmed
 
     with Lab.connect(args.config) as lab:
         if args.all_cells:  # one query reaches every actuator of every cell
@@ -172,7 +172,7 @@ def cmd_estop(args: argparse.Namespace) -> int:
             results = {cell.config.cell: cell.estop(timeout=args.timeout)}
         for cell, res in sorted(results.items()):
             _print_estop(res, args.timeout, f"{cell}/" if args.all_cells else "")
-    return 0 if all(r.ok for r in results.values()) else 1
+    return 0 if confirmed(results) else 1
 
 
 def _print_estop(res, timeout: float, prefix: str) -> None:  # res: EStopResult

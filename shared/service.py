@@ -210,9 +210,8 @@ class Service:
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        # A thread waiting for the GIL waits up to the switch interval (5 ms by default): too coarse for
-        # timed relays and the e-stop path, and x40 simulated time multiplies it.
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        """The bus endpoint: the device made safe, the queryables, the threads, the state, then alive. What
+        concerns the whole process is run()'s (a CLI may start several endpoints: a fleet's engines)."""
         if self.latch_file is not None:  # latched before, or not shut down cleanly: start latched, say why
             latch = self.latch_file.starting()
             if latch.latched:
@@ -235,20 +234,14 @@ class Service:
             t.start()
             self._threads.append(t)
         self.publish_state()
-        # The collector's full passes over everything start-up made take tens of ms with the GIL held: long
-        # enough to skew a timed relay or a relay frame's arrival. Frozen objects are never scanned again.
-        gc.collect()
-        gc.freeze()
         # Alive last: a peer that sees the token can immediately query state, commands and e-stop.
         self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
-        notify("READY=1")  # systemd's Type=notify: started only now, alive on the bus
         log.info("%s: up on %s", self.name, self.keys.root)
 
     def stop(self) -> None:
         """Abort what runs, drive safe, undeclare, close. Idempotent."""
         if self._stop.is_set():
             return
-        notify("STOPPING=1")
         self._stop.set()
         self._abort.set()
         self._state_dirty.set()  # wake the state loop now, not at its next period
@@ -294,11 +287,20 @@ class Service:
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        # A thread waiting for the GIL waits up to the switch interval (5 ms by default): too coarse for
+        # timed relays and the e-stop path, and x40 simulated time multiplies it.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.start()
+        # The collector's full passes over everything start-up made take tens of ms with the GIL held: long
+        # enough to skew a timed relay or a relay frame's arrival. Frozen objects are never scanned again.
+        gc.collect()
+        gc.freeze()
+        notify("READY=1")  # systemd's Type=notify: started only now, alive on the bus
         try:
             while not done.wait(0.5):
                 pass
         finally:
+            notify("STOPPING=1")
             self.stop()
         return 0
 

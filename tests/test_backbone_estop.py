@@ -172,3 +172,29 @@ def test_json_is_read_and_answered_in_json_whatever_the_declared_encoding(procs,
     wait_for(lambda: any(e["kind"] == "not_a_query" for e in events), 5, "the not_a_query event")
     assert "commands are queries" in next(e for e in events if e["kind"] == "not_a_query")["data"]["message"]
     assert lab.state("act1").data["level"] == 4  # nothing was done
+
+
+def test_an_estop_asked_again_is_judged_by_one_rule_the_silent_and_the_unlatched_unconfirmed():
+    """One definition of confirmed for the CLI, the console and a fleet: every actuator latched (a later
+    answer standing for its sender) and no live service silent; those down are never waited for."""
+    from rainbot.lab import EStopResult, confirmed
+    from rainbot.shared import messages as m
+
+    def ack(name: str, latched: bool = True) -> m.EStopAck:
+        return m.EStopAck(service=name, op="estop", latched=latched, halt_ms=0.1)
+
+    first = EStopResult(acks={"gantry": ack("gantry"), "pipette": ack("pipette", latched=False)},
+                        latency_ms={"gantry": 1.0, "pipette": 1.0}, missing={"sensor", "twin"},
+                        down={"pump": "pump not running"}, actuators={"gantry", "pipette", "sensor", "pump"})
+    assert first.waiting == {"pipette", "sensor", "twin"} and not first.ok  # the pump is down: not waited for
+    later = EStopResult(acks={"pipette": ack("pipette"), "sensor": ack("sensor")},
+                        latency_ms={"pipette": 2.0, "sensor": 2.0}, missing={"gantry", "twin"},
+                        actuators={"gantry", "pipette", "sensor"})
+    both = first.merged(later)
+    assert both.waiting == {"twin"} and both.down == {"pump": "pump not running"} and not both.ok
+    assert not confirmed({"bench": both}) and confirmed({})  # nothing asked of: nothing unconfirmed
+    quiet = both.merged(EStopResult(acks={"twin": ack("twin"), "pump": ack("pump")}, latency_ms={"twin": 3.0,
+                                                                                                 "pump": 3.0}))
+    assert quiet.ok and confirmed({"bench": quiet}) and not quiet.waiting and not quiet.down
+    undone = quiet.merged(EStopResult(acks={"gantry": ack("gantry", latched=False)}, latency_ms={"gantry": 4.0}))
+    assert undone.unconfirmed == {"gantry"} and not confirmed({"a": quiet, "b": undone})  # the later answer stands

@@ -160,3 +160,26 @@ def test_services_tell_systemd_they_are_ready_keep_pinging_its_watchdog_and_say_
         p.wait(timeout=15)
     drain(time.monotonic() + 0.5)
     assert [m for _, m in got].count("STOPPING=1") == 2, got
+
+
+def test_an_endpoint_started_inside_a_process_tells_systemd_nothing(tmp_path, router, monkeypatch):
+    """Readiness, the GIL's switch interval and the collector's freeze are the process's (Service.run), not
+    each endpoint's: a CLI that starts a fleet's engines is not 'ready' when its first engine is."""
+    from rainbot.lab.engine import Engine
+    from rainbot.shared.config import load_config
+
+    from .test_runner import _Bare
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(0.5)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify"))
+    before = sys.getswitchinterval()
+    engines = [Engine(load_config(router[0]), None, _Bare(), tmp_path / f"run{i}.jsonl") for i in range(2)]
+    for e in engines:
+        e.start()
+    for e in engines:
+        e.stop()
+    with pytest.raises(TimeoutError):
+        sock.recv(4096)  # neither READY=1 nor STOPPING=1
+    assert sys.getswitchinterval() == before

@@ -219,3 +219,59 @@ def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
         assert mae <= 2.0 and "within the 2 pp tolerance" in out.stdout, out.stdout
     else:
         assert mae > 2.0 and "ABOVE the 2 pp tolerance" in out.stdout, out.stdout  # not a wrong success
+
+
+class _Bare:
+    """A plan with nothing to do: the engine's documents are recorded by the test itself."""
+
+    name = "bare"
+
+    def bind(self, engine) -> None:
+        pass
+
+    def header(self) -> dict:
+        return {}
+
+    def check_log(self, start) -> None:
+        pass
+
+    def resume(self, records) -> None:
+        pass
+
+    def recovered(self, records) -> None:
+        pass
+
+    def size(self) -> int:
+        return 0
+
+    def units(self):
+        return iter(())
+
+
+def test_a_crashing_subscriber_is_logged_and_counted_and_cannot_turn_a_failed_check_into_a_pass(tmp_path, caplog):
+    """Bluesky's dispatcher warns when a callback fails; so does the engine, and the verdict is the log's."""
+    from rainbot.lab.engine import Engine
+    from rainbot.services.runner.runner import RybVerdict, exit_code
+    from rainbot.shared.config import BenchConfig
+
+    log = tmp_path / "run.jsonl"
+    engine = Engine(BenchConfig(), None, _Bare(), log)
+    said, seen = [], []
+
+    def crashing(doc) -> None:
+        raise RuntimeError("a renderer's bug")
+
+    for fn in (crashing, RybVerdict(2.0, say=said.append), seen.append):
+        engine.subscribe(fn)
+    with caplog.at_level("ERROR", logger="rainbot.engine"):
+        engine.record({"kind": "result", "unit": "step 1", "name": "mix", "ryb": {
+            "name": "mix", "measured": {"r": 40.0}, "expected": {"r": 45.0}, "error_pp": {"r": -5.0}}})
+        engine.record({"kind": "done", "unit": "step 1"})
+        engine.record({"kind": "summary", "log": str(log)})
+    assert engine.subscriber_errors == 3 and engine.state_data()["subscriber_errors"] == 3
+    assert [r.levelname for r in caplog.records] == ["ERROR"] * 3 and "RuntimeError" in caplog.text
+    assert [d["kind"] for d in seen] == ["result", "done", "summary"]  # the others still told
+    assert said == ["RYB: 1 measurements, mean absolute error 5.00 pp, ABOVE the 2 pp tolerance: check the "
+                    "pipetting (tips, calibration) and the references"]
+    assert exit_code("done", log, 2.0) == 4  # from the log: no subscriber can make it 0
+    assert exit_code("done", log, 6.0) == 0 and exit_code("aborted", log, 6.0) == 3

@@ -31,6 +31,14 @@ class Edit(Decide):
     candidate: list[int]
 
 
+def parse_candidate(text: str) -> list[int]:
+    """An edit's candidate as an operator types it, "4,3,4,2" (the CLI's --candidate and the console's edit box)."""
+    try:
+        return [int(x) for x in str(text).split(",")]
+    except ValueError:
+        raise BadInput(f"--candidate: {text!r} is not comma-separated integers", field="candidate") from None
+
+
 class Approval(Service):
     name = "ceid"
     actuator = False

@@ -153,19 +153,10 @@ def cmd_fleet_campaign(args: argparse.Namespace, spec, log_path: Path) -> int:
 
 def cmd_operator(args: argparse.Namespace) -> int:
     from ...cli import operator_call
+    from .approval import parse_candidate
 
     extra: dict[str, object] = {}
     if args.verb == "edit":
         extra = {"index": args.index, "candidate": parse_candidate(args.candidate)}
     verb = "state" if args.verb == "proposal" else args.verb
     return operator_call(args.config, "ceid", verb, "no approve-mode campaign is live on this bench", **extra)
-
-
-def parse_candidate(text: str) -> list[int]:
-    """A candidate as an operator types it, "4,3,4,2" (the CLI's --candidate and the console's edit box)."""
-    from ...shared.errors import BadInput
-
-    try:
-        return [int(x) for x in str(text).split(",")]
-    except ValueError:
-        raise BadInput(f"--candidate: {text!r} is not comma-separated integers", field="candidate") from None

@@ -76,7 +76,10 @@ class CellPlan:
         pass
 
     def size(self) -> int:
-        return self.fleet.spec.budget + 2
+        """For progress: the references, the common reference, and this cell's share of the budget (jobs go
+        to whichever cell is free, and the frame cell may prepare the target besides: an estimate)."""
+        fleet = self.fleet
+        return 1 + (fleet.reference is not None) + -(-fleet.spec.budget // len(fleet.labs))
 
     def units(self) -> Iterator[Unit]:
         yield Unit("references", "references", self._references)

@@ -54,7 +54,7 @@ class Preparation:
     def _measure(self, where: str) -> list[float]:
         if self.spec.prepare == "wells":
             assert self.engine is not None
-            self.engine.sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out (abortable)
+            self.engine.bench_sleep(self.spec.settle_s)  # no stirrer under the plate: let it even out (abortable)
             self._sensor_over(self.lab.deck.well(where))
         else:
             self.lab.pipette.stir("seconds", self.spec.stir_s)

@@ -20,7 +20,7 @@ import zenoh
 from aiohttp import WSMsgType, web
 from pydantic import Field, ValidationError
 
-from ...lab import Lab
+from ...lab import EStopResult, Lab, confirmed
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, RainbotError, Refused, from_validation
@@ -28,7 +28,7 @@ from ...shared.identity import M, received
 from ...shared.keys import NAME_PATTERN
 from ...shared.registry import is_actuator
 from ...shared.service import Service
-from ..ceid.cli import parse_candidate
+from ..ceid.approval import parse_candidate
 from .auth import COOKIE, Session, Sessions
 from .config import ConsoleConfig
 from .edge import Edge
@@ -214,33 +214,29 @@ class ConsoleService(Service):
         task.add_done_callback(self._tasks.discard)
 
     # ----------------------------------------------------------------- actions (worker threads)
-    def _estop_round(self) -> tuple[dict[str, Any], set[str], dict[str, str]]:
-        """One fan-out e-stop (a fleet's: every cell's): acks, actuators that had to latch, those down; named
-        `cell/service` in a fleet."""
+    def _estop(self) -> dict[str, Any]:
+        """The fan-out get on estop/** (a fleet's: every cell's), repeated until every one that could still
+        confirm did or estop_retry_s passed; judged as the CLI judges it (EStopResult.ok, `confirmed`). Names
+        are `cell/service` in a fleet."""
         assert self.lab is not None
-        results = self.lab.estop_all_cells(timeout=0.5) if self.fleet else {self.config.cell: self.lab.estop(0.5)}
+        t0 = time.perf_counter()
+        got: dict[str, EStopResult] = {}
+        while True:
+            results = self.lab.estop_all_cells(timeout=0.5) if self.fleet else {self.config.cell: self.lab.estop(0.5)}
+            for cell, res in results.items():
+                got[cell] = got[cell].merged(res) if cell in got else res
+            if not any(r.waiting for r in got.values()) or time.perf_counter() - t0 > self.cc.estop_retry_s:
+                break
         acks: dict[str, Any] = {}
-        actuators: set[str] = set()
+        unconfirmed: list[str] = []
         down: dict[str, str] = {}
-        for cell, res in results.items():
+        for cell, res in sorted(got.items()):
             name = (lambda n, c=cell: f"{c}/{n}") if self.fleet else (lambda n: n)
             acks.update({name(n): {"latched": a.latched, "halt_ms": a.halt_ms, "ms": round(res.latency_ms[n], 2)}
                          for n, a in res.acks.items()})
-            actuators |= {name(n) for n in res.actuators}
+            unconfirmed += [name(n) for n in sorted(res.waiting)]
             down.update({name(n): why for n, why in res.down.items()})
-        return acks, actuators, down
-
-    def _estop(self) -> dict[str, Any]:
-        """The fan-out get on estop/**, repeated until every live actuator acked or estop_retry_s passed."""
-        t0 = time.perf_counter()
-        acks: dict[str, dict[str, Any]] = {}
-        while True:
-            new, actuators, down = self._estop_round()
-            acks.update(new)
-            waiting = {n for n in actuators if not acks.get(n, {}).get("latched")} - set(down)
-            if not waiting or time.perf_counter() - t0 > self.cc.estop_retry_s:
-                break
-        out = {"acks": acks, "unconfirmed": sorted(waiting), "down": down, "ok": not waiting and not down,
+        out = {"acks": acks, "unconfirmed": unconfirmed, "down": down, "ok": confirmed(got),
                "ms": round((time.perf_counter() - t0) * 1000, 2), "at": time.time()}
         with self._snap_lock:
             self.snapshot["estop"] = out

@@ -87,7 +87,7 @@ def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
     with Lab.connect(cfg) as lab:
         state = run_plan(cfg, lab, ProtocolPlan(cfg, lab, proto, digest), log_path, resume,
                          subscribers=(terminal, verdict))
-    return exit_code(state, verdict)
+    return exit_code(state, log_path, proto.ryb_tolerance_pp)
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:

@@ -1,6 +1,6 @@
 """A protocol as a plan for the procedure engine (`lab/engine.py`): one unit per step (each step runs
-itself: steps.py), the run log's records replayed onto the deck on resume, and the RYB verdict as a
-subscriber.
+itself: steps.py), the run log's records replayed onto the deck on resume, and the RYB check read from
+the log (said by a subscriber; the exit code computed from the log itself).
 
 The engine owns the run's states, pause/resume/abort, waiting for the operator and recovery. This plan
 says what a step does, and rebuilds the tracked deck from the deck as the run found it plus the log:
@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from ...lab.engine import Document, Engine, Unit
@@ -113,34 +115,48 @@ class ProtocolPlan:
         self.remaining.pop(i, None)
 
 
+@dataclass(frozen=True)
+class RybCheck:
+    measurements: int
+    mae_pp: float
+    passed: bool
+
+
+def ryb_check(log: str | Path, tolerance_pp: float) -> RybCheck | None:
+    """The RYB check over every measurement the run log holds for a done step (the resumed parts included);
+    None when the run measured no RYB. Read from the log, so nothing that prints it can change it."""
+    records = JsonLog(log).read()
+    done = {r["unit"] for r in records if r.get("kind") == "done"}
+    rows = [r["ryb"] for r in records if r.get("kind") == "result" and "ryb" in r and r["unit"] in done]
+    if not rows:
+        return None
+    errs = [abs(v) for row in rows for v in row["error_pp"].values()]
+    mae = sum(errs) / len(errs)
+    return RybCheck(len(rows), mae, mae <= tolerance_pp)
+
+
 class RybVerdict:
-    """A subscriber: at the end of a run, the RYB check over every measurement the log holds for a done
-    step (the resumed parts included). `passed` is None when the protocol measured no RYB."""
+    """A subscriber: at the end of a run, says the RYB check (ryb_check) over the run's log."""
 
     def __init__(self, tolerance_pp: float, say: Any = print) -> None:
         self.tolerance_pp, self.say = tolerance_pp, say
-        self.passed: bool | None = None
-        self.mae: float | None = None
 
     def __call__(self, doc: Document) -> None:
         if doc.get("kind") != "summary":
             return
-        records = JsonLog(doc["log"]).read()
-        done = {r["unit"] for r in records if r.get("kind") == "done"}
-        rows = [r["ryb"] for r in records if r.get("kind") == "result" and "ryb" in r and r["unit"] in done]
-        if not rows:
+        check = ryb_check(doc["log"], self.tolerance_pp)
+        if check is None:
             return
-        errs = [abs(v) for row in rows for v in row["error_pp"].values()]
-        self.mae = sum(errs) / len(errs)
-        self.passed = self.mae <= self.tolerance_pp
         tol = self.tolerance_pp
-        verdict = (f"within the {tol:g} pp tolerance" if self.passed else
+        verdict = (f"within the {tol:g} pp tolerance" if check.passed else
                    f"ABOVE the {tol:g} pp tolerance: check the pipetting (tips, calibration) and the references")
-        self.say(f"RYB: {len(rows)} measurements, mean absolute error {self.mae:.2f} pp, {verdict}")
+        self.say(f"RYB: {check.measurements} measurements, mean absolute error {check.mae_pp:.2f} pp, {verdict}")
 
 
-def exit_code(state: str, verdict: RybVerdict) -> int:
-    """0 done (and its RYB check passed), 3 aborted (the log resumable), 4 done but the check failed."""
+def exit_code(state: str, log: str | Path, tolerance_pp: float) -> int:
+    """0 done (and its RYB check passed), 3 aborted (the log resumable), 4 done but the check failed: from the
+    run's state and its log, never from what a subscriber made of them."""
     if state != "done":
         return 3
-    return 4 if verdict.passed is False else 0
+    check = ryb_check(log, tolerance_pp)
+    return 4 if check is not None and not check.passed else 0

@@ -174,7 +174,7 @@ class Wait(Step):
         return self.seconds, position
 
     def run(self, b: Bench) -> None:
-        b.engine.sleep(self.seconds)
+        b.engine.bench_sleep(self.seconds)
 
 
 class Pause(Step):
