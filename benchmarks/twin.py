@@ -41,6 +41,7 @@ from rainbot.services.bench.simconfig import sim_config
 from rainbot.services.twin.buslog import LogReader
 from rainbot.shared.messages import raw_decode
 
+from benchmarks.console import pct
 from rainbot.up import free_port, port_open
 from tests.conftest import wait_for
 
@@ -139,11 +140,6 @@ def tab_mb(drv) -> dict[str, float]:
     return out
 
 
-def pct(values: list[float], q: float) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, int(q * len(v)))]
-
-
 def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = False,
             memory_log: Path | None = None, late: float = 5.0) -> dict:
     from rainbot.services.twin.scene import TIMELINE
@@ -203,15 +199,12 @@ def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: f
                           text=True, env=env)
     procs, drv = [up], None
     try:
-        url = phone_url = None
         for line in up.stdout:  # type: ignore[union-attr]
-            if line.startswith("twin: open"):
-                url = line.split()[2]
-            if line.startswith("Ctrl-C"):
+            if line.startswith("Ctrl-C"):  # the bench is up
                 break
         cfg = tmp / "sim" / "bench.toml"
         lab = Lab.connect(cfg)
-        phone_url = lab.state("twin").data["phone_url"]
+        served = lab.state("twin").data
         stopped: list[float] = []
         was = {"moving": False}
 
@@ -227,7 +220,7 @@ def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: f
         time.sleep(late)
         drv = chromium(*size, webgl=True)
         t_open = time.time()
-        loaded = open_viewer(drv, phone_url if phone else url, TIMELINE)
+        loaded = open_viewer(drv, served["phone_url" if phone else "url"], TIMELINE)
         looks = []
         while procs[-1].poll() is None and time.time() - t_open < 600:
             looks.append(look(drv, TIMELINE))

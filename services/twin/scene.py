@@ -46,6 +46,12 @@ def plot(origin: str, name: str) -> rrb.TimeSeriesView:
         end=rrb.TimeRangeBoundary.cursor_relative()))
 
 
+def stream_plots(root: str = "") -> list[rrb.View]:
+    """The plots both layouts show: the gantry's axes, the sensor's channels, the campaign's distances."""
+    return [plot(f"{root}plots/gantry", "gantry X/Y/Z (mm)"), plot(f"{root}plots/sensor", "sensor channels (counts)"),
+            rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best")]
+
+
 def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -> rrb.Container:
     """One bench: in 3D, the plots beside it, the event log below (`root`: a fleet's `<cell>/`); the camera's
     panels only on a bench with a camera."""
@@ -61,9 +67,7 @@ def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -
         rrb.Horizontal(
             scene,
             rrb.Vertical(
-                plot(f"{root}plots/gantry", "gantry X/Y/Z (mm)"),
-                plot(f"{root}plots/sensor", "sensor channels (counts)"),
-                rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best"),
+                *stream_plots(root),
                 rrb.Horizontal(rrb.BarChartView(origin=f"{root}spectra/target", name="target spectrum"),
                                rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum")),
                 plot(f"{root}plots/relays", "relays"),
@@ -80,9 +84,7 @@ def phone_layout(root: str = "", name: str | None = None, camera: bool = True) -
     """One bench on a phone's narrow screen: the 3D scene large with the last events under it, and the plots
     (and the camera) each one tap away in tabs of their own."""
     plots = rrb.Vertical(
-        plot(f"{root}plots/gantry", "gantry X/Y/Z (mm)"),
-        plot(f"{root}plots/sensor", "sensor channels (counts)"),
-        rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best"),
+        *stream_plots(root),
         rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum"),
         name="plots",
     )
@@ -248,8 +250,7 @@ class Scene:
         if self.tips_drawn.get(lw.name) == mine and not again:
             return  # a deck message a second: a rack of 96 is drawn again only when a tip was taken or refilled
         self.tips_drawn[lw.name] = mine
-        used = set(mine)
-        colors = [(60, 60, 60) if w.ref in used else (235, 235, 225) for w in wells]
+        colors = [(60, 60, 60) if w.ref in mine else (235, 235, 225) for w in wells]
         self.rec.log(f"bench/deck/{lw.name}/tips", rr.Cylinders3D(
             centers=[[w.x, w.y, lw.z_bottom + TIP_LENGTH_MM / 2] for w in wells],
             lengths=[TIP_LENGTH_MM] * len(wells), radii=[2.5] * len(wells), colors=colors))
@@ -350,12 +351,14 @@ class Scene:
         self.rec.log("bench/deck/commanded", rr.Points3D([self.target], radii=[2.5], colors=[(60, 140, 255)],
                                                          labels=["commanded"]))
 
-    def _series(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float]) -> None:
-        """Several plot lines as one entity (one row a sample, not one per line), named once; gathered."""
+    def _series(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float],
+                t_ns: int | None = None) -> None:
+        """Several plot lines as one entity (one row a sample, not one per line), named once; gathered, at the
+        sample's time unless `t_ns` says when."""
         if self.series.get(path) != names:
             self.series[path] = names
             self.rec.log(path, rr.SeriesLines(names=list(names)), static=True)
-        self.gathered.scalar(path, self.t_ns, [float(v) for v in values])
+        self.gathered.scalar(path, self.t_ns if t_ns is None else t_ns, [float(v) for v in values])
 
     def _plot(self, path: str, value: float) -> None:
         self.gathered.scalar(path, self.t_ns, [float(value)])
@@ -363,10 +366,7 @@ class Scene:
     def _relays_row(self, t_ns: int) -> None:
         """Every relay's on/off as one row of one entity, a line a channel."""
         names = tuple(sorted(self.relays))
-        if self.series.get("plots/relays") != names:
-            self.series["plots/relays"] = names
-            self.rec.log("plots/relays", rr.SeriesLines(names=list(names)), static=True)
-        self.gathered.scalar("plots/relays", t_ns, [1.0 if self.relays[ch] else 0.0 for ch in names])
+        self._series("plots/relays", names, [1.0 if self.relays[ch] else 0.0 for ch in names], t_ns)
 
     def _pipette(self, d: dict[str, Any]) -> None:
         tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
