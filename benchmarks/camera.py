@@ -23,8 +23,8 @@ import numpy as np
 import psutil
 from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
+from rainbot.shared.ports import free_port
 
-from rainbot.up import free_port
 from tests.conftest import Procs, wait_for
 from tests.test_camera import measured_at_rest
 from tests.test_pipette_bench import start_bench

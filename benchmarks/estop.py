@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
+from rainbot.shared.ports import free_port
 
-from rainbot.up import free_port
 from tests.conftest import Procs, in_background, wait_for
 
 

@@ -32,8 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.services.ceid.campaign import CampaignSpec
 from rainbot.services.ceid.fleet import FleetCampaign
+from rainbot.shared.ports import free_port
 
-from rainbot.up import fleet_configs, free_port, simulated_fleet
+from rainbot.up import fleet_configs, simulated_fleet
 
 TARGETS = [[4, 3, 4, 2], [2, 5, 3, 3], [6, 2, 1, 2], [1, 3, 5, 2], [3, 3, 2, 4]]
 SPEED = 20.0

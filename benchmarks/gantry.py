@@ -39,8 +39,8 @@ from rainbot.services.gantry.config import GantryConfig
 from rainbot.services.gantry.kinematics import plan
 from rainbot.services.gantry.klipper import KlipperDriver
 from rainbot.shared.errors import EStopped
+from rainbot.shared.ports import free_port
 
-from rainbot.up import free_port
 from tests.conftest import Procs, start_long_move, wait_for
 
 SCALE = 20.0

@@ -25,8 +25,9 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
+from rainbot.shared.ports import free_port
 
-from rainbot.up import Supervisor, free_port, simulated_bench
+from rainbot.up import Supervisor, simulated_bench
 from tests.conftest import in_background
 
 SERVICES = {"gantry", "pipette", "sensor", "bench"}

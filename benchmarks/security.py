@@ -31,8 +31,8 @@ from rainbot.services.gate.passwords import hash_password
 from rainbot.shared import messages as m
 from rainbot.shared.errors import Refused
 from rainbot.shared.identity import FORGERIES, received
+from rainbot.shared.ports import free_port
 
-from rainbot.up import free_port
 from tests.conftest import Procs, wait_for
 
 

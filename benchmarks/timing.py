@@ -31,8 +31,8 @@ from rainbot.services.bench.relay_sim import LcusSim
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.clock import Clock
 from rainbot.shared.config import ClockConfig
+from rainbot.shared.ports import free_port
 
-from rainbot.up import free_port
 from tests.conftest import Procs, wait_for
 from tests.support.load import busy_cores
 

@@ -40,9 +40,9 @@ from rainbot.lab import Lab
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.services.twin.buslog import LogReader
 from rainbot.shared.messages import raw_decode
+from rainbot.shared.ports import free_port, port_open
 
 from benchmarks.console import pct
-from rainbot.up import free_port, port_open
 from tests.conftest import wait_for
 
 

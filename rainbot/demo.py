@@ -29,7 +29,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, CampaignPlan
-    from .up import free_port, simulated_bench, start_console, start_twin
+    from .shared.ports import free_port
+    from .up import simulated_bench, start_console, start_twin
 
     if not 1 <= args.cells <= 16:
         from .shared.errors import BadInput
@@ -93,7 +94,8 @@ def _fleet_demo(args: argparse.Namespace) -> int:
     """The same campaign across N simulated cells on one router, one twin and one console for all."""
     from .services.ceid.campaign import HEADER
     from .services.ceid.fleet import FleetCampaign
-    from .up import fleet_configs, free_port, simulated_fleet, start_console, start_twin
+    from .shared.ports import free_port
+    from .up import fleet_configs, simulated_fleet, start_console, start_twin
 
     t0 = time.monotonic()
     out, log = _fresh(args)

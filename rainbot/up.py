@@ -15,7 +15,6 @@ import contextlib
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from typing import IO, TYPE_CHECKING
 
 from .shared.config import BenchConfig, load_config
 from .shared.errors import BadInput, RainbotError
+from .shared.ports import free_port, port_open
 
 if TYPE_CHECKING:
     from .lab import Lab
@@ -206,27 +206,6 @@ class Supervisor:
 
     def dead(self) -> list[Child]:
         return [c for c in self.children if c.proc.poll() is not None]
-
-
-def free_port() -> int:
-    """A free TCP port on loopback (for a router of our own)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def port_open(endpoint: str) -> Callable[[], bool]:
-    """Ready check for a tcp/host:port endpoint."""
-    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
-
-    def check() -> bool:
-        try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
-                return True
-        except OSError:
-            return False
-
-    return check
 
 
 def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool, router: bool = True) -> None:

@@ -13,8 +13,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]

@@ -11,8 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 from .conftest import wait_for
 from .test_pipette_bench import start_bench

@@ -12,8 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from rainbot.up import free_port
+from rainbot.shared.ports import free_port
 
 from .conftest import wait_for
 

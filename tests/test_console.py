@@ -13,8 +13,7 @@ import urllib.request
 import pytest
 from rainbot.services.gate.passwords import hash_password
 from rainbot.shared.errors import EStopped, Refused
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 from .conftest import start_long_move, wait_for
 from .support.browser import chromium

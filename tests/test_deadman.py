@@ -13,8 +13,7 @@ import time
 
 import pytest
 from rainbot.shared.errors import EStopped, RainbotError
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 from .conftest import bench_truth, dead_man_tripped, start_long_move, wait_for
 from .test_pipette_bench import start_bench

@@ -14,8 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 from .conftest import REPO, needs_tool, wait_for
 

@@ -44,8 +44,7 @@ def test_status_and_estop_for_one_named_cell_or_every_cell(lab, two_cells):
 @pytest.mark.slow
 def test_up_sim_cells_starts_benches_that_differ_and_an_all_cells_estop_latches_every_actuator(procs, tmp_path):
     from rainbot.services.bench.config import SimConfig
-
-    from rainbot.up import free_port
+    from rainbot.shared.ports import free_port
 
     port = free_port()
     up = procs.rainbot("up", "--sim", "--cells", "2", "--run-dir", str(tmp_path / "fleet"), "--port", str(port),

@@ -32,7 +32,7 @@ def _observed(log: Path) -> Counter:
 
 
 def _fleet(procs, tmp_path: Path, cells: int) -> Path:
-    from rainbot.up import free_port
+    from rainbot.shared.ports import free_port
 
     procs.rainbot("up", "--sim", "--cells", str(cells), "--run-dir", str(tmp_path / "fleet"),
                   "--port", str(free_port()), "--no-twin", name="up")

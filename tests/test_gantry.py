@@ -277,8 +277,7 @@ def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
     (over Moonraker it can read the whole config and names each problem) and never homes."""
     from rainbot.lab import Lab
     from rainbot.services.bench.simconfig import sim_config
-
-    from rainbot.up import free_port, port_open
+    from rainbot.shared.ports import free_port, port_open
 
     cfg = sim_config(tmp_path / "run", router_port=free_port(),
                      moonraker_port=free_port() if link == "moonraker" else None)

@@ -269,8 +269,7 @@ class Bench:
         from rainbot.services.bench.simconfig import sim_config
         from rainbot.services.gantry.config import GantryConfig
         from rainbot.shared.config import ClockConfig
-
-        from rainbot.up import free_port
+        from rainbot.shared.ports import free_port
 
         port = free_port()
         cfg = sim_config(tmp / "run", router_port=port, services=["gantry"],
@@ -309,7 +308,7 @@ def bench(request, kalico, tmp_path):
         k.start()
         m = None
         if request.param == "moonraker":
-            from rainbot.up import free_port
+            from rainbot.shared.ports import free_port
 
             m = rh.Moonraker(request.getfixturevalue("moonraker"), k, free_port(), tmp_path / "moonraker")
             stack.callback(m.stop)
@@ -472,8 +471,7 @@ def _exchange(port: str, lines: list[str]) -> list[list[str]]:
 def test_moonraker_driver_never_lets_a_stale_read_clear_its_stop(kalico, moonraker, tmp_path):
     """Item 4: Moonraker answers `ready` for a few ms after emergency_stop returns; the driver stays shut down."""
     from rainbot.services.gantry.moonraker import MoonrakerDriver
-
-    from rainbot.up import free_port
+    from rainbot.shared.ports import free_port
 
     k = rh.Klippy(kalico, _printer(tmp_path), tmp_path / "klippy")
     m = rh.Moonraker(moonraker, k, free_port(), tmp_path / "moonraker")
@@ -493,8 +491,7 @@ def test_objects_query_answers_unknown_names_as_the_real_host(kalico, moonraker,
     from rainbot.services.bench.clock import Clock
     from rainbot.services.bench.klipper_sim import KlipperSim
     from rainbot.services.bench.moonraker_sim import MoonrakerSim
-
-    from rainbot.up import free_port
+    from rainbot.shared.ports import free_port
 
     q = "/printer/objects/query?nonexistent&foo=x&toolhead=homed_axes,nope&configfile=settings"
     k = rh.Klippy(kalico, _printer(tmp_path), tmp_path / "klippy")

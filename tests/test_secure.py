@@ -16,8 +16,7 @@ import pytest
 import tomli_w
 from rainbot.shared.config import load_config
 from rainbot.shared.errors import NotAlive
-
-from rainbot.up import free_port, port_open
+from rainbot.shared.ports import free_port, port_open
 
 from .conftest import needs_tool, wait_for
 

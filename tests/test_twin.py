@@ -18,8 +18,7 @@ import msgpack
 import pytest
 import zenoh
 from rainbot.services.twin.buslog import HEADER_LEN, BusLog, LogDamage, LogReader, Record, read_log
-
-from rainbot.up import free_port
+from rainbot.shared.ports import free_port
 
 from .conftest import TRACK_REL, wait_for
 from .test_pipette_bench import start_bench
@@ -212,10 +211,10 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     twin = procs.rainbot("twin", "-c", str(path), "--out", str(out), "--grpc-port", str(grpc), "--web-port",
                          str(web), name="twin")
     wait_for(lambda: "twin" in lab.alive(), 60, "the twin")
-    url = lab.state("twin").data["url"]
-    assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
-    with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=30) as page:
-        assert b"<html" in page.read().lower()  # the bundled viewer, served locally
+    served = lab.state("twin").data
+    assert (served["url"], served["phone_url"]) == (f"http://127.0.0.1:{web}/", f"http://127.0.0.1:{web}/?layout=phone")
+    with urllib.request.urlopen(served["url"], timeout=30) as page:
+        assert b'"grpc_port": %d' % grpc in page.read()  # the twin's own viewer page, naming its stream
     lab.gantry.home()
     lab.sensor.dark(n=3)
     lab.sensor.blank(n=3)
@@ -233,10 +232,10 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     client.wait(timeout=20)
     live = rrd_rows(next((tmp_path / "dl").glob("*.rrd")))
     assert len(live["/bench/carriage"]) > 10 and "/bench/deck/plate/liquid" in live
-    assert _servers(web)  # Rerun's server, the twin's child
+    assert _servers(grpc)  # Rerun's server, the twin's child
     twin.send_signal(signal.SIGTERM)
     assert twin.wait(timeout=30) == 0
-    wait_for(lambda: not _servers(web), 10, "the twin's rerun server gone with it")
+    wait_for(lambda: not _servers(grpc), 10, "the twin's rerun server gone with it")
     rows = rrd_rows(out / "bench.rrd")
     for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
                    "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
@@ -438,15 +437,67 @@ def test_log_files_are_named_by_run_and_rotate_by_size(tmp_path):
     again.close()
 
 
-def _servers(web_port: int) -> list[int]:
-    """PIDs of rerun servers serving this web port (by their command lines)."""
+def _servers(grpc_port: int) -> list[int]:
+    """PIDs of rerun servers serving this stream's port (by their command lines)."""
     pids = []
     for proc in Path("/proc").iterdir():
         try:
             args = (proc / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"--serve-web" in args and str(web_port).encode() in args:
+        if b"--serve-web" in args and str(grpc_port).encode() in args:
             pids.append(int(proc.name))
     return pids
 
+
+
+@pytest.mark.slow
+def test_the_viewer_page_serves_rerun_s_own_viewer_gzipped_and_lets_the_page_reach_only_itself_and_the_stream(
+        tmp_path):
+    """The page, Rerun's viewer code (the rerun server's own bytes, gzipped, cached for good under a versioned
+    path), the layouts, and nothing else; the page's policy names the stream's port as the only other place it
+    may connect to (the viewer's reports to Rerun's servers are refused by the browser: test_twin_browser)."""
+    import gzip
+    import re
+    import urllib.error
+
+    from rainbot.services.twin.viewer import RerunServer, ServeOptions, ViewerPage
+
+    opts = ServeOptions(grpc_port=free_port(), web_port=free_port(), viewer_memory="123MB")
+    server = RerunServer(opts, tmp_path / "rerun.log")
+    page = ViewerPage(opts, server.assets_url)
+    try:
+        phone = page.put("phone", b"layout bytes")
+        assert phone == f"http://127.0.0.1:{opts.web_port}/?layout=phone"
+
+        def get(path: str, gz: bool = True) -> tuple[int, dict, bytes]:
+            req = urllib.request.Request(f"{page.base}{path}", headers={"Accept-Encoding": "gzip"} if gz else {})
+            try:
+                with urllib.request.urlopen(req, timeout=60) as r:
+                    return r.status, dict(r.headers), r.read()
+            except urllib.error.HTTPError as e:
+                return e.code, dict(e.headers), e.read()
+
+        status, headers, html = get("/?layout=phone")
+        assert status == 200 and headers["Cache-Control"] == "no-store"
+        csp = headers["Content-Security-Policy"]
+        assert f"connect-src 'self' http://*:{opts.grpc_port} https://*:{opts.grpc_port};" in csp, csp
+        twin = json.loads(re.search(rb'<script id="twin" type="application/json">(.*?)</script>', html)[1])
+        assert twin["grpc_port"] == opts.grpc_port and twin["memory_limit"] == "123MB"
+        assert twin["layouts"] == ["phone"]
+        js = page.assets + "/re_viewer.js"
+        assert f'src="{js}"'.encode() in html
+        status, headers, body = get(js)
+        with urllib.request.urlopen(f"{server.assets_url}/re_viewer.js", timeout=30) as r:
+            original = r.read()
+        assert status == 200 and headers["Content-Encoding"] == "gzip" and gzip.decompress(body) == original
+        assert headers["Cache-Control"] == "public, max-age=31536000, immutable"
+        assert get(js, gz=False)[2] == original  # a client that takes no gzip gets the plain bytes
+        status, headers, body = get(page.assets + "/re_viewer_bg.wasm")
+        assert headers["Content-Type"] == "application/wasm" and gzip.decompress(body)[:4] == b"\0asm"
+        assert gzip.decompress(get("/phone.rbl")[2]) == b"layout bytes"
+        for nothing in ("/index.html", "/../viewer.py", page.assets + "/other.js", "/desktop.rbl"):
+            assert get(nothing)[0] == 404, nothing
+    finally:
+        page.close()
+        server.close()

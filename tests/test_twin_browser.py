@@ -13,8 +13,7 @@ import time
 
 import pytest
 from rainbot.services.twin.scene import TIMELINE
-
-from rainbot.up import free_port
+from rainbot.shared.ports import free_port
 
 from .conftest import wait_for
 from .support.browser import chromium
@@ -59,6 +58,8 @@ def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(pro
                 for _ in range(LOOKS):
                     looks.append(look(drv, TIMELINE))
                     time.sleep(0.5)
+                fetched, refused = drv.execute_script(
+                    "return [performance.getEntriesByType('resource').map(e => e.name), window._refused]")
             finally:
                 drv.quit()
             behind = [s.behind_s for s in looks]
@@ -68,6 +69,9 @@ def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(pro
             assert {"bench", "events", "gantry X/Y/Z (mm)"} <= views, views
             assert ("relays" in views) == (layout == "desktop"), views  # the phone's layout, not the desktop's
             assert "camera" not in views  # this bench has no camera
+            # nothing left this host (the viewer's reports home are refused by the page's policy)
+            assert fetched and all(u.startswith("http://127.0.0.1:") for u in fetched), fetched
+            assert not any(u.startswith("http://127.0.0.1:") for u in refused), refused  # and nothing of ours
     finally:
         stop.set()
         mover.join(60)

@@ -20,7 +20,7 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
                camera: bool = False, relay_board: str = "ft245r") -> BenchConfig:
     """`camera`: the bench also serves a simulated webcam over the deck (and `[camera]` points at it; add
     "camera" to `services` to run the camera service)."""
-    from ...up import free_port
+    from ...shared.ports import free_port
 
     run = Path(run_dir).resolve()
     relay_port = relay_port or free_port()

@@ -16,7 +16,6 @@ from collections import deque
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 import zenoh
 
@@ -27,13 +26,15 @@ from ...shared.keys import PREFIX
 from ...shared.service import Service
 from ..gantry.config import GantryConfig
 from .buslog import BusLog, Record
-from .viewer import LayoutServer, RerunServer, ServeOptions
+from .viewer import RerunServer, ServeOptions, ViewerPage
 
 LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
 # Rerun's web viewer takes in chunks for ~10 ms a frame, and software WebGL draws one to four frames a second; a
-# stream to a viewer is cut into chunks every 8 ms by default, nearly one per log call. Cut every 500 ms, each
-# entity that changes is at most 2 chunks a second (at 200 ms a whole bench's viewer at 1280x800 fell behind).
-FLUSH_TICK_S = 0.5
+# stream to a viewer is cut into chunks every 8 ms by default, nearly one per log call. Cut every 250 ms, each
+# entity that changes is at most 4 chunks a second, and a motion waits half as long as at 500 ms to leave (p99 to
+# the viewer during a run at 1280x800: 1.31 s at 500 ms, 1.16 s at 250 ms; at 200 ms, before the viewer page
+# muted the viewer's debug lines, a whole bench's viewer fell behind).
+FLUSH_TICK_S = 0.25
 
 
 def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None,
@@ -105,7 +106,7 @@ class TwinService(Service):
         self.serve_opts = serve
         self.max_log_bytes = max_log_bytes
         self.server: RerunServer | None = None
-        self.layouts: LayoutServer | None = None
+        self.page: ViewerPage | None = None
         self.phone_url: str | None = None  # the served viewer with the phone layout
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue[Record | None] = queue.SimpleQueue()
@@ -126,7 +127,7 @@ class TwinService(Service):
         self._closed = False
         if self.serve_opts is not None:
             self.server = RerunServer(self.serve_opts, self.out / "rerun-server.log")
-            self.layouts = LayoutServer(self.serve_opts.bind, self.serve_opts.layout_port)
+            self.page = ViewerPage(self.serve_opts, self.server.assets_url)
             self._serve_phone_layout()
         grpc = self.server.grpc_url if self.server else None
         if self.fleet:
@@ -146,12 +147,11 @@ class TwinService(Service):
         opens the stream with it."""
         from .scene import blueprint
 
-        assert self.server is not None and self.layouts is not None
+        assert self.page is not None
         path = self.out / "phone.rbl"
         blueprint(sorted(self.cells) if self.fleet else None, live=True, camera=self._camera,
                   phone=True).save("rainbot", str(path))
-        rbl = self.layouts.put("phone", path.read_bytes())
-        self.phone_url = f"{self.server.web_url}&url={quote(rbl, safe='')}"
+        self.phone_url = self.page.put("phone", path.read_bytes())
 
     def start(self) -> None:
         super().start()
@@ -159,7 +159,7 @@ class TwinService(Service):
         watched = f"{PREFIX}/*/**" if self.fleet else self.keys.everything
         self._declared.append(self.session.declare_subscriber(watched, self._on_sample))
         if self.server is not None:
-            print(f"twin: open {self.server.web_url}\n      (on a phone: {self.phone_url})\n"
+            print(f"twin: open {self.page.url}\n      (on a phone: {self.phone_url})\n"
                   f"      (a native viewer: rerun {self.server.grpc_url})", flush=True)
         print(f"twin: recording {self.rrd}; bus log in {self.out / 'buslog'}", flush=True)
 
@@ -173,8 +173,8 @@ class TwinService(Service):
             self._renderer.join(timeout=10)
         self.rec.flush()
         self.rec.disconnect()
-        if self.layouts is not None:
-            self.layouts.close()
+        if self.page is not None:
+            self.page.close()
         if self.server is not None:
             self.server.close()
 
@@ -185,7 +185,7 @@ class TwinService(Service):
         return {"log": str(logs[0].path) if len(logs) == 1 else str(self.out / "buslog"),
                 "log_records": sum(x.records for x in logs), "log_bytes": sum(x.bytes for x in logs),
                 "cells": sorted(list(self.scenes)), "rrd": str(self.rrd),
-                "url": self.server.web_url if self.server else None, "phone_url": self.phone_url,
+                "url": self.page.url if self.page else None, "phone_url": self.phone_url,
                 "grpc": self.server.grpc_url if self.server else None,
                 "unknown": sum(sc.unknown for sc in list(self.scenes.values())),
                 "undecodable": self.undecodable, "write_errors": self.write_errors,

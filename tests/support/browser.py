@@ -9,6 +9,9 @@ from typing import Any
 
 import pytest
 
+PHONE_AGENT = ("Mozilla/5.0 (Linux; Android 14; Pixel 8) AppleWebKit/537.36 (KHTML, like Gecko) "
+               "Chrome/131.0.0.0 Mobile Safari/537.36")
+
 
 def chromium(width: int, height: int, webgl: bool = False) -> Any:
     """A headless Chromium window; `webgl`: software WebGL, which Rerun's web viewer needs to render."""
@@ -26,8 +29,11 @@ def chromium(width: int, height: int, webgl: bool = False) -> Any:
         opts.add_argument(arg)
     drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
     drv.set_page_load_timeout(60)
-    # a window is at least 500 px wide: a phone's screen is emulated as Chromium's device mode does (its user
-    # agent kept, so a page's own mobile check does not stop the test)
+    # a window is at least 500 px wide: a phone's screen is emulated as Chromium's device mode does, with a
+    # phone's user agent (a page must not turn a phone away)
+    phone = width < 600
     drv.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", {"width": width, "height": height,
-                                                               "deviceScaleFactor": 1, "mobile": width < 600})
+                                                               "deviceScaleFactor": 1, "mobile": phone})
+    if phone:
+        drv.execute_cdp_cmd("Emulation.setUserAgentOverride", {"userAgent": PHONE_AGENT})
     return drv

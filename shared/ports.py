@@ -1,0 +1,27 @@
+"""TCP ports on this host: a free one to listen on, and whether an endpoint listens yet."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port free on `host` now (for a router, a simulator or a server of our own)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def port_open(endpoint: str) -> Callable[[], bool]:
+    """Ready check for a tcp/host:port endpoint."""
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+
+    def check() -> bool:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
+    return check
