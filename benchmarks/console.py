@@ -24,10 +24,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
+from rainbot.services.bench.harness import simulated_bench
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.ports import free_port
 
-from rainbot.up import simulated_bench, start_console
+from rainbot.up import start_console
 from tests.conftest import wait_for
 
 PRESS = "document.getElementById('estop').dispatchEvent(new PointerEvent('pointerdown', {bubbles: true}))"

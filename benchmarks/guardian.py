@@ -24,10 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 from rainbot.lab import Lab
+from rainbot.services.bench.harness import simulated_bench
 from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.ports import free_port
 
-from rainbot.up import Supervisor, simulated_bench
+from rainbot.up import Supervisor
 from tests.conftest import in_background
 
 SERVICES = {"gantry", "pipette", "sensor", "bench"}

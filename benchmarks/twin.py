@@ -143,6 +143,7 @@ def tab_mb(drv) -> dict[str, float]:
 def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = False,
             memory_log: Path | None = None, late: float = 5.0) -> dict:
     from rainbot.services.twin.scene import TIMELINE
+    from selenium.common.exceptions import TimeoutException
 
     from tests.support.browser import chromium
     from tests.support.viewer import look, open_viewer
@@ -157,8 +158,13 @@ def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = Fals
         loaded = open_viewer(drv, b.lab.state("twin").data["phone_url" if phone else "url"], TIMELINE)
         looks, memory = [], []
         t0 = time.monotonic()
+        stalls = 0
         while time.monotonic() - t0 < seconds:
-            looks.append(look(drv, TIMELINE))
+            try:
+                looks.append(look(drv, TIMELINE))
+            except TimeoutException:  # the page did not answer for a minute: counted, and the run goes on
+                stalls += 1
+                continue
             if len(looks) % 20 == 1:  # every 10 s
                 memory.append((time.monotonic() - t0, tab_mb(drv)))
                 if memory_log is not None:
@@ -174,7 +180,7 @@ def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = Fals
                 "following": sum(s.cursor == s.newest for s in looks) / len(looks),
                 "tab_mb_first": memory[0][1].get("renderer", 0.0), "tab_mb_max": max(m.get("renderer", 0.0)
                                                                                     for _, m in memory),
-                "gpu_mb_max": max(m.get("gpu-process", 0.0) for _, m in memory)}
+                "gpu_mb_max": max(m.get("gpu-process", 0.0) for _, m in memory), "stalls": stalls}
     finally:
         stop.set()
         th.join(5)
@@ -353,7 +359,8 @@ def main() -> int:
                   f"now: {live}; last half "
                   f"behind p50 {r['last_half_p50']:.2f} s, p99 {r['last_half_p99']:.2f} s; cursor at the newest "
                   f"data in {r['following']:.0%} of looks; tab {r['tab_mb_first']:.0f} MB at first, at most "
-                  f"{r['tab_mb_max']:.0f} MB (GPU process at most {r['gpu_mb_max']:.0f} MB)", flush=True)
+                  f"{r['tab_mb_max']:.0f} MB (GPU process at most {r['gpu_mb_max']:.0f} MB); {r['stalls']} looks "
+                  "unanswered for a minute", flush=True)
             return 0
         lat = latency(tmp / "lat", a.seconds)
         print(f"draw latency, gantry state publication -> log call, 25 Hz + a 20 Hz sensor, {lat['states']} states: "

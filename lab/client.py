@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from ..services.gantry.config import GantryConfig
+from ..services.gantry.config import bench_deck
 from ..shared import messages as m
 from ..shared.bus import open_session
 from ..shared.clock import Clock
@@ -129,10 +129,8 @@ class Lab:
     @property
     def deck(self):  # -> Deck
         if self._deck is None:
-            from ..shared.deck import load_deck
 
-            cfg = self.config
-            self._deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
+            self._deck = bench_deck(self.config)
             self._deck.watchers.append(self._publish_deck)
         return self._deck
 

@@ -27,10 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
+    from .services.bench.harness import simulated_bench
     from .services.bench.simconfig import sim_config
     from .services.ceid.campaign import HEADER, CampaignPlan
     from .shared.ports import free_port
-    from .up import simulated_bench, start_console, start_twin
+    from .up import start_console, start_twin
 
     if not 1 <= args.cells <= 16:
         from .shared.errors import BadInput
@@ -92,10 +93,12 @@ def _spec(args: argparse.Namespace):  # -> CampaignSpec
 
 def _fleet_demo(args: argparse.Namespace) -> int:
     """The same campaign across N simulated cells on one router, one twin and one console for all."""
+    from .services.bench.harness import simulated_fleet
+    from .services.bench.simconfig import fleet_configs
     from .services.ceid.campaign import HEADER
     from .services.ceid.fleet import FleetCampaign
     from .shared.ports import free_port
-    from .up import fleet_configs, simulated_fleet, start_console, start_twin
+    from .up import start_console, start_twin
 
     t0 = time.monotonic()
     out, log = _fresh(args)

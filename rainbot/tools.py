@@ -8,7 +8,7 @@ import threading
 import time
 from pathlib import Path
 
-from .services.gantry.config import GantryConfig
+from .services.gantry.config import bench_deck
 from .shared.config import load_config
 
 
@@ -234,13 +234,13 @@ def cmd_reset(args: argparse.Namespace) -> int:
 
 def cmd_deck(args: argparse.Namespace) -> int:
     from .shared.config import load_config
-    from .shared.deck import DeckState, load_deck
+    from .shared.deck import DeckState
     from .shared.errors import BadInput
 
     cfg = load_config(args.config)
     if args.action == "reset":
         DeckState(cfg.path(cfg.deck_state)).clear()
-    deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
+    deck = bench_deck(cfg)
     racks = [r.name for r in deck.of_kind("tiprack")]
     if args.action == "refill-tips":
         if args.rack is not None and args.rack not in racks:

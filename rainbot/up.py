@@ -261,35 +261,6 @@ def start_console(sup: Supervisor, lab: Lab, port: int = 0, cells: list[str] | N
 
 
 @contextlib.contextmanager
-def simulated_bench(cfg: BenchConfig, out_dir: Path, *, watch: bool = False, router: bool = True,
-                    **supervisor_kw: object) -> Iterator[tuple[Supervisor, Lab, Path]]:
-    """A whole simulated bench for a job (the demo, calibration, a test): cfg saved to out_dir/bench.toml,
-    every process up and ready, logs in out_dir/logs; every process stopped by PID on the way out."""
-    from .lab import Lab
-
-    path = out_dir / "bench.toml"
-    cfg.save(path)
-    sup = Supervisor(path, log_dir=out_dir / "logs", **supervisor_kw)
-    try:
-        bring_up(cfg, path, sup, sim=True, router=router)
-        with Lab.connect(cfg) as lab:
-            if watch:
-                sup.watch_health(lab)
-            yield sup, lab, path
-    finally:
-        with signals_held():
-            sup.stop_all()
-
-
-@contextlib.contextmanager
-def simulated_fleet(cfgs: list[BenchConfig], out_dir: Path) -> Iterator[list[tuple[Supervisor, Lab, Path]]]:
-    """Several simulated benches on one router (the first cell's), each in out_dir/<cell>."""
-    with contextlib.ExitStack() as stack:
-        yield [stack.enter_context(simulated_bench(cfg, out_dir / cfg.cell, router=k == 0))
-               for k, cfg in enumerate(cfgs)]
-
-
-@contextlib.contextmanager
 def signals_held() -> Iterator[None]:
     """While the children are being stopped, a second Ctrl-C or SIGTERM must not cut that short."""
     if threading.current_thread() is not threading.main_thread():
@@ -333,29 +304,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_up)
 
 
-def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
-                  speed: float = 20.0) -> list[BenchConfig]:
-    """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
-    error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
-    cells that are not identical, as real ones are not."""
-    from .services.bench.simconfig import sim_config
-
-    if cells == 1:
-        return [sim_config(run_dir, router_port=router_port, camera=camera, speed=speed)]
-    out = []
-    for k in range(1, cells + 1):
-        cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera,
-                         speed=speed)
-        sim = cfg.section("bench")
-        i = k - 1  # bench1 as designed, then +1 step, -1 step, +2 steps, ...
-        step = (1 if i % 2 else -1) * ((i + 1) // 2)
-        sim.plunger_speed_error = round(0.02 * step, 4)
-        sim.led_shift_nm = 3.0 * step
-        sim.stock_error = {"red": round(0.03 * step, 4), "blue": round(-0.03 * step, 4)} if step else {}
-        out.append(cfg)
-    return out
-
-
 def cmd_up(args: argparse.Namespace) -> int:
     if args.cells < 1 or args.cells > 16:
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
@@ -368,6 +316,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     elif args.sim:
         run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
         run_dir.mkdir(parents=True, exist_ok=True)
+        from .services.bench.simconfig import fleet_configs
+
         cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera)
         paths = []
         for cfg in cfgs:

@@ -31,7 +31,7 @@ def _endpoint(net: Lan, host: str) -> str:
 
 def _configs(net: Lan) -> None:
     """Each cell's config twice: as its site runs it (its site's router) and as the lab's host sees it."""
-    from rainbot.up import fleet_configs
+    from rainbot.services.bench.simconfig import fleet_configs
 
     for cfg in fleet_configs(net.tmp / "run", 4, PORT, speed=15.0):
         site = SITE_OF[cfg.cell]

@@ -5,6 +5,7 @@ that talks nonsense), never another exception, and nothing is changed by the inp
 from __future__ import annotations
 
 import json
+import math
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
@@ -12,7 +13,7 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rainbot.shared.errors import BadInput, DeviceError, RainbotError
+from rainbot.shared.errors import BadInput, CommandTimeout, DeviceError
 
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SLOW = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -180,6 +181,24 @@ class FakeKlippy:
         pass
 
 
+def _answers_or_device_error(d) -> None:
+    """Each of a printer driver's reads gives what its interface promises, or a DeviceError (a timeout: the
+    printer did not answer) with a message: never another exception, never a wrong-shaped value."""
+    from rainbot.services.gantry.driver import PrinterSetup
+
+    checks = ((d.printer_state, lambda v: v in d.STATES),
+              (d.position, lambda v: len(v) == 3 and all(isinstance(c, float) and math.isfinite(c) for c in v)),
+              (d.setup, lambda v: v is None or isinstance(v, PrinterSetup)),
+              (lambda: d.run(["G1 X1"], 0.3), lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)))
+    for call, good in checks:
+        try:
+            value = call()
+        except (DeviceError, CommandTimeout) as e:
+            assert str(e).strip(), call
+        else:
+            assert good(value), (call, value)
+
+
 @pytest.mark.slow  # each example waits out the driver's sync and line timeouts
 @FAST
 @given(st.binary(max_size=120))
@@ -188,11 +207,7 @@ def test_whatever_klippy_answers_the_driver_returns_or_raises_a_device_error(ans
 
     d = KlipperDriver("unused", sync_timeout=0.2, restart_timeout=0.3)
     d._ser = FakeKlippy(answer.replace(b"\n", b" "))
-    for call in (d.printer_state, d.position, d.setup, lambda: d.run(["G1 X1"], 0.3)):
-        try:
-            call()
-        except (DeviceError, RainbotError):
-            pass
+    _answers_or_device_error(d)
 
 
 @pytest.fixture(scope="module")
@@ -229,10 +244,6 @@ def test_whatever_moonraker_answers_the_driver_returns_or_raises_a_device_error(
     box["code"], box["body"] = code, body
     d = MoonrakerDriver(url)
     try:
-        for call in (d.printer_state, d.position, d.setup, lambda: d.run(["G1 X1"], 1.0)):
-            try:
-                call()
-            except RainbotError:
-                pass
+        _answers_or_device_error(d)
     finally:
         d.close()

@@ -232,14 +232,21 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
     start_bench(procs, path, lab, services=("gantry",))
     gcode: list[str] = []
     lab.subscribe(lab.keys.gcode(), lambda k, d: gcode.append(d["line"]) if d["dir"] == "tx" else None)
-    time.sleep(0.3)
+
+    def received() -> dict[str, int]:
+        """What the printer was given, by command, but the gantry's own STATUS polls. The gantry answers a
+        command only after each line it sent was answered, so a count read after a refusal is final."""
+        return {k: n for k, n in lab.call("bench", "truth")["printer_received"].items() if k != "STATUS"}
+
+    before = received()
     with pytest.raises(Refused, match="not homed"):
         lab.gantry.move_to(100, 100, 300)
-    assert not any(g.startswith("G1") for g in gcode)
+    assert received() == before
     lab.gantry.home()
-    # positive control; home() ends with the M114 that reads where it stopped, and the bus delivers it later
+    # the bus shows what was sent: home() ends with the M114 that reads where it stopped, delivered later
     wait_for(lambda: "M114" in gcode[gcode.index("G28"):] if "G28" in gcode else False, 2, "G28 .. M114 on the bus")
-    sent = len(gcode)
+    assert received()["G28"] == before.get("G28", 0) + 1
+    before, sent = received(), len(gcode)
     bad = [
         (dict(x=500, y=10, z=300), BadInput, "args.x: 500 is outside"),
         (dict(x=10, y=10, z=300, speed=0.0), BadInput, "args.speed: 0 mm/s is outside"),
@@ -258,8 +265,7 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
         lab.gantry.to_well("nope")
     with pytest.raises(BadInput, match="no well 'Z9'"):
         lab.gantry.to_well("plate", "Z9")
-    time.sleep(0.2)
-    assert len(gcode) == sent  # nothing reached the printer
+    assert received() == before  # nothing reached the printer
     assert lab.call("bench", "truth")["position"] == pytest.approx([0, 0, 505])
     pos = lab.gantry.to_well("plate", "B3", "top")
     assert pos == pytest.approx([176.0, 313.0, 29.0])
@@ -322,10 +328,10 @@ def test_long_move_goes_out_in_pieces_with_bounded_lookahead_and_an_estop_cuts_i
     th.join(10)
     assert isinstance(box["r"], EStopped)
     assert sum(ln.startswith("G1") for ln in lines) > 3  # one 84 s move went out as many pieces
-    p1 = lab.call("bench", "truth")["position"]
-    time.sleep(0.5)
-    p2 = lab.call("bench", "truth")["position"]
-    assert p1 == p2 and p1[0] < 400  # the simulated motion stopped where it was
+    truth = lab.call("bench", "truth")
+    # the simulated motion stopped where it was, with nothing left queued to move it further
+    assert truth["printer_state"] == "shutdown" and truth["printer_queued_s"] == 0, truth
+    assert truth["position"][0] < 400
     st = lab.state("gantry")
     assert st.estopped and st.data["printer_state"] == "shutdown"  # the printer's state, after our own M112
     with pytest.raises(EStopped):

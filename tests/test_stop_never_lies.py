@@ -80,10 +80,9 @@ def test_the_latch_survives_a_kill_and_an_unclean_end_starts_latched(procs, rout
 @pytest.fixture
 def supervised(tmp_path):
     """A whole simulated bench under the `up` supervisor (the same code), stopped by PID at the end."""
+    from rainbot.services.bench.harness import simulated_bench
     from rainbot.services.bench.simconfig import sim_config
     from rainbot.shared.ports import free_port
-
-    from rainbot.up import simulated_bench
 
     cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0)
     with simulated_bench(cfg, tmp_path, watch=True) as bench:

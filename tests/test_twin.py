@@ -9,7 +9,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 import warnings
 from pathlib import Path
@@ -226,7 +225,8 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     # A real rerun client on the served stream: what the server buffered, then live data while the carriage moves.
     client = procs.start([str(RERUN), "download", f"rerun+http://127.0.0.1:{grpc}/proxy", "-o", str(tmp_path / "dl")],
                          name="rerun-client")
-    time.sleep(2.0)
+    # connected once it has written what the server buffered (it writes as it receives)
+    wait_for(lambda: any(f.stat().st_size > 0 for f in (tmp_path / "dl").glob("*.rrd")), 30, "the client's download")
     lab.gantry.move_to(100, 100, 300)
     client.send_signal(signal.SIGINT)  # it streams until stopped, writing as it goes
     client.wait(timeout=20)

@@ -18,6 +18,7 @@ import re
 import shlex
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -166,6 +167,7 @@ class KlipperSim:
         self.halted_at: tuple[float, float, float] | None = None
         self.shutdown_at: float | None = None  # wall time of the last shutdown (a test's stopwatch, across hosts)
         self.restarts = 0
+        self.received: Counter[str] = Counter()  # the lines the host was given, by command (a test's witness)
         self.max_queued_s = 0.0  # the most motion ever queued by G1 moves (homing is one move by nature)
         self.homing_log: list[tuple[str, bool]] = []  # (axis, towards +) in the order homed, for tests
         self._worker = threading.Thread(target=self._work, name="klippy", daemon=True)
@@ -279,7 +281,9 @@ class KlipperSim:
         out: list[str] = []
         ack, error = "", None
         try:
-            ack = self._run(Command(line), out)
+            c = Command(line)
+            self.received[c.cmd] += 1  # a line from the host (not a macro's own)
+            ack = self._run(c, out)
         except GcodeError as exc:
             error = str(exc)
             out.extend(error_lines(error))

@@ -9,10 +9,10 @@ from pydantic import Field
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
-from ...shared.deck import DeckState, load_deck
+from ...shared.deck import DeckState
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
-from ..gantry.config import GantryConfig
+from ..gantry.config import GantryConfig, bench_deck
 from ..pipette.config import PipetteConfig
 from .config import SimConfig
 from .ft245r_sim import Ft245rSim
@@ -54,7 +54,7 @@ class BenchService(Service):
 
     def __init__(self, config: BenchConfig) -> None:
         super().__init__(config)
-        self.deck = load_deck(config.path(config.deck), GantryConfig.of(config).limits)
+        self.deck = bench_deck(config, state=False)
         self.sim, pc = SimConfig.of(config), PipetteConfig.of(config)
         self.pipette = pc
         self.world = World(self.deck, self.clock, seed=self.sim.seed, full_ul=1000.0, stroke_mm=pc.stroke_mm,
@@ -149,7 +149,8 @@ class BenchService(Service):
         th = self.printer.toolhead
         return {**self.world.truth(), "printer_state": self.printer.state,
                 "printer_shutdown_at": self.printer.shutdown_at, "printer_queued_s": th.queued_s(),
-                "printer_max_queued_s": self.printer.max_queued_s, "printer_late_pieces": th.late_pieces,
+                "printer_max_queued_s": self.printer.max_queued_s, "printer_received": dict(self.printer.received),
+                "printer_late_pieces": th.late_pieces,
                 "relay_frames_lost": self.relay.dropped, "relays_undriven": getattr(self.relay, "undriven", [])}
 
     @command("weigh", Weigh, motion=False)

@@ -70,3 +70,24 @@ def sim_ports(cfg: BenchConfig) -> list[str]:
     run, sensors = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg)
     names = ["klipper"] + [n for n, port in (("as7341", sensors.as7341_port), ("gy33", sensors.gy33_port)) if port]
     return [str(run / n) for n in names]
+
+
+def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
+                  speed: float = 20.0) -> list[BenchConfig]:
+    """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
+    error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
+    cells that are not identical, as real ones are not."""
+    if cells == 1:
+        return [sim_config(run_dir, router_port=router_port, camera=camera, speed=speed)]
+    out = []
+    for k in range(1, cells + 1):
+        cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera,
+                         speed=speed)
+        sim = cfg.section("bench")
+        i = k - 1  # bench1 as designed, then +1 step, -1 step, +2 steps, ...
+        step = (1 if i % 2 else -1) * ((i + 1) // 2)
+        sim.plunger_speed_error = round(0.02 * step, 4)
+        sim.led_shift_nm = 3.0 * step
+        sim.stock_error = {"red": round(0.03 * step, 4), "blue": round(-0.03 * step, 4)} if step else {}
+        out.append(cfg)
+    return out

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-from typing import ClassVar, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal
 
 from pydantic import Field, model_validator
 
 from ...shared.config import Limits, Section
+
+if TYPE_CHECKING:
+    from ...shared.config import BenchConfig
+    from ...shared.deck import Deck
 
 
 class GantryConfig(Section):
@@ -63,3 +67,12 @@ class GantryConfig(Section):
         words = [f"{k}={v:g}" for k, v in (("VELOCITY", self.liquid_speed), ("ACCEL", self.liquid_accel),
                                             ("SQUARE_CORNER_VELOCITY", self.liquid_corner_velocity)) if v is not None]
         return "SET_VELOCITY_LIMIT " + " ".join(words)
+
+
+def bench_deck(config: BenchConfig, *, state: bool = True) -> Deck:
+    """This bench's deck: its file, every labware checked against the gantry's travel; with `state`, as it is now
+    (tips used, contents) and kept so in the bench's deck-state file."""
+    from ...shared.deck import load_deck
+
+    return load_deck(config.path(config.deck), GantryConfig.of(config).limits,
+                     config.path(config.deck_state) if state else None)

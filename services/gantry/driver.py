@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -71,6 +72,19 @@ class PrinterDriver(ABC):
         self._shut = False  # a shutdown this driver caused or saw: it stands until a restart begins
         self.estop_report: dict[str, Any] | None = None  # how the last emergency stop reached the printer
         self.quiet = False  # True while the link is checked: those lines are not the bench's G-code traffic
+
+    STATES = ("ready", "startup", "shutdown", "error")  # what printer_state() returns
+
+    @staticmethod
+    def xyz(values: Any, where: str) -> tuple[float, float, float]:
+        """A position the printer reported: three finite numbers, or a DeviceError saying where it came from."""
+        try:
+            x, y, z = (float(v) for v in values)
+        except (TypeError, ValueError):
+            raise DeviceError(f"{where}: not three numbers: {str(values)[:80]}") from None
+        if not all(math.isfinite(v) for v in (x, y, z)):
+            raise DeviceError(f"{where}: not finite: {x}, {y}, {z}")
+        return x, y, z
 
     def saw(self, state: str, why: str = "") -> str:
         """Note a state the printer reported; returns the state as it stands. A shutdown this driver caused or

@@ -200,7 +200,9 @@ class KlipperDriver(PrinterDriver):
         with self._cmd_lock:
             info, error = self._transact("STATUS", timeout=2.0)
         if error is None:
-            return self.saw("ready") if "Klipper state: Ready" in info else self.state
+            if not any("Klipper state: Ready" in ln for ln in info):
+                raise DeviceError(f"STATUS answered ok without 'Klipper state: Ready': {' | '.join(info)[:80]!r}")
+            return self.saw("ready")
         if error.startswith("Shutdown") or any("Printer is shutdown" in ln for ln in info):
             return self.saw("shutdown", error)
         if error.startswith("Printer is not ready"):
@@ -210,8 +212,8 @@ class KlipperDriver(PrinterDriver):
     def position(self) -> tuple[float, float, float]:
         for line in self.run(["M114"], timeout=2.0):
             if line.startswith("X:"):
-                vals = dict(tok.split(":") for tok in line.split())
-                return float(vals["X"]), float(vals["Y"]), float(vals["Z"])
+                vals = dict(tok.split(":", 1) for tok in line.split() if ":" in tok)
+                return self.xyz([vals.get(k) for k in "XYZ"], f"M114's position line {line[:80]!r}")
         raise DeviceError("M114 gave no position line")
 
     def setup(self) -> PrinterSetup | None:

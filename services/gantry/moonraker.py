@@ -75,6 +75,9 @@ class MoonrakerDriver(PrinterDriver):
     def _note_info(self, info: Any) -> str:
         if not isinstance(info, dict) or not isinstance(info.get("state"), str):
             raise DeviceError(f"Moonraker's /printer/info is malformed: {str(info)[:80]}")
+        if info["state"] not in self.STATES:
+            raise DeviceError(f"Moonraker's /printer/info: state {info['state'][:40]!r} is none of "
+                              f"{', '.join(self.STATES)}")
         message = info.get("state_message")
         why = message.strip().splitlines()[0] if isinstance(message, str) and message.strip() else ""
         return self.saw(info["state"], why)
@@ -141,10 +144,12 @@ class MoonrakerDriver(PrinterDriver):
 
     def position(self) -> tuple[float, float, float]:
         try:
-            x, y, z, _e = self.query("toolhead=position")["toolhead"]["position"]
-            return float(x), float(y), float(z)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DeviceError(f"Moonraker's toolhead.position is malformed ({exc})") from exc
+            position = self.query("toolhead=position")["toolhead"]["position"]
+        except (KeyError, TypeError) as exc:
+            raise DeviceError(f"Moonraker's toolhead.position is missing ({exc})") from exc
+        if not isinstance(position, list) or len(position) != 4:
+            raise DeviceError(f"Moonraker's toolhead.position: not [x, y, z, e]: {str(position)[:80]}")
+        return self.xyz(position[:3], "Moonraker's toolhead.position")
 
     def setup(self) -> PrinterSetup | None:
         st = self.query("toolhead=axis_minimum,axis_maximum&configfile=settings")

@@ -21,11 +21,11 @@ from pydantic import Field, model_validator
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
-from ...shared.deck import Deck, load_deck
+from ...shared.deck import Deck
 from ...shared.errors import BadInput, DeviceError, EStopped, RainbotError, Refused
 from ...shared.service import Context, NoArgs, Service, command
 from . import setup_check
-from .config import GantryConfig
+from .config import GantryConfig, bench_deck
 from .driver import PrinterDriver, PrinterSetup, make_driver
 from .kinematics import Move, plan
 
@@ -63,7 +63,7 @@ class GantryService(Service):
         super().__init__(config)
         self.cfg = GantryConfig.of(config)
         self.driver = driver or make_driver(self.cfg)
-        self.deck = deck or load_deck(config.path(config.deck), self.cfg.limits)
+        self.deck = deck or bench_deck(config, state=False)
         self.homed: set[str] = set()
         self.pos: Vec | None = None  # last known position; None before the first home
         self.setup_problems: list[str] | None = None  # None: not checked yet (printer not answering)

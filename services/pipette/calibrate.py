@@ -117,7 +117,7 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float,
              speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
     """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
     from ...shared.ports import free_port
-    from ...up import simulated_bench
+    from ..bench.harness import simulated_bench
     from ..bench.simconfig import sim_config
 
     cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ..gantry.config import GantryConfig
+from ..gantry.config import bench_deck
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,14 +52,13 @@ def resolve_protocol(name: str) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     from ...shared.clock import Clock
     from ...shared.config import load_config
-    from ...shared.deck import load_deck
     from . import plan
     from .protocol import load_protocol
 
     path = resolve_protocol(args.protocol)
     proto, digest = load_protocol(path)
     cfg = load_config(args.config)
-    deck = load_deck(cfg.path(cfg.deck), GantryConfig.of(cfg).limits, cfg.path(cfg.deck_state))
+    deck = bench_deck(cfg)
     dry = plan.dry_run(proto, deck, cfg)
     if args.dry_run or (dry.problems and not args.resume):
         print(f"{proto.name}: {len(proto.steps)} steps (dry run against {cfg.deck})")

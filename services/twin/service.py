@@ -60,17 +60,16 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
     """The scene with the deck drawn from this host's deck file and state when they are here (a twin on
     another host draws them from the lab's first deck message)."""
     from ...shared.clock import Clock
-    from ...shared.deck import load_deck
+    from ..gantry.config import bench_deck
     from .scene import Scene
 
     gantry = GantryConfig.of(config)
-    limits = gantry.limits
-    deck_path, state_path = config.path(config.deck), config.path(config.deck_state)
+    state_path = config.path(config.deck_state)
     spec = None
-    if deck_path.exists():
-        deck = load_deck(deck_path, limits, state_path if state_path.exists() else None)
+    if config.path(config.deck).exists():
+        deck = bench_deck(config, state=state_path.exists())
         spec = deck.spec
-    scene = Scene(rec, limits, spec, Clock.of(config), bed_axis=gantry.bed_axis)
+    scene = Scene(rec, gantry.limits, spec, Clock.of(config), bed_axis=gantry.bed_axis)
     if spec is not None and state_path.exists():
         snap = deck.snapshot()
         scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
