@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 from ..shared import messages as m
 from ..shared.config import BenchConfig
@@ -44,6 +44,13 @@ log = logging.getLogger("rainbot.engine")
 
 Document = dict[str, Any]
 Subscriber = Callable[[Document], None]
+
+
+class DeckChange(m.Args):
+    """What a person did to the deck while the run waited: full tip racks put back (`rack`: that one only)."""
+
+    action: Literal["refill-tips"]
+    rack: str | None = None
 
 
 class Aborted(Exception):
@@ -103,6 +110,7 @@ class Engine(Service):
         self._pause_req = threading.Event()
         self._abort_req = threading.Event()
         self._pause_why = ""  # who asked for the pause, when a device's fault did
+        self._held = threading.Lock()  # a deck change and a resume: one, then the other
         self._t0 = time.monotonic()
         # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
         self.run_id = f"{file_part(plan.name, 40)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
@@ -172,11 +180,27 @@ class Engine(Service):
         ctx.emit("operator", action="abort")
         return self._release(self._abort_req.set)
 
+    @command("deck", DeckChange, motion=False)
+    def deck(self, args: DeckChange, ctx: Context) -> dict[str, Any]:
+        """The run owns the deck it tracks: a change made while it is paused or waiting is applied to that deck
+        (saved, and on the bus) and written to the run log with the deck as it now is, so a resumed run keeps it."""
+        with self._held:
+            if self.run_state not in ("paused", "waiting"):
+                raise Refused(f"the run is {self.run_state}: pause it first (rainbot-svc run-ctl pause), change the "
+                              "deck, then resume", code="not_paused")
+            deck = self.lab.deck
+            freed = deck.refill_tips(args.rack)
+            self.record({"kind": "deck", "action": args.action, "rack": args.rack, "freed": freed,
+                         "deck": deck.snapshot()})
+        ctx.emit("deck", action=args.action, rack=args.rack, freed=freed)
+        return {"freed": freed, "tips_left": deck.tips_left()}
+
     def _release(self, before_go: Callable[[], None]) -> dict[str, Any]:
         """Wake a waiting run; answer with the state it moved to (the run loop looks every 0.2 s)."""
         held = self.run_state
-        before_go()
-        self._go.set()
+        with self._held:
+            before_go()
+            self._go.set()
         deadline = time.monotonic() + 2.0
         while self.run_state == held and held in ("paused", "waiting") and time.monotonic() < deadline:
             time.sleep(0.02)

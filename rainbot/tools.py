@@ -232,21 +232,44 @@ def cmd_reset(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _live_run(config: str | None):  # -> Lab | None
+    """A bus session when a run (a protocol or a campaign) is live on this bench; None when none is (or no
+    router runs: then no run can be live)."""
+    from .lab import Lab
+    from .shared.errors import NotAlive
+
+    try:
+        lab = Lab.connect(config)
+    except NotAlive:
+        return None
+    if "run" in lab.alive():
+        return lab
+    lab.close()
+    return None
+
+
 def cmd_deck(args: argparse.Namespace) -> int:
+    """The deck as it is now; a change goes to the live run when there is one (it owns the deck it tracks: a
+    change written beside it would be overwritten by its next save), else to the deck-state file."""
     from .shared.config import load_config
     from .shared.deck import DeckState
-    from .shared.errors import BadInput
+    from .shared.errors import Refused
 
     cfg = load_config(args.config)
+    if args.action != "show" and (lab := _live_run(args.config)) is not None:
+        with lab:
+            if args.action == "reset":
+                raise Refused("a run is live and owns the deck: reset only with no run going (abort it first: "
+                              "rainbot-svc run-ctl abort)", code="run_live")
+            done = lab.call("run", "deck", action="refill-tips", rack=args.rack)
+        print(f"the live run's deck: {done['freed']} tips fresh again, {done['tips_left']} left (in its run log)")
+        return 0
     if args.action == "reset":
         DeckState(cfg.path(cfg.deck_state)).clear()
     deck = bench_deck(cfg)
     racks = [r.name for r in deck.of_kind("tiprack")]
     if args.action == "refill-tips":
-        if args.rack is not None and args.rack not in racks:
-            raise BadInput(f"--rack: {args.rack!r} is not a tip rack on this deck ({', '.join(racks)})", field="rack")
-        deck.used_tips = {t for t in deck.used_tips if args.rack is not None and not t.startswith(f"{args.rack}:")}
-        deck.save()
+        deck.refill_tips(args.rack)
     for r in racks:
         wells = deck.wells[r]
         left = sum(1 for w in wells.values() if w.ref not in deck.used_tips)

@@ -377,6 +377,16 @@ class Deck:
         self.used_tips.add(w.ref)
         self.save()
 
+    def refill_tips(self, rack: str | None = None) -> int:
+        """A person put full racks back (`rack`: that one only); how many tips are fresh again."""
+        racks = [r.name for r in self.of_kind("tiprack")]
+        if rack is not None and rack not in racks:
+            raise BadInput(f"rack: {rack!r} is not a tip rack on this deck ({', '.join(racks)})", field="rack")
+        freed = {t for t in self.used_tips if rack is None or t.startswith(f"{rack}:")}
+        self.used_tips -= freed
+        self.save()
+        return len(freed)
+
     def waste(self) -> Well:
         wastes = self.of_kind("waste")
         if not wastes:

@@ -275,3 +275,60 @@ def test_a_crashing_subscriber_is_logged_and_counted_and_cannot_turn_a_failed_ch
                     "pipetting (tips, calibration) and the references"]
     assert exit_code("done", log, 2.0) == 4  # from the log: no subscriber can make it 0
     assert exit_code("done", log, 6.0) == 0 and exit_code("aborted", log, 6.0) == 3
+
+
+@pytest.mark.slow
+def test_the_run_owns_its_deck_tips_put_back_while_it_waits_or_while_it_is_down_stay_put_back(
+        procs, router, lab, tmp_path):
+    """A protocol that stops for fresh tip racks. Put back while it waits (`deck refill-tips` goes to the live
+    run, which logs the deck whole), the run killed and resumed from its log: the refill stands. Put back
+    while no run is live (the deck-state file), then resumed: it stands too. `deck reset` is refused while a
+    run is live."""
+    from rainbot.services.gantry.config import bench_deck
+    from rainbot.shared.config import load_config
+
+    path, _ = router
+    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    deck = bench_deck(load_config(path), state=False)
+    tips = [w.ref for r in deck.of_kind("tiprack") for w in deck.wells[r.name].values()]
+    proto = tmp_path / "p.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "plate:C1", "volume_ul": 100},
+                            {"kind": "pause", "message": "put fresh tip racks in"},
+                            {"kind": "transfer", "source": "red", "destination": "plate:C2", "volume_ul": 100}]))
+    state_file = tmp_path / "deck-state.json"
+
+    def at_the_pause() -> None:
+        wait_for(lambda: (st := lab.state("run")) is not None and st.data["message"] == "put fresh tip racks in"
+                 and st.data["waiting_for_operator"], 120, "the pause step")
+
+    for how in ("live", "down"):
+        lab.call("bench", "inject", tips_put_back=True)  # the racks full, and the tracking says two are left
+        state_file.write_text(json.dumps({"used": tips[:-2], "contents": deck.snapshot()["contents"]}))
+        log = tmp_path / f"run-{how}.jsonl"
+        run = _start_run(procs, path, proto, log)
+        at_the_pause()
+        if how == "live":
+            reset = _svc("deck", "reset", "-c", str(path))
+            assert reset.returncode == 2 and "a run is live and owns the deck" in reset.stderr, reset
+            lab.call("bench", "inject", tips_put_back=True)  # the person's hands ...
+            refill = _svc("deck", "refill-tips", "-c", str(path))  # ... and what they tell the bench
+            assert refill.returncode == 0 and f"{len(tips) - 1} tips fresh again" in refill.stdout, refill
+            assert [r["freed"] for r in _records(log) if r["kind"] == "deck"] == [len(tips) - 1]
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=10)
+        wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
+        dead_man_tripped(lab, ("gantry", "pipette"))
+        if how == "down":
+            lab.call("bench", "inject", tips_put_back=True)
+            refill = _svc("deck", "refill-tips", "-c", str(path))
+            assert refill.returncode == 0 and json.loads(state_file.read_text())["used"] == [], refill
+        assert _svc("reset", "all", "-c", str(path)).returncode == 0
+        resumed = _start_run(procs, path, proto, log, "--resume", str(log))
+        at_the_pause()  # the pause step was not done: it asks again
+        assert _ctl(path, "resume").returncode == 0
+        assert resumed.wait(timeout=300) == 0
+        assert {r["unit"] for r in _records(log) if r["kind"] == "done"} == {"step 1", "step 2", "step 3"}
+        used = json.loads(state_file.read_text())["used"]
+        assert used == [tips[0]], used  # the put-back racks' first tip went to step 3, none is marked used twice
+    vols = lab.call("bench", "truth")["volumes"]
+    assert vols["plate:C2"]["red"] == pytest.approx(200, rel=VOL_REL), vols  # step 3 of both runs, once each

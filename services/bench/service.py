@@ -43,6 +43,7 @@ class Inject(m.Args):
     camera_garbage: bool | None = Field(None, description="the simulated webcam's frames no longer decode")
     camera_board: list[float] | None = Field(None, description="a ChArUco board held under the webcam: x, y, z "
                                              "(its centre, mm), tilts about X, Y, Z (degrees); [] takes it away")
+    tips_put_back: bool | None = Field(None, description="a person puts every tip rack back full")
     belt_slip_mm: list[float] | None = Field(None, min_length=2, max_length=2,
                                              description="the carriage's true X/Y offset from where the printer "
                                              "thinks it is (a slipped belt); [0, 0] mends it")
@@ -191,5 +192,8 @@ class BenchService(Service):
             self.camera.board_pose = tuple(args.camera_board) if args.camera_board else None  # type: ignore[assignment]
         if args.belt_slip_mm is not None:
             self.slip = (float(args.belt_slip_mm[0]), float(args.belt_slip_mm[1]))
+        if args.tips_put_back:
+            with self.world.lock:
+                self.world.deck.refill_tips()
         return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip),
                 "sensors": {n: {"silent": d.silent, "corrupt": d.corrupt} for n, d in self.sensors.items()}}

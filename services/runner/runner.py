@@ -19,6 +19,7 @@ from typing import Any
 from ...lab.engine import Document, Engine, Unit
 from ...lab.transfer import book_part
 from ...shared.config import BenchConfig
+from ...shared.deck import DeckState
 from ...shared.errors import BadInput
 from ...shared.jsonlog import JsonLog
 from . import protocol as p
@@ -63,14 +64,22 @@ class ProtocolPlan:
 
     # ----------------------------------------------------------------- replay
     def _rebuild(self, records: list[Document]) -> None:
+        saved = DeckState(self.config.path(self.config.deck_state)).load()  # the deck-state file as it is now
         deck = self.lab.reload_deck()
-        start = next(r for r in records if r.get("kind") == "start")
-        deck.restore(start["deck"])  # the deck as this run found it; the log replays onto it
-        done = {r["unit"] for r in records if r.get("kind") == "done"}
-        by_unit: dict[str, list[Document]] = {}
-        for r in records:
+        # The deck as the log last wrote it whole: as the run found it, or after a person changed it while the
+        # run waited (the engine's `deck` verb); what the log records after that is booked onto it. With no
+        # deck-state file (`deck reset`: everything refilled as the deck file says), the deck is its file's.
+        ck = max(i for i, r in enumerate(records) if r.get("kind") in ("start", "deck"))
+        if saved is None:
+            ck = len(records)
+            self._say_deck("the deck was reset since the run's last record: the deck as its file says")
+        else:
+            deck.restore(records[ck]["deck"])
+        done = {r["unit"]: i for i, r in enumerate(records) if r.get("kind") == "done"}
+        by_unit: dict[str, list[tuple[bool, Document]]] = {}
+        for i, r in enumerate(records):
             if r.get("kind") in ("stage", "recovered"):
-                by_unit.setdefault(r["unit"], []).append(r)
+                by_unit.setdefault(r["unit"], []).append((i > ck, r))
         self.remaining = {}
         for i, step in enumerate(self.proto.steps, start=1):
             key = step_key(i)
@@ -78,21 +87,37 @@ class ProtocolPlan:
                 left = self._apply_stages(deck, step, by_unit[key])
                 if key not in done:
                     self.remaining[i] = left
-            elif key in done:
+            elif done.get(key, -1) > ck:
                 step.book(steps.Books(deck, self.config, self.proto.vessel))
+        if saved is not None and set(saved["used"]) != deck.used_tips:
+            # Tips: the file's. A run saves each tip it takes before it logs it, so a tip the file has as used
+            # and the log not was taken (never reused); one the log has and the file not was put back by a
+            # person (`deck refill-tips` while no run was live).
+            refilled = len(deck.used_tips - set(saved["used"]))
+            deck.used_tips = set(saved["used"])
+            deck.save()
+            if refilled:
+                self._say_deck(f"{refilled} tips put back since the run's last record (the deck-state file): fresh")
+
+    def _say_deck(self, text: str) -> None:
+        if self.engine is not None:
+            self.engine.say(text)
 
     @staticmethod
-    def _apply_stages(deck: Any, step: steps.Transfer, records: list[Document]) -> float:
-        """Book a transfer's logged stages; returns the volume still to move."""
+    def _apply_stages(deck: Any, step: steps.Transfer, records: list[tuple[bool, Document]]) -> float:
+        """Book a transfer's logged stages (those flagged: the ones after the deck was last logged whole);
+        returns the volume still to move, from all of them."""
         src, dst = deck.well(step.source), deck.well(step.destination)
         moved, open_ul = 0.0, 0.0
-        for r in records:
+        for book, r in records:
             if r.get("stage") == "tip":
-                deck.used_tips.add(r["tip"])
+                if book:
+                    deck.used_tips.add(r["tip"])
             elif r.get("stage") == "aspirated":
                 open_ul = r["ul"]
             elif r.get("stage") == "dispensed":
-                book_part(src, dst, r["ul"])
+                if book:
+                    book_part(src, dst, r["ul"])
                 moved, open_ul = moved + r["ul"], 0.0
             elif r.get("kind") == "recovered":
                 # After a stop the tip went to the waste with what it held (drawn from this step's source,
@@ -100,9 +125,11 @@ class ProtocolPlan:
                 # liquid found means it reached the destination before the stop.
                 discarded = r.get("discarded_ul", 0)
                 if discarded > 0:
-                    book_part(deck.well(r.get("source") or src.ref), deck.waste(), discarded)
+                    if book:
+                        book_part(deck.well(r.get("source") or src.ref), deck.waste(), discarded)
                 elif open_ul:
-                    book_part(src, dst, open_ul)
+                    if book:
+                        book_part(src, dst, open_ul)
                     moved += open_ul
                 open_ul = 0.0
         return step.volume_ul - moved
