@@ -44,6 +44,8 @@ log = logging.getLogger("rainbot.engine")
 
 Document = dict[str, Any]
 Subscriber = Callable[[Document], None]
+LIVE = ("starting", "running", "paused", "waiting", "resuming")  # the run states of a run still going
+FINISHED = ("done", "aborted")
 
 
 class DeckChange(m.Args):
@@ -154,7 +156,7 @@ class Engine(Service):
     @command("pause", NoArgs, motion=False)
     def pause(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Pause at the next unit boundary."""
-        if self.run_state in ("done", "aborted"):
+        if self.run_state in FINISHED:
             raise Refused(f"the run is {self.run_state}", code="finished")
         self._pause_req.set()
         ctx.emit("operator", action="pause")
@@ -175,7 +177,7 @@ class Engine(Service):
     @command("abort", NoArgs, motion=False)
     def abort(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Stop at the next unit boundary (at once, if paused or waiting); the log stays resumable."""
-        if self.run_state in ("done", "aborted"):
+        if self.run_state in FINISHED:
             raise Refused(f"the run is {self.run_state}", code="finished")
         ctx.emit("operator", action="abort")
         return self._release(self._abort_req.set)

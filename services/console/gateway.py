@@ -21,6 +21,7 @@ from aiohttp import WSMsgType, web
 from pydantic import Field, ValidationError
 
 from ...lab import EStopResult, Lab, confirmed
+from ...lab.engine import LIVE
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, RainbotError, Refused, from_validation
@@ -36,7 +37,6 @@ from .fleet import FleetView
 
 OBSERVATIONS_KEPT = 500
 HEARTBEAT_S = 1.0
-LIVE_RUN = ("starting", "running", "paused", "waiting", "resuming")
 UNSHOWN = ("user", "source")  # an event's fields the page never shows: operators are named to nobody there
 
 
@@ -245,7 +245,7 @@ class ConsoleService(Service):
 
     def _idle(self) -> None:
         run = self.snapshot["services"].get("run")
-        if run and run.get("alive") and (run.get("data") or {}).get("state") in LIVE_RUN:
+        if run and run.get("alive") and (run.get("data") or {}).get("state") in LIVE:
             raise Refused("a run is live: pause or abort it before moving by hand", code="run_live")
 
     def _act(self, kind: str, args: Any, session: Session) -> dict[str, Any]:

@@ -137,7 +137,7 @@ class ProtocolPlan:
     # ----------------------------------------------------------------- a step
     def _run_step(self, i: int, step: steps.Step) -> None:
         """The step runs itself (steps.py); an interrupted transfer moves only what is left."""
-        step.run(steps.Bench(self.lab, self.engine, self.config, self.proto.vessel, step_key(i),
+        step.run(steps.StepRun(self.lab, self.engine, self.config, self.proto.vessel, step_key(i),
                              remaining_ul=self.remaining.get(i)))
         self.remaining.pop(i, None)
 

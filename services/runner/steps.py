@@ -36,8 +36,8 @@ class Books:
 
 
 @dataclass
-class Bench:
-    """What running a step needs: the lab client, the engine (log, operator waits, abortable sleeps),
+class StepRun:
+    """A step running: the lab client, the engine (log, operator waits, abortable sleeps),
     the step's key in the run log, and what an interrupted transfer still has to move."""
 
     lab: Any
@@ -62,7 +62,7 @@ class Step(Model):
         """Seconds on the bench, and where the carriage ends (motion at the configured speeds)."""
         return 0.0, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         raise NotImplementedError
 
 
@@ -101,7 +101,7 @@ class Transfer(Step):
             pc.speed_mm_s
         return xy / gc.travel_speed + z_s + act, here
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         volume = self.volume_ul if b.remaining_ul is None else b.remaining_ul
         if volume > 1e-6:
             b.lab.transfer(self.source, self.destination, volume,
@@ -122,7 +122,7 @@ class Mix(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return self.seconds, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         b.lab.pipette.stir("seconds", self.seconds)
 
 
@@ -142,7 +142,7 @@ class Measure(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return self.n * READING_S, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         res = b.lab.sensor.measure(n=self.n, sensor=self.sensor)
         data = {k: res[k] for k in ("wavelengths", "normalised", "normalised_sd", "counts") if k in res}
         rec: dict[str, Any] = {"kind": "result", "unit": b.key, "name": self.name, "data": data}
@@ -173,7 +173,7 @@ class Wait(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return self.seconds, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         b.engine.bench_sleep(self.seconds)
 
 
@@ -186,7 +186,7 @@ class Pause(Step):
     def book(self, b: Books) -> str:
         return f"pause: {self.message}"
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         b.engine.pause_here(self.message)
 
 
@@ -209,7 +209,7 @@ class Empty(Step):
         pump = PipetteConfig.of(b.cfg).pump_ul_s
         return DRAIN_S + (self.rinse_ul / pump + RINSE_STIR_S + DRAIN_S if self.rinse_ul else 0.0), position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         rinse(b.lab, b.vessel, self.rinse_ul)
 
 
@@ -228,7 +228,7 @@ class Fill(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return self.volume_ul / PipetteConfig.of(b.cfg).pump_ul_s + RINSE_STIR_S, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         fill(b.lab, b.vessel, self.volume_ul)
 
 
@@ -249,7 +249,7 @@ class Blank(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return 2 * self.n * READING_S, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         self.book(Books(b.lab.deck, b.cfg, b.vessel))  # refuses a vessel that is not clear water
         b.lab.sensor.dark(n=self.n)
         b.lab.sensor.blank(n=self.n)
@@ -274,7 +274,7 @@ class ReferenceDye(Step):
     def estimate(self, b: Books, position: XY) -> tuple[float, XY]:
         return self.n * READING_S, position
 
-    def run(self, b: Bench) -> None:
+    def run(self, b: StepRun) -> None:
         deck = b.lab.deck
         self.book(Books(deck, b.cfg, b.vessel))
         b.lab.sensor.reference_dye(self.dye, reference_fraction(deck, deck.well(b.vessel), self.dye), n=self.n)
