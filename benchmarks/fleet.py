@@ -30,10 +30,10 @@ from pathlib import Path
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainbot.lab.plans.campaign.campaign import CampaignSpec
+from rainbot.lab.plans.campaign.fleet import FleetCampaign
 from rainbot.services.bench.harness import simulated_fleet
 from rainbot.services.bench.simconfig import fleet_configs
-from rainbot.services.ceid.campaign import CampaignSpec
-from rainbot.services.ceid.fleet import FleetCampaign
 from rainbot.shared.ports import free_port
 
 TARGETS = [[4, 3, 4, 2], [2, 5, 3, 3], [6, 2, 1, 2], [1, 3, 5, 2], [3, 3, 2, 4]]

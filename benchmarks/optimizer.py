@@ -47,6 +47,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainbot.optimiser.objectives import frechet_many_same_grid, spectral_distance
+from rainbot.optimiser.optimiser import WAVELENGTHS, Optimiser
+from rainbot.optimiser.space import Space
 from rainbot.services.bench.optics import (
     AS7341_CENTERS,
     AS7341_FWHM,
@@ -57,9 +60,6 @@ from rainbot.services.bench.optics import (
     gauss,
     load_optics,
 )
-from rainbot.services.ceid.objectives import frechet_many_same_grid, spectral_distance
-from rainbot.services.ceid.optimiser import WAVELENGTHS, Optimiser
-from rainbot.services.ceid.space import Space
 
 LIQUIDS = ("red", "yellow", "blue", "water")
 DYES = {"red": ("red", 1.0), "yellow": ("yellow", 1.0), "blue": ("blue", 1.0), "water": ("water", 0.0)}

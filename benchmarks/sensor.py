@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainbot.optimiser.objectives import frechet, frechet_many_same_grid, spectrum_curve
+from rainbot.optimiser.space import Space
 from rainbot.services.bench.clock import Clock
 from rainbot.services.bench.gy33_sim import Gy33Sim
 from rainbot.services.bench.optics import WL, Optics, SimSensor, as7341_responses, load_optics, tcs34725_responses
 from rainbot.services.bench.sensor_sim import REF_GAIN, REF_T_MS
-from rainbot.services.ceid.objectives import frechet, frechet_many_same_grid, spectrum_curve
-from rainbot.services.ceid.space import Space
 from rainbot.services.sensor.as7341_bridge import As7341Bridge
 from rainbot.services.sensor.bridge_protocol import WAVELENGTHS
 from rainbot.services.sensor.gy33 import Gy33

@@ -27,9 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .lab.engine import run_plan
+    from .lab.plans.campaign.campaign import HEADER, CampaignPlan
     from .services.bench.harness import simulated_bench
     from .services.bench.simconfig import sim_config
-    from .services.ceid.campaign import HEADER, CampaignPlan
     from .shared.ports import free_port
     from .up import start_console, start_twin
 
@@ -85,7 +85,7 @@ def _fresh(args: argparse.Namespace) -> tuple[Path, Path]:
 
 def _spec(args: argparse.Namespace):  # -> CampaignSpec
     """The published campaign: target 4/3/4/2, as the command line shapes it."""
-    from .services.ceid.campaign import CampaignSpec
+    from .lab.plans.campaign.campaign import CampaignSpec
 
     return CampaignSpec(target_formulation=[4, 3, 4, 2], budget=args.budget, batch=args.batch, seed=args.seed,
                         strategy=args.strategy, stop_noise=args.stop_noise or None)
@@ -93,10 +93,10 @@ def _spec(args: argparse.Namespace):  # -> CampaignSpec
 
 def _fleet_demo(args: argparse.Namespace) -> int:
     """The same campaign across N simulated cells on one router, one twin and one console for all."""
+    from .lab.plans.campaign.campaign import HEADER
+    from .lab.plans.campaign.fleet import FleetCampaign
     from .services.bench.harness import simulated_fleet
     from .services.bench.simconfig import fleet_configs
-    from .services.ceid.campaign import HEADER
-    from .services.ceid.fleet import FleetCampaign
     from .shared.ports import free_port
     from .up import start_console, start_twin
 

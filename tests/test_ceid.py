@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from rainbot.services.ceid.objectives import frechet, spectrum_curve
-from rainbot.services.ceid.optimiser import WAVELENGTHS, Optimiser
-from rainbot.services.ceid.space import Space
+from rainbot.optimiser.objectives import frechet, spectrum_curve
+from rainbot.optimiser.optimiser import WAVELENGTHS, Optimiser
+from rainbot.optimiser.space import Space
 from rainbot.shared.errors import BadInput
 
 
@@ -67,7 +67,7 @@ def test_bad_tells_are_refused_and_change_nothing():
 
 
 def test_a_candidate_is_reported_against_the_constraint_it_breaks():
-    from rainbot.services.ceid.space import SpaceSpec
+    from rainbot.optimiser.space import SpaceSpec
 
     spec = SpaceSpec.model_validate({
         "variables": [{"name": "a", "low": 0, "high": 5}, {"name": "b", "low": 0, "high": 5}],
@@ -103,7 +103,7 @@ def test_ceid_finds_optimum_with_physics_surrogate():
 def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
     """Transmission-like values (fastest where an input is small) get their low end stretched; values
     that change fastest at the high end are left unwarped."""
-    from rainbot.services.ceid.gp import GP
+    from rainbot.optimiser.gp import GP
 
     rng = np.random.default_rng(0)
     for _ in range(3):
@@ -115,7 +115,7 @@ def test_the_values_model_warps_its_inputs_only_where_the_evidence_asks():
 def test_the_per_input_scales_shrink_the_inputs_the_values_do_not_depend_on():
     """Values that change with x0 fast, x1 slowly and x2 not at all: the scales rank them so and none
     leaves the clip; constant values still give finite scales."""
-    from rainbot.services.ceid.gp import ARD_CLIP, ard_scales
+    from rainbot.optimiser.gp import ARD_CLIP, ard_scales
 
     rng = np.random.default_rng(4)
     for _ in range(3):
@@ -214,7 +214,7 @@ def test_pool_spaces_use_the_proportion_model_only_when_declared_a_mixture(tmp_p
 
 
 def test_a_campaign_file_names_exactly_one_target(tmp_path):
-    from rainbot.services.ceid.campaign import load_campaign
+    from rainbot.lab.plans.campaign.campaign import load_campaign
 
     for body in ("budget = 8\n", "target_formulation = [4, 3, 4, 2]\ntarget_spectrum = [0.1, 0.2]\n"):
         f = tmp_path / "c.toml"

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from rainbot.services.ceid.bands import LatentBands
-from rainbot.services.ceid.forward import ForwardModel
-from rainbot.services.ceid.space import Space
+from rainbot.optimiser.bands import LatentBands
+from rainbot.optimiser.forward import ForwardModel
+from rainbot.optimiser.space import Space
 
 SPACE = Space.load()
 FRACTIONS = SPACE.points / SPACE.points.sum(axis=1, keepdims=True)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rainbot.services.ceid.forward import ForwardModel
-from rainbot.services.ceid.optimiser import Optimiser
-from rainbot.services.ceid.space import Space
+from rainbot.optimiser.forward import ForwardModel
+from rainbot.optimiser.optimiser import Optimiser
+from rainbot.optimiser.space import Space
 
 SPACE = Space.load()
 FRACTIONS = SPACE.points / SPACE.points.sum(axis=1, keepdims=True)
@@ -104,8 +104,8 @@ def test_the_first_model_batch_holds_the_optimum_on_a_world_that_is_not_beer_lam
 
 def test_the_model_predicts_the_distance_the_campaign_measures():
     """Predicted spectra are scored by the campaign's own objective, many at once (channels on any axis)."""
-    from rainbot.services.ceid.objectives import OBJECTIVES, distances, spectral_distance
-    from rainbot.services.ceid.optimiser import WAVELENGTHS
+    from rainbot.optimiser.objectives import OBJECTIVES, distances, spectral_distance
+    from rainbot.optimiser.optimiser import WAVELENGTHS
 
     rng = np.random.default_rng(3)
     spectra, target = rng.uniform(0.05, 0.6, (5, 8, 3)), rng.uniform(0.05, 0.6, 8)

@@ -1,11 +1,11 @@
-"""Values alone: the posterior over the optimum's whereabouts (services/ceid/whereabouts.py)."""
+"""Values alone: the posterior over the optimum's whereabouts (optimiser/whereabouts.py)."""
 
 from __future__ import annotations
 
 import numpy as np
-from rainbot.services.ceid import whereabouts
-from rainbot.services.ceid.optimiser import Optimiser
-from rainbot.services.ceid.space import Space
+from rainbot.optimiser import whereabouts
+from rainbot.optimiser.optimiser import Optimiser
+from rainbot.optimiser.space import Space
 from scipy.stats import multivariate_normal
 
 SPACE = Space.load()

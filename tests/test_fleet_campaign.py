@@ -12,9 +12,9 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from rainbot.services.ceid.bias import Correction
-from rainbot.services.ceid.campaign import CampaignSpec
-from rainbot.services.ceid.cli import cell_configs
+from rainbot.lab.plans.campaign.campaign import CampaignSpec
+from rainbot.lab.plans.campaign.cli import cell_configs
+from rainbot.optimiser.bias import Correction
 from rainbot.shared.errors import BadInput
 
 from .conftest import wait_for

@@ -70,9 +70,9 @@ def test_every_verbs_arguments_validate_or_name_the_field(args):
 @FAST
 @given(toml_text)
 def test_protocol_campaign_space_and_config_files_load_or_are_refused(tmp_path_factory, text):
-    from rainbot.services.ceid.campaign import load_campaign
-    from rainbot.services.ceid.space import Space
-    from rainbot.services.runner.protocol import load_protocol
+    from rainbot.lab.plans.campaign.campaign import load_campaign
+    from rainbot.lab.plans.protocol.protocol import load_protocol
+    from rainbot.optimiser.space import Space
     from rainbot.shared.config import load_config
     from rainbot.shared.deck import load_deck
 
@@ -88,8 +88,8 @@ def test_protocol_campaign_space_and_config_files_load_or_are_refused(tmp_path_f
 @FAST
 @given(st.lists(st.lists(st.text(alphabet="0123456789.-eE nanif,x", max_size=6), max_size=14), max_size=6))
 def test_observation_and_target_files_read_or_are_refused(tmp_path_factory, rows):
-    from rainbot.services.ceid.observations import SPECTRUM_COLS, read_observations, read_target
-    from rainbot.services.ceid.space import Space
+    from rainbot.optimiser.observations import SPECTRUM_COLS, read_observations, read_target
+    from rainbot.optimiser.space import Space
 
     space = Space.load()
     path = tmp_path_factory.mktemp("o") / "obs.csv"

@@ -251,7 +251,7 @@ class _Bare:
 def test_a_crashing_subscriber_is_logged_and_counted_and_cannot_turn_a_failed_check_into_a_pass(tmp_path, caplog):
     """Bluesky's dispatcher warns when a callback fails; so does the engine, and the verdict is the log's."""
     from rainbot.lab.engine import Engine
-    from rainbot.services.runner.runner import RybVerdict, exit_code
+    from rainbot.lab.plans.protocol.runner import RybVerdict, exit_code
     from rainbot.shared.config import BenchConfig
 
     log = tmp_path / "run.jsonl"

@@ -22,6 +22,7 @@ from pydantic import Field, ValidationError
 
 from ...lab import EStopResult, Lab, confirmed
 from ...lab.engine import LIVE
+from ...lab.plans.campaign.approval import parse_candidate
 from ...shared import messages as m
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, RainbotError, Refused, from_validation
@@ -29,7 +30,6 @@ from ...shared.identity import M, received
 from ...shared.keys import NAME_PATTERN
 from ...shared.registry import is_actuator
 from ...shared.service import Service
-from ..ceid.approval import parse_candidate
 from .auth import COOKIE, Session, Sessions
 from .config import ConsoleConfig
 from .edge import Edge

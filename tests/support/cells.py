@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from rainbot.services.ceid.bias import Correction
-from rainbot.services.ceid.campaign import CampaignSpec
-from rainbot.services.ceid.objectives import spectral_distance
-from rainbot.services.ceid.preparation import Preparation
+from rainbot.lab.plans.campaign.campaign import CampaignSpec
+from rainbot.lab.plans.campaign.preparation import Preparation
+from rainbot.optimiser.bias import Correction
+from rainbot.optimiser.objectives import spectral_distance
 
 
 def cross_cell_distances(frame: Any, other: Any, reference: tuple[int, ...],

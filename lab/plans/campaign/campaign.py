@@ -17,15 +17,15 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from ...lab.engine import Document, Engine, Unit
-from ...shared import messages as m
-from ...shared.errors import BadInput
-from ...shared.model import Model, read_toml, validate
-from ...shared.vocab import SensorName
-from .objectives import spectral_distance
-from .optimiser import WAVELENGTHS, Observation, Optimiser
+from ....optimiser.objectives import spectral_distance
+from ....optimiser.optimiser import WAVELENGTHS, Observation, Optimiser
+from ....optimiser.space import Space
+from ....shared import messages as m
+from ....shared.errors import BadInput
+from ....shared.model import Model, read_toml, validate
+from ....shared.vocab import SensorName
+from ...engine import Document, Engine, Unit
 from .preparation import Preparation
-from .space import Space
 
 UNIT_UL = 100.0
 

@@ -6,11 +6,11 @@ import argparse
 import time
 from pathlib import Path
 
-from ..gantry.config import bench_deck
+from ....services.gantry.config import bench_deck
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ...cli import add_config
+    from ....cli import add_config
 
     p = sub.add_parser("run", help="run a protocol file on the bench (--dry-run: check it against the deck)")
     add_config(p)
@@ -35,23 +35,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 def shipped_protocols() -> list[str]:
     from importlib import resources
 
-    return sorted(f.name.removesuffix(".toml") for f in (resources.files("rainbot.services.runner") / "protocols")
+    return sorted(f.name.removesuffix(".toml") for f in (resources.files("rainbot.lab.plans.protocol") / "protocols")
                   .iterdir() if f.name.endswith(".toml"))
 
 
 def resolve_protocol(name: str) -> Path:
-    """A path, or the name of a protocol shipped with rainbot (services/runner/protocols/<name>.toml)."""
+    """A path, or the name of a protocol shipped with rainbot (lab/plans/protocol/protocols/<name>.toml)."""
     from importlib import resources
 
     path = Path(name)
     if path.exists() or path.suffix == ".toml":
         return path
-    return Path(str(resources.files("rainbot.services.runner") / "protocols" / f"{name}.toml"))
+    return Path(str(resources.files("rainbot.lab.plans.protocol") / "protocols" / f"{name}.toml"))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from ...shared.clock import Clock
-    from ...shared.config import load_config
+    from ....shared.clock import Clock
+    from ....shared.config import load_config
     from . import plan
     from .protocol import load_protocol
 
@@ -77,8 +77,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
-    from ...lab import Lab
-    from ...lab.engine import Terminal, run_plan
+    from ... import Lab
+    from ...engine import Terminal, run_plan
     from .runner import ProtocolPlan, RybVerdict, exit_code
 
     terminal = Terminal()
@@ -90,6 +90,6 @@ def _run(cfg, proto, digest, log_path: Path, resume: bool) -> int:
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
-    from ...cli import operator_call
+    from ....cli import operator_call
 
     return operator_call(args.config, "run", args.verb, "no protocol run is live on this bench", wait=args.wait)

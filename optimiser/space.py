@@ -11,8 +11,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ...shared.errors import BadInput
-from ...shared.model import Model, read_toml, validate
+from ..shared.errors import BadInput
+from ..shared.model import Model, read_toml, validate
 
 MAX_POINTS = 2_000_000
 
@@ -137,4 +137,4 @@ class Space:
 
 
 def published_space_path() -> Path:
-    return Path(str(resources.files("rainbot.services.ceid") / "spaces" / "published.toml"))
+    return Path(str(resources.files("rainbot.optimiser") / "spaces" / "published.toml"))

@@ -1,6 +1,6 @@
 """The ask/tell optimiser and its strategies: `ceid` (default), `random`, `grid`.
 
-    from rainbot.services.ceid.optimiser import Optimiser
+    from rainbot.optimiser.optimiser import Optimiser
     opt = Optimiser(Space.load(), strategy="ceid", seed=0, target=[0.040, 0.319, ...])
     batch = opt.ask(4)
     opt.tell(batch[0], value=0.031, spectrum=[...])
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...shared.errors import BadInput
+from ..shared.errors import BadInput
 from .bands import LatentBands
 from .forward import ForwardModel
 from .gp import GP

@@ -11,16 +11,16 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from ...lab.transfer import SETTLE_S, book_part, check_transfer
-from ...lab.vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, fill, pumped_vessel, rinse
-from ...shared.config import BenchConfig
-from ...shared.deck import Deck, Well
-from ...shared.errors import RainbotError, Refused
-from ...shared.model import Model
-from ...shared.vocab import DyeName, SensorName
-from ..gantry.config import GantryConfig
-from ..pipette.config import PipetteConfig
-from ..sensor import ryb
+from ....services.gantry.config import GantryConfig
+from ....services.pipette.config import PipetteConfig
+from ....services.sensor import ryb
+from ....shared.config import BenchConfig
+from ....shared.deck import Deck, Well
+from ....shared.errors import RainbotError, Refused
+from ....shared.model import Model
+from ....shared.vocab import DyeName, SensorName
+from ...transfer import SETTLE_S, book_part, check_transfer
+from ...vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, fill, pumped_vessel, rinse
 
 BLANK_DYE_TRACE = 0.001  # a rinse leaves traces; a thousandth of the volume is optically nothing
 READING_S = 0.3  # one sensor reading, for estimates

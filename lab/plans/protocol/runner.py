@@ -16,12 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ...lab.engine import Document, Engine, Unit
-from ...lab.transfer import book_part
-from ...shared.config import BenchConfig
-from ...shared.deck import DeckState
-from ...shared.errors import BadInput
-from ...shared.jsonlog import JsonLog
+from ....shared.config import BenchConfig
+from ....shared.deck import DeckState
+from ....shared.errors import BadInput
+from ....shared.jsonlog import JsonLog
+from ...engine import Document, Engine, Unit
+from ...transfer import book_part
 from . import protocol as p
 from . import steps
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...shared.errors import BadInput
-from ..sensor.ryb import absorbance
+from ..services.sensor.ryb import absorbance
+from ..shared.errors import BadInput
 
 MIN_ABSORBANCE = 0.02  # below this a channel's ratio is noise: it is left uncorrected
 GAIN_BOUNDS = (0.5, 2.0)  # a cell this far from the frame is broken, not biased

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ...cli import add_config
+    from ....cli import add_config
 
     p = sub.add_parser("ceid", help="the CEID optimiser: suggest the next batch, or run a campaign")
     csub = p.add_subparsers(dest="ceid_command", required=True)
@@ -51,9 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_suggest(args: argparse.Namespace) -> int:
     import csv
 
-    from .observations import read_observations, read_target
-    from .optimiser import Optimiser
-    from .space import Space
+    from ....optimiser.observations import read_observations, read_target
+    from ....optimiser.optimiser import Optimiser
+    from ....optimiser.space import Space
 
     space = Space.pool(args.pool, args.mixture) if args.pool else Space.load(args.space)
     target = read_target(args.target) if args.target else None
@@ -68,8 +68,8 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from ...lab import Lab
-    from ...lab.engine import Terminal, run_plan
+    from ... import Lab
+    from ...engine import Terminal, run_plan
     from .campaign import HEADER, CampaignPlan, load_campaign
 
     spec = load_campaign(args.campaign)
@@ -102,9 +102,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 def cell_configs(config: str | None, cells: str) -> list:  # -> list[BenchConfig]
     """Each named cell's bench config: the one given (its cell), or CELL.toml / CELL/bench.toml beside it."""
-    from ...cli import cell_names
-    from ...shared.config import load_config
-    from ...shared.errors import BadInput
+    from ....cli import cell_names
+    from ....shared.config import load_config
+    from ....shared.errors import BadInput
 
     base = load_config(config)
     here = Path(base.base_dir)
@@ -126,7 +126,7 @@ def cell_configs(config: str | None, cells: str) -> list:  # -> list[BenchConfig
 
 
 def cmd_fleet_campaign(args: argparse.Namespace, spec, log_path: Path) -> int:
-    from ...lab import Lab
+    from ... import Lab
     from .campaign import HEADER
     from .fleet import FleetCampaign
 
@@ -152,7 +152,7 @@ def cmd_fleet_campaign(args: argparse.Namespace, spec, log_path: Path) -> int:
 
 
 def cmd_operator(args: argparse.Namespace) -> int:
-    from ...cli import operator_call
+    from ....cli import operator_call
     from .approval import parse_candidate
 
     extra: dict[str, object] = {}

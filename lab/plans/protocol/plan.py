@@ -7,11 +7,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ...lab.vessel import pumped_vessel
-from ...shared.clock import Clock
-from ...shared.config import BenchConfig
-from ...shared.deck import Deck
-from ...shared.errors import RainbotError
+from ....shared.clock import Clock
+from ....shared.config import BenchConfig
+from ....shared.deck import Deck
+from ....shared.errors import RainbotError
+from ...vessel import pumped_vessel
 from . import protocol as p
 from .steps import PUMPED, Books, fmt_contents
 

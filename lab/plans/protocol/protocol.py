@@ -18,8 +18,8 @@ from typing import Annotated
 
 from pydantic import Field, ValidationError
 
-from ...shared.errors import BadInput
-from ...shared.model import Model, read_toml
+from ....shared.errors import BadInput
+from ....shared.model import Model, read_toml
 from .steps import KINDS, STEP_TYPES
 
 # The step kinds and what each does: steps.py. A protocol's steps are any of them, told apart by `kind`.

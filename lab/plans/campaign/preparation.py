@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-from ...lab import vessel
-from ...shared.deck import Well
-from ...shared.errors import BadInput, Refused
+from ....shared.deck import Well
+from ....shared.errors import BadInput, Refused
+from ... import vessel
 
 BLANK_UL = 1300.0  # water for the blank: the largest formulation's volume
 

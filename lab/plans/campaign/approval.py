@@ -13,12 +13,12 @@ from typing import Any
 
 from pydantic import Field
 
-from ...lab.engine import Aborted
-from ...shared import messages as m
-from ...shared.config import BenchConfig
-from ...shared.errors import BadInput, Refused
-from ...shared.service import Context, Service, command
-from .optimiser import Optimiser
+from ....optimiser.optimiser import Optimiser
+from ....shared import messages as m
+from ....shared.config import BenchConfig
+from ....shared.errors import BadInput, Refused
+from ....shared.service import Context, Service, command
+from ...engine import Aborted
 
 
 class Decide(m.Args):

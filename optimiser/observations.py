@@ -6,7 +6,7 @@ import csv
 import math
 from pathlib import Path
 
-from ...shared.errors import BadInput
+from ..shared.errors import BadInput
 from .optimiser import WAVELENGTHS, Observation
 from .space import Space
 

@@ -31,16 +31,16 @@ from typing import Any
 
 import zenoh
 
-from ...lab.engine import Document, Engine, Unit
-from ...shared import messages as m
-from ...shared.errors import BadInput, RainbotError
-from ...shared.jsonlog import JsonLog
-from .bias import Correction
+from ....optimiser.bias import Correction
+from ....optimiser.objectives import spectral_distance
+from ....optimiser.optimiser import Observation, Optimiser
+from ....optimiser.space import Space
+from ....shared import messages as m
+from ....shared.errors import BadInput, RainbotError
+from ....shared.jsonlog import JsonLog
+from ...engine import Document, Engine, Unit
 from .campaign import CampaignSpec, Trial, stop_reason, trial_line, write_results
-from .objectives import spectral_distance
-from .optimiser import Observation, Optimiser
 from .preparation import Preparation
-from .space import Space
 
 JOIN_S = 30.0  # how long the end waits for a cell still finishing a command
 

@@ -1,1 +1,0 @@
-"""rainbot ceid service."""

@@ -1,1 +1,0 @@
-"""rainbot runner service."""
