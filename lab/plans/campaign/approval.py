@@ -97,22 +97,20 @@ class Approval(Service):
     @command("approve", Decide, motion=False)
     def approve(self, args: Decide, ctx: Context) -> dict[str, Any]:
         """Run the pending batch as it stands."""
-        with self._cond:
-            batch = self._need_pending(args.version)
-            self.decided = "approved"
-            self._cond.notify_all()
-        ctx.emit("operator", action="approve", batch=[list(c) for c in batch])
-        return {"approved": [list(c) for c in batch]}
+        return self._decide("approve", "approved", args, ctx)
 
     @command("reject", Decide, motion=False)
     def reject(self, args: Decide, ctx: Context) -> dict[str, Any]:
         """Discard the pending batch; its candidates are not proposed again."""
+        return self._decide("reject", "rejected", args, ctx)
+
+    def _decide(self, action: str, decided: str, args: Decide, ctx: Context) -> dict[str, Any]:
         with self._cond:
             batch = self._need_pending(args.version)
-            self.decided = "rejected"
+            self.decided = decided
             self._cond.notify_all()
-        ctx.emit("operator", action="reject", batch=[list(c) for c in batch])
-        return {"rejected": [list(c) for c in batch]}
+        ctx.emit("operator", action=action, batch=[list(c) for c in batch])
+        return {decided: [list(c) for c in batch]}
 
     @command("edit", Edit, motion=False)
     def edit(self, args: Edit, ctx: Context) -> dict[str, Any]:
