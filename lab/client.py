@@ -79,9 +79,10 @@ def confirmed(results: Mapping[str, EStopResult]) -> bool:
 
 
 class Lab:
-    def __init__(self, config: BenchConfig, session: zenoh.Session, *, own_session: bool = True) -> None:
+    def __init__(self, config: BenchConfig, session: zenoh.Session, *, own_session: bool = True,
+                 clock: Clock | None = None) -> None:
         self.config = config
-        self.clock = Clock.of(config)
+        self.clock = clock or Clock.of(config)  # a test's own clock, or the bench's [clock]
         self.keys = Keys(config.cell)
         self.session = session
         self._own = own_session
@@ -104,10 +105,10 @@ class Lab:
         return frontend
 
     @classmethod
-    def connect(cls, config: BenchConfig | str | Path | None = None) -> Lab:
+    def connect(cls, config: BenchConfig | str | Path | None = None, clock: Clock | None = None) -> Lab:
         cfg = config if isinstance(config, BenchConfig) else load_config(config)
         zc = cfg.zenoh.model_copy(update={"mode": "client" if cfg.zenoh.mode == "router" else cfg.zenoh.mode})
-        return cls(cfg, open_session(zc))
+        return cls(cfg, open_session(zc), clock=clock)
 
     def close(self) -> None:
         for s in self._subs:

@@ -97,7 +97,7 @@ class Engine(Service):
 
     def __init__(self, config: BenchConfig, lab: Any, plan: Plan, log_path: str | Path,
                  wait_on_failure: bool = True) -> None:
-        super().__init__(config)
+        super().__init__(config, getattr(lab, "clock", None))  # the run's time is its lab's
         self.lab, self.plan = lab, plan
         self.log = JsonLog(Path(log_path))
         self.wait_on_failure = wait_on_failure

@@ -96,9 +96,9 @@ class Service:
     min_state_hz: ClassVar[float] = 1.0
     immediate_workers: ClassVar[int] = 2  # threads for the non-motion commands
 
-    def __init__(self, config: BenchConfig) -> None:
+    def __init__(self, config: BenchConfig, clock: Clock | None = None) -> None:
         self.config = config
-        self.clock = Clock.of(config)
+        self.clock = clock or Clock.of(config)  # a test's own clock, or the bench's [clock]
         self.keys = Keys(config.cell)
         self.session: zenoh.Session | None = None
         self.fault: str | None = None

@@ -20,6 +20,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from ...shared import messages as m
+from ...shared.clock import Clock
 from ...shared.config import BenchConfig
 from ...shared.deck import Deck
 from ...shared.errors import BadInput, DeviceError, EStopped, RainbotError, Refused
@@ -59,8 +60,9 @@ class ToWell(m.Args):
 class GantryService(Service):
     name = "gantry"
 
-    def __init__(self, config: BenchConfig, driver: PrinterDriver | None = None, deck: Deck | None = None) -> None:
-        super().__init__(config)
+    def __init__(self, config: BenchConfig, driver: PrinterDriver | None = None, deck: Deck | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__(config, clock)
         self.cfg = GantryConfig.of(config)
         self.driver = driver or make_driver(self.cfg)
         self.deck = deck or bench_deck(config, state=False)

@@ -8,6 +8,7 @@ from typing import Any, Literal
 from pydantic import Field, ValidationInfo, field_validator
 
 from ...shared import messages as m
+from ...shared.clock import Clock
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, DeviceError, Refused
 from ...shared.service import Context, Service, command
@@ -55,8 +56,8 @@ class Switch(m.Args):
 class PipetteService(Service):
     name = "pipette"
 
-    def __init__(self, config: BenchConfig, board: RelayBoard | None = None) -> None:
-        super().__init__(config)
+    def __init__(self, config: BenchConfig, board: RelayBoard | None = None, clock: Clock | None = None) -> None:
+        super().__init__(config, clock)
         self.cfg = PipetteConfig.of(config)
         self.board = board or make_board(self.cfg, self.clock)
         self.timer = PulseTimer(self.clock, self.cfg.realtime_priority)

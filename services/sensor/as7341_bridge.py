@@ -14,6 +14,7 @@ from .driver import SensorDriver
 
 class As7341Bridge(SensorDriver):
     name = "as7341"
+    integrations = 2  # the bridge reads the chip as As7341I2c does: two integrations a reading
 
     def __init__(self, port: str, baudrate: int = 115200, open_timeout: float = 10.0) -> None:
         super().__init__()

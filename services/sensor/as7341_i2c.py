@@ -39,6 +39,7 @@ SMUX_F5_F8 = bytes([0x00, 0x00, 0x00, 0x40, 0x02, 0x00, 0x10, 0x03, 0x50, 0x10,
 
 class As7341I2c(PolledSensor):
     name = "as7341"
+    integrations = 2  # F1-F4 + Clear + NIR, then F5-F8 + Clear + NIR
 
     def __init__(self, bus: Any, atime: int = 100, astep: int = 999, gain_index: int = 8, led_ma: int = 10,
                  address: int = ADDRESS, timeout_s: float = 2.0) -> None:

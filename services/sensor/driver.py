@@ -15,11 +15,21 @@ log = logging.getLogger(__name__)
 
 class SensorDriver(ABC):
     name: str = "sensor"
+    integrations: int = 1  # per reading (the AS7341's six ADCs read its ten channels in two)
+    min_period_ms: float = 0.0  # the device's own floor between readings (the GY-33 sends ~10 Hz at most)
 
     def __init__(self) -> None:
         self.on_reading: Callable[[Reading], None] | None = None
         self.bad_frames = 0
         self.last_error: str | None = None
+        self.seen_integration_ms: float | None = None  # what the last reading says the device did
+
+    @property
+    def reading_s(self) -> float:
+        """Device seconds between two readings of the stream: the last reading's integration, or the driver's
+        own setting before the first (a bridge, which keeps its settings itself: a second)."""
+        ms = self.seen_integration_ms or getattr(self, "integration_ms", 1000.0)
+        return self.integrations * max(ms, self.min_period_ms) / 1000
 
     @abstractmethod
     def open(self) -> None: ...
@@ -43,6 +53,7 @@ class SensorDriver(ABC):
             log.warning("%s: bad frame #%d: %s", self.name, self.bad_frames, why)
 
     def _emit(self, r: Reading) -> None:
+        self.seen_integration_ms = r.integration_ms
         if self.on_reading:
             self.on_reading(r)
 

@@ -18,6 +18,7 @@ LED_ON_LEVEL = 0  # brightest
 
 class Gy33(SensorDriver):
     name = "gy33"
+    min_period_ms = 100.0  # the module sends ~10 Hz at most (docs/devices.md)
 
     def __init__(self, port: str, baudrate: int = 9600, integration_ms: float = 100.0,
                  open_timeout: float = 10.0) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 from pydantic import Field
 
 from ...shared import messages as m
+from ...shared.clock import Clock
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, CommandTimeout, DeviceError, Refused
 from ...shared.jsonlog import write_json_atomic
@@ -22,6 +23,8 @@ from . import ryb
 from .config import SensorConfig
 from .driver import SensorDriver
 from .reading import Reading, normalise
+
+FRESH_S = 0.3  # device seconds after a request before a reading counts as fresh light (not one begun before)
 
 
 class Measure(m.Args):
@@ -72,8 +75,9 @@ class SensorService(Service):
     name = "sensor"
     actuator = False
 
-    def __init__(self, config: BenchConfig, drivers: dict[str, SensorDriver] | None = None) -> None:
-        super().__init__(config)
+    def __init__(self, config: BenchConfig, drivers: dict[str, SensorDriver] | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__(config, clock)
         self.cfg = SensorConfig.of(config)
         self.drivers = drivers if drivers is not None else make_drivers(self.cfg)
         if not self.drivers:
@@ -164,9 +168,10 @@ class SensorService(Service):
     def collect(self, name: str, n: int) -> list[Reading]:
         """The next n readings of one sensor that start after this call (fresh light, not a cached one)."""
         t0 = time.monotonic()
-        per = self.clock.wall(0.3)
-        deadline = t0 + self.cfg.timeout_s + n * max(per, 0.1) * 2  # a simulated sensor streams <= 20 Hz
+        per = self.clock.wall(FRESH_S)
         d = self.drivers[name]
+        # twice the readings' own time (the device's, as its driver says), and the link's slack
+        deadline = t0 + self.cfg.timeout_s + self.clock.wall(FRESH_S + n * d.reading_s) * 2
         with self._cond:
             while True:
                 fresh = [r for (t, r) in self.readings[name] if t > t0 + per]
