@@ -28,11 +28,10 @@ import tomli_w
 
 from .shared.config import load_config
 from .shared.errors import BadInput, DeviceError
-from .shared.roles import COMMANDS, DEVICES, ROLES
+from .shared.roles import commands, roles, services
 
 EVERY_MESSAGE = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                  "liveliness_query", "declare_liveliness_subscriber"]
-SERVING = (*DEVICES, "console", "gate", "twin")  # roles that serve keys of their own (a service of that name)
 
 
 def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
@@ -56,15 +55,17 @@ def access_control(cell: str, mtls: bool = False) -> dict[str, Any]:
              # A device hears the leases of whoever drives a run (its dead-man, shared/deadman.py); only an
              # operator (a run's process) may put one.
              _rule("leases-in", "ingress", ["declare_subscriber"], [f"{root}/lease/*"]),
-             _rule("leases-out", "egress", ["put"], [f"{root}/lease/*"]),
-             # The camera compares what it sees with where the gantry says it is.
-             _rule("watch-gantry-in", "ingress", ["declare_subscriber"], [f"{root}/gantry/state"]),
-             _rule("watch-gantry-out", "egress", ["put"], [f"{root}/gantry/state"])]
-    for role, verbs in COMMANDS.items():
+             _rule("leases-out", "egress", ["put"], [f"{root}/lease/*"])]
+    for svc in services():  # what a device watches of others' keys, as its package declares
+        if svc.device and svc.watches:
+            keys = [f"{root}/{k}" for k in svc.watches]
+            rules += [_rule(f"watch-{svc.name}-in", "ingress", ["declare_subscriber"], keys),
+                      _rule(f"watch-{svc.name}-out", "egress", ["put"], keys)]
+    for role, verbs in commands().items():
         if verbs:
             rules.append(_rule(f"commands-{role}", "ingress", ["query"],
                                sorted({f"{root}/{service}/cmd/{verb}" for service, verb in verbs})))
-    for name in SERVING:
+    for name in (svc.name for svc in services()):  # each serves keys of its own (a service of that name)
         own = [f"{root}/{name}/**", f"{root}/estop/{name}", f"{root}/alive/{name}"]
         rules += [_rule(f"own-{name}-in", "ingress", ["put", "delete", "declare_queryable", "declare_subscriber",
                                                      "liveliness_token", "reply"], own),
@@ -73,16 +74,19 @@ def access_control(cell: str, mtls: bool = False) -> dict[str, Any]:
     seeing = [r["id"] for r in see]
     policies = [{"rules": ["everything"], "subjects": ["operator"]},
                 {"rules": [*seeing, "commands-viewer"], "subjects": ["viewer"]}]
-    for name in ("console", "gate", "twin"):
-        policies.append({"rules": [*seeing, f"commands-{name}", f"own-{name}-in", f"own-{name}-out"],
-                         "subjects": [name]})
-    for name in DEVICES:
-        extra = ["watch-gantry-in", "watch-gantry-out"] if name == "camera" else []
+    for svc in services():
+        name = svc.name
+        if not svc.device:
+            policies.append({"rules": [*seeing, *([f"commands-{name}"] if svc.sends else []), f"own-{name}-in",
+                                       f"own-{name}-out"], "subjects": [name]})
+            continue
+        extra = [f"watch-{name}-in", f"watch-{name}-out"] if svc.watches else []
         policies.append({"rules": [f"own-{name}-in", f"own-{name}-out", "leases-in", "leases-out", *extra],
                          "subjects": [name]})
     # With mutual TLS a subject is its user name AND its certificate's common name: a password alone, or a
     # certificate alone, is not enough.
-    subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if mtls else {})} for role in ROLES]
+    subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if mtls else {})}
+                for role in roles()]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -188,11 +192,11 @@ def cmd_init(args: argparse.Namespace) -> int:
         d.mkdir(parents=True, exist_ok=True)
         os.chmod(d, 0o700)
     work = ca_dir  # the keys are made beside the CA's, then each is carried inline by the one file that needs it
-    make_certificates(work, args.host, ROLES if args.mtls else ())
+    make_certificates(work, args.host, roles() if args.mtls else ())
     for public in ("ca.crt", "router.crt"):
         shutil.copy(work / public, out / public)
         os.chmod(out / public, 0o644)
-    passwords = {role: secrets.token_urlsafe(18) for role in ROLES}
+    passwords = {role: secrets.token_urlsafe(18) for role in roles()}
     _private(out / "users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
     ca = {"root_ca_certificate_base64": _b64(work / "ca.crt")}
     mtls = {"enable_mtls": True, **ca} if args.mtls else {}
@@ -212,7 +216,7 @@ def cmd_init(args: argparse.Namespace) -> int:
     for f in work.iterdir():  # the CA's folder keeps its key and certificate only
         if f.name not in ("ca.key", "ca.crt"):
             f.unlink()
-    print(f"secure: CA, router certificate{', a certificate per role' if args.mtls else ''} and {len(ROLES)} "
+    print(f"secure: CA, router certificate{', a certificate per role' if args.mtls else ''} and {len(roles())} "
           f"users for cell {cell!r} in {out}")
     print(f"  router:   rainbot-svc router --secure {out}   (listens on {args.listen}; its files: router.toml, "
           "users.txt)")

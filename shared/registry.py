@@ -24,6 +24,13 @@ class ServiceInfo:
     when_down: str = ""  # what it means for the hardware when this service does not answer an e-stop
     client: str | None = None  # "module:Class" of its frontend in the lab client, reached as lab.<name>
     config: str | None = None  # "module:Class": the model of its own [<name>] section of the bench config
+    # On a secured bench (shared/roles.py) each service connects as its own role. A device holds the dead-man
+    # leases and may send no command; the others (the console, the gate, the twin) watch every key and may
+    # send what `sends` names, as (service, verb) pairs ("*": any). `watches`: other services' keys of this
+    # cell a device also subscribes to.
+    device: bool = True
+    sends: tuple[tuple[str, str], ...] = ()
+    watches: tuple[str, ...] = ()
 
 
 def service_info(name: str) -> ServiceInfo | None:
@@ -36,6 +43,16 @@ def service_info(name: str) -> ServiceInfo | None:
         return None
     info = getattr(pkg, "SERVICE", None)
     return info if isinstance(info, ServiceInfo) else None
+
+
+def all_services() -> list[ServiceInfo]:
+    """Every service a package under services/ declares, by name."""
+    import pkgutil
+
+    from .. import services
+
+    found = (service_info(m.name) for m in pkgutil.iter_modules(services.__path__) if m.ispkg)
+    return sorted((info for info in found if info is not None), key=lambda i: i.name)
 
 
 def is_actuator(name: str) -> bool:

@@ -62,3 +62,30 @@ def test_a_new_device_package_is_found_and_runs_on_the_bus_with_no_list_edited(t
     path.write_text(text + "\n[thermos]\nx = 1\n")
     with pytest.raises(BadInput, match="thermos: unknown key: not a bench setting, and no service package"):
         load_config(path)
+
+
+def test_a_new_device_package_is_a_role_of_a_secured_bench_with_no_list_edited(thermo_on_the_path):
+    """The router's rules come from what each package declares: the thermometer connects as itself, serves
+    its own keys of this cell alone, hears the dead-man's leases and may send no command; the console, the
+    gate and the twin keep what theirs say they send."""
+    from rainbot.shared import roles
+
+    from rainbot.secure import access_control
+
+    roles.services.cache_clear()  # the packages on the path now, the test's among them
+    try:
+        acl = access_control("bench")
+        assert "thermo" in roles.devices() and "thermo" in [s["id"] for s in acl["subjects"]]
+        policy = next(p for p in acl["policies"] if p["subjects"] == ["thermo"])
+        assert sorted(policy["rules"]) == ["leases-in", "leases-out", "own-thermo-in", "own-thermo-out"]
+        own = next(r for r in acl["rules"] if r["id"] == "own-thermo-in")
+        assert own["key_exprs"] == ["rainbot/bench/thermo/**", "rainbot/bench/estop/thermo",
+                                    "rainbot/bench/alive/thermo"]
+        assert roles.commands()["thermo"] == () and not roles.may_call("thermo", "gantry", "home")
+        assert roles.may_call("console", "gate", "login") and not roles.may_call("console", "gantry", "home")
+        assert roles.may_call("gate", "gantry", "home") and roles.may_call("twin", "run", "pause")
+        camera = next(p for p in acl["policies"] if p["subjects"] == ["camera"])
+        watch = next(r for r in acl["rules"] if r["id"] == "watch-camera-in")
+        assert "watch-camera-in" in camera["rules"] and watch["key_exprs"] == ["rainbot/bench/gantry/state"]
+    finally:
+        roles.services.cache_clear()
