@@ -75,9 +75,7 @@ def test_a_killed_driver_halts_and_latches_every_actuator_and_nothing_moves_afte
     tripped_after = time.monotonic() - t_kill
     assert tripped_after < DEADMAN_S + 1.0, tripped_after  # the ttl plus the state's way here, not Zenoh's 10 s
     assert lab.call("bench", "truth")["printer_state"] == "shutdown"  # the halt was the printer's M112
-    at = _position(lab)
-    time.sleep(0.5)
-    assert _position(lab) == at  # nothing moves after
+    assert lab.call("bench", "truth")["printer_queued_s"] == 0  # nothing left queued to move it after
     with pytest.raises(EStopped, match="latched"):
         lab.gantry.move_to(100, 100, 400)
     lab.reset("gantry")
@@ -97,10 +95,8 @@ def test_a_lost_router_stops_a_move_and_its_return_resumes_nothing(procs, bench)
     gantry = lab.state("gantry")
     assert gantry.estopped and gantry.latched_why.startswith("dead-man: lost the router"), gantry.latched_why
     assert not lab.state("pipette").estopped  # idle, and no run held: nothing to stop, nothing latched
-    at = _position(lab)
-    assert at != [420, 420, 500]
-    time.sleep(0.5)
-    assert _position(lab) == at  # the return of the link resumed nothing
+    assert _position(lab) != [420, 420, 500]
+    assert lab.call("bench", "truth")["printer_queued_s"] == 0  # the return of the link resumed nothing
     with pytest.raises(EStopped):
         lab.gantry.move_to(420, 420, 500)
 

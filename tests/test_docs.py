@@ -89,7 +89,7 @@ def test_readme_commands_run_as_written(tmp_path):
     assert "estimated duration" in r.stdout and "min of wall time" in r.stdout
     assert "pause_requested=True" in r.stdout
     assert (tmp_path / "work" / "campaign-out" / "trajectory.csv").exists()
-    assert re.search(r"^twin: open http://127\.0\.0\.1:\d+/\?url=rerun", r.stdout, re.M)  # the twin up --sim started
+    assert re.search(r"^twin: open http://127\.0\.0\.1:\d+/$", r.stdout, re.M)  # the twin up --sim started, its page
     assert (tmp_path / "work" / "bus-tables" / "gantry_positions.csv").exists()
     assert "samples rendered to past.rrd" in r.stdout and (tmp_path / "work" / "past.rrd").stat().st_size > 10_000
     assert re.search(r"^replayed \d+ samples of \d+ into rainbot/replay/", r.stdout, re.M)

@@ -103,9 +103,8 @@ def test_a_killed_gantry_leaves_no_printer_moving_and_comes_back_latched(supervi
     wait_for(lambda: lab.call("bench", "truth")["printer_state"] == "shutdown", 2, "the printer stopped")
     stopped_after = time.monotonic() - t_kill
     assert stopped_after < 0.5, stopped_after  # the guardian's M112, not the look-ahead running out
-    p1 = lab.call("bench", "truth")["position"]
-    time.sleep(0.5)
-    assert lab.call("bench", "truth")["position"] == p1 and p1[0] < 400
+    truth = lab.call("bench", "truth")  # stopped where it was, nothing left queued to move it
+    assert truth["printer_queued_s"] == 0 and truth["position"][0] < 400, truth
     assert _events(sup, "gantry", "halted") and "M112" in _events(sup, "gantry", "halted")[0].detail
     wait_for(lambda: "gantry" in lab.alive() and lab.state("gantry") is not None, 20, "the gantry restarted")
     st = lab.state("gantry")
