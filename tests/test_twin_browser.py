@@ -1,9 +1,10 @@
 """The served twin in the distribution's headless Chromium (software WebGL, as on a laptop without a GPU):
 while the simulated gantry moves, the viewer reaches the live edge and stays on it, on a laptop's screen with
-the desktop layout (1280x800: software WebGL draws about a frame a second at 1600x1000, and the viewer takes in
-data between frames) and on a phone's with the phone layout. What the viewer shows is read from the viewer
-itself (tests/support/viewer.py). The goals' figures (p99 of a motion's appearance, time to live, the tab's
-memory over hours) are measured by benchmarks/twin.py --browser, not here."""
+the desktop layout (1280x800: software WebGL rasterises about a frame a second at 1600x1000, and the viewer
+takes data in once a frame) and on a phone's with the phone layout and a phone's user agent; and nothing the
+page fetches leaves the host. What the viewer shows is read from the viewer itself (tests/support/viewer.py).
+The goals' figures (p99 of a motion's appearance, time to live, the tab's memory over hours) are measured by
+benchmarks/twin.py --browser, not here."""
 
 from __future__ import annotations
 
