@@ -98,6 +98,7 @@ def test_gy33_driver_over_pty_streams_raw_readings_led_and_integration(tmp_path)
         assert bl > 1.5 * red  # blue dye absorbs red light
         # Streaming left over from before is stopped first; each command then gets the module's ~100 ms.
         assert sim.commands[:4] == [p.STOP, p.INTEGRATION[100.0], p.LED_BASE, p.CONTINUOUS_RAW]
+        assert drv.reading_s == pytest.approx(0.1)  # 100 ms integrations at the module's ~10 Hz
         assert sim.dropped == 0
         drv.light(False)
         wait_for(lambda: sim.led_level == 10, 5, "LED off")
@@ -110,6 +111,7 @@ def test_gy33_driver_over_pty_streams_raw_readings_led_and_integration(tmp_path)
         n = len(got)
         wait_for(lambda: len(got) >= n + 3, 10, "24 ms readings")
         assert got[-1].full_scale == 10240 and got[-1].counts[3] == pytest.approx(clear * 0.24, rel=0.15)
+        assert drv.reading_s == pytest.approx(0.1)  # 24 ms integrations, still ~10 frames a second
         sim.corrupt = 2  # two frames with a wrong checksum: counted, never a crash
         n = len(got)
         wait_for(lambda: drv.bad_frames >= 2 and len(got) >= n + 2, 10, "bad frames counted, readings resumed")
@@ -218,6 +220,8 @@ def test_as7341_driver_two_smux_passes_against_the_register_level_chip():
         assert chip.led_on() and chip.regs[0x70] & 0x08 and chip.atime == 50 and chip.astep == 999
         r = drv.read()
         assert chip.smux_writes == 2 and chip.smux_block_writes == 0  # the RAM one register at a time
+        # a reading's time: two integrations of (ATIME+1)(ASTEP+1) x 2.78 us each (the datasheet: docs/devices.md)
+        assert drv.reading_s == pytest.approx(2 * 51 * 1000 * 2.78e-6)
         t_ratio = 51 * 1000 * 2.78e-3 / 280.78
         want = sensor.observe(sensor.expected(red), t_ratio, 64 / 128, 51000)
         assert r.counts == pytest.approx(tuple(int(v) for v in want), abs=1)  # F1..F8, clear, NIR in order
