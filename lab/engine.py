@@ -46,6 +46,7 @@ Document = dict[str, Any]
 Subscriber = Callable[[Document], None]
 LIVE = ("starting", "running", "paused", "waiting", "resuming")  # the run states of a run still going
 FINISHED = ("done", "aborted")
+HELD = ("paused", "waiting")  # the states a run waits in for a person
 
 
 class DeckChange(m.Args):
@@ -165,7 +166,7 @@ class Engine(Service):
     @command("resume", NoArgs, motion=False)
     def resume(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
         """Continue a paused run, or one waiting for the operator."""
-        if self.run_state not in ("paused", "waiting") and not self._pause_req.is_set():
+        if self.run_state not in HELD and not self._pause_req.is_set():
             raise Refused(f"nothing to resume: the run is {self.run_state}", code="not_paused")
         latched = self.lab.latched()
         if latched:
@@ -187,7 +188,7 @@ class Engine(Service):
         """The run owns the deck it tracks: a change made while it is paused or waiting is applied to that deck
         (saved, and on the bus) and written to the run log with the deck as it now is, so a resumed run keeps it."""
         with self._held:
-            if self.run_state not in ("paused", "waiting"):
+            if self.run_state not in HELD:
                 raise Refused(f"the run is {self.run_state}: pause it first (rainbot-svc run-ctl pause), change the "
                               "deck, then resume", code="not_paused")
             deck = self.lab.deck
@@ -204,7 +205,7 @@ class Engine(Service):
             before_go()
             self._go.set()
         deadline = time.monotonic() + 2.0
-        while self.run_state == held and held in ("paused", "waiting") and time.monotonic() < deadline:
+        while self.run_state == held and held in HELD and time.monotonic() < deadline:
             time.sleep(0.02)
         return self.state_data()
 

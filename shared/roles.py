@@ -39,7 +39,9 @@ def commands() -> dict[str, tuple[tuple[str, str], ...]]:
 
 def may_call(role: str | None, service: str, verb: str) -> bool:
     """Whether `role` may send `service/verb` (no role: an unsecured bench, where anyone may)."""
+    if role is None:  # before the packages are read: an unsecured bench's every call comes here
+        return True
     allowed = commands()
-    if role is None or role not in allowed:
+    if role not in allowed:
         return True
     return any(s in ("*", service) and v in ("*", verb) for s, v in allowed[role])
