@@ -29,7 +29,9 @@ TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
 READING_DRAW_S = 0.1  # sensors stream fast: each is drawn at most 10 times per second (the log keeps all)
 GANTRY_DRAW_S = 0.02  # the gantry's 25 Hz drawn in full; a faster stream at most 50 per second
-TRAIL_DRAW_S = 1.0  # the trail (its whole polyline each time) at most once a second, and when the carriage stops
+# The trail (its whole polyline each time) and the commanded point at most once a second between them: a
+# gantry making four short moves a second would otherwise send the viewer eight chunks a second for them.
+PATH_DRAW_S = 1.0
 TIP_LENGTH_MM = 50.0
 TIP_FULL_UL = 1000.0
 GREY = (170, 170, 170)
@@ -138,6 +140,9 @@ class CellStream:
     def send_columns(self, path: str, *args: Any, **kw: Any) -> None:
         self.rec.send_columns(self.root + path, *args, **kw)
 
+    def flush(self, **kw: Any) -> None:
+        self.rec.flush(**kw)
+
 
 def rgb(color: str) -> tuple[int, int, int]:
     c = color.lstrip("#")
@@ -173,6 +178,7 @@ class Scene:
         self.trail: deque[list[float]] = deque(maxlen=TRAIL)
         self.last_reading: dict[str, float] = {}
         self.last_gantry = -1e18
+        self.rested_at: list[float] | None = None  # where the gantry last stood still
         self.relays: dict[str, bool] = {}
         self.tip: tuple[bool, float, str | None] | None = None
         self.contents: dict[str, dict[str, float]] = {}
@@ -181,9 +187,10 @@ class Scene:
         self.unknown = 0  # samples of no shape the scene knows (kept in the log, drawn as text)
         self.leases: dict[str, bool] = {}  # each lease holder's last state drawn
         self.series: dict[str, tuple[str, ...]] = {}  # plot entities and the names of their lines
-        self.last_trail = -1e18
+        self.last_path = -1e18  # when the trail and the commanded point were last drawn
         self.drawn_to: list[float] | None = None  # the trail's last point drawn
-        self.target: list[float] | None = None  # the commanded point drawn
+        self.target: list[float] | None = None  # the commanded point (drawn once the path is next drawn)
+        self.target_drawn: list[float] | None = None
         self.tips_drawn: dict[str, frozenset[str]] = {}  # each rack's used tips as drawn
         self.used: set[str] = set()  # the deck's used tips
         self.last_keyframe: int | None = None
@@ -336,13 +343,27 @@ class Scene:
             self._series("plots/gantry", ("x", "y", "z"), (x, y, z))
             if not self.trail or self.trail[-1] != [x, y, z]:
                 self.trail.append([x, y, z])
-            if self.trail and (not moving or t_s - self.last_trail >= TRAIL_DRAW_S) and self.trail[-1] != self.drawn_to:
-                self.last_trail, self.drawn_to = t_s, self.trail[-1]
-                self._draw_trail()
-        target = d.get("target")
-        if target and target != self.target:
-            self.target = target
+        if d.get("target"):
+            self.target = d["target"]
+        self._draw_path(t_s)
+        if not moving and d.get("position") and d["position"] != self.rested_at:
+            # a motion done goes out now, not at the next chunk cut (a short one may never have said it moved)
+            self.rested_at = d["position"]
+            self.rec.flush(timeout_sec=0)
+
+    def _draw_path(self, t_s: float | None = None) -> None:
+        """The trail and the commanded point where they changed, if the last drawing is PATH_DRAW_S old (or
+        at once, t_s None: a quiet bus, or closing)."""
+        if t_s is not None and t_s - self.last_path < PATH_DRAW_S:
+            return
+        if self.trail and self.trail[-1] != self.drawn_to:
+            self.drawn_to = self.trail[-1]
+            self._draw_trail()
+        if self.target is not None and self.target != self.target_drawn:
+            self.target_drawn = self.target
             self._draw_target()
+        if t_s is not None:
+            self.last_path = t_s
 
     def _draw_trail(self) -> None:
         self.rec.log("bench/deck/trail", rr.LineStrips3D([list(self.trail)], colors=[(255, 120, 40)], radii=[0.6]))
@@ -474,7 +495,8 @@ class Scene:
             self._draw_trail()
 
     def flush(self) -> None:
-        """Send what is gathered now (the twin between samples, and before it closes)."""
+        """Send what is gathered now, and the path as it is (the twin between samples, and before it closes)."""
+        self._draw_path()
         self.gathered.send(self.t_ns)
 
     def _draw_sample(self, key: str, t_ns: int, data: Any) -> bool:

@@ -30,11 +30,11 @@ from .viewer import RerunServer, ServeOptions, ViewerPage
 
 LAG_WINDOW = 2000  # gantry states whose draw lag is kept for the percentiles in the state
 # Rerun's web viewer takes in chunks for ~10 ms a frame, and software WebGL draws one to four frames a second; a
-# stream to a viewer is cut into chunks every 8 ms by default, nearly one per log call. Cut every 250 ms, each
-# entity that changes is at most 4 chunks a second, and a motion waits half as long as at 500 ms to leave (p99 to
-# the viewer during a run at 1280x800: 1.31 s at 500 ms, 1.16 s at 250 ms; at 200 ms, before the viewer page
-# muted the viewer's debug lines, a whole bench's viewer fell behind).
-FLUSH_TICK_S = 0.25
+# stream to a viewer is cut into chunks every 8 ms by default, nearly one per log call. Cut every 500 ms, each
+# entity that changes is at most 2 chunks a second while the gantry moves; the scene flushes when the gantry comes
+# to rest, so a motion's end does not wait for the cut (at 250 ms and no flush at rest, a gantry making four short
+# moves a second sent ~18 chunks a second and a 1280x800 viewer fell further behind each minute).
+FLUSH_TICK_S = 0.5
 
 
 def open_recording(cell: str, rrd: Path, grpc_url: str | None, cells: list[str] | None = None,
