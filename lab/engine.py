@@ -377,8 +377,8 @@ def run_plan(config: BenchConfig, lab: Any, plan: Plan, log_path: str | Path, re
     engine = Engine(config, lab, plan, log_path, wait_on_failure=wait_on_failure)
     for fn in subscribers:
         engine.subscribe(fn)
-    engine.start()
     try:
+        engine.start()
         return engine.execute(resume)
     finally:
         engine.stop()

@@ -118,6 +118,7 @@ class Service:
         self._immediate = ThreadPoolExecutor(max_workers=self.immediate_workers, thread_name_prefix=f"{self.name}-cmd")
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
+        self._opened = False  # the device opened by start() (then stop() makes it safe)
         self._reconnecting = False
         self.commands: dict[str, CommandSpec] = {}
         for klass in reversed(type(self).__mro__):
@@ -211,7 +212,17 @@ class Service:
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
         """The bus endpoint: the device made safe, the queryables, the threads, the state, then alive. What
-        concerns the whole process is run()'s (a CLI may start several endpoints: a fleet's engines)."""
+        concerns the whole process is run()'s (a CLI may start several endpoints: a fleet's engines). Cut
+        short (a failure, or Ctrl-C as it starts), what it had started is stopped again: a session left open
+        keeps the process from exiting."""
+        try:
+            self._start()
+        except BaseException:
+            if self._opened:  # a device that did not open has nothing started to stop
+                self.stop()
+            raise
+
+    def _start(self) -> None:
         if self.latch_file is not None:  # latched before, or not shut down cleanly: start latched, say why
             latch = self.latch_file.starting()
             if latch.latched:
@@ -219,6 +230,7 @@ class Service:
                 self.latched_why = latch.reason
                 log.warning("%s: starts latched: %s", self.name, latch.reason)
         self.open()
+        self._opened = True
         self.make_safe()
         self.session = open_session(self.config.zenoh)
         s = self.session

@@ -139,7 +139,12 @@ def test_one_cells_gantry_credential_speaks_for_no_other_cell(bench):
         b.gantry_thief.ask("put", key="rainbot/other/gantry/state", payload=_state("gantry", True))
     b.op.ask("put", key="rainbot/other/gantry/state", payload=_state("gantry", True))  # the watch works
     wait_for(lambda: b.viewer.ask("seen", key="rainbot/other/gantry/state")["seen"], 5, "the operator's put")
-    time.sleep(1.0)
+    # then a put the credential may make, on the same link: once it has arrived, the ten sent before it would have
+    b.viewer.ask("watch", key="rainbot/bench/gantry/event")
+    b.gantry_thief.ask("put", key="rainbot/bench/gantry/event", payload=json.dumps(
+        {"service": "gantry", "kind": "marker"}))
+    wait_for(lambda: any(e.get("kind") == "marker" for e in b.viewer.ask("seen", key="rainbot/bench/gantry/event")
+                         ["seen"]), 10, "the credential's own event")
     assert len(b.viewer.ask("seen", key="rainbot/other/gantry/state")["seen"]) == 1  # only the operator's
     assert b.op.ask("raw_get", key="rainbot/other/estop/gantry")["ok_replies"] == 0
     all_cells = b.op.ask("estop_all_cells")

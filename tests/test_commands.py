@@ -8,10 +8,10 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from rainbot.lab.plans.campaign.campaign import HEADER
 from rainbot.shared.ports import free_port
 
 from .conftest import wait_for
@@ -87,7 +87,7 @@ def test_any_stop_signal_to_the_demo_stops_every_process_it_started(procs, tmp_p
     demo = procs.rainbot("demo", "--out", str(tmp_path / "demo"), "--budget", "8", name="demo")
     wait_for(lambda: "  up: " in procs.log("demo") or demo.poll() is not None, 120, "the demo's bench up")
     assert demo.poll() is None, procs.log("demo")
-    time.sleep(1.0)  # into the campaign
+    wait_for(lambda: HEADER in procs.log("demo"), 60, "the campaign started")  # signalled mid-campaign
     pids = {m[1]: int(m[2]) for m in re.finditer(r"(\w+) \(pid (\d+)\)", procs.log("demo"))}
     assert {"router", "bench", "gantry", "pipette", "sensor"} <= set(pids)
     demo.send_signal(sig)

@@ -147,12 +147,18 @@ def test_bad_input_gets_a_clear_error_and_the_connection_stays(procs, router, la
         browser.execute_script("ws.send(arguments[0])", raw)
         wait_for(lambda e=expect: e in message(browser), 5, expect)
     login(browser, url)
+    browser.execute_script("window._first = ws")
     ws_send(browser, {"type": "reset", "service": "", "extra": 1})
     wait_for(lambda: "service" in message(browser) and "extra" in message(browser), 5, "fields named")
     ws_send(browser, {"type": "approve", "version": 3})
     wait_for(lambda: "ceid is not running" in message(browser), 5, "no campaign")
-    time.sleep(1.5)
-    assert text_of(browser, "banner") == "connected"  # the connection stayed up throughout
+    # the connection stayed up throughout: the one the page opened, still open, never replaced by a reconnect
+    assert browser.execute_script("return ws === window._first && ws.readyState === WebSocket.OPEN")
+    assert text_of(browser, "banner") == "connected"
+    # the approve (valid, refused by the bus) is on the bus; the console's events arrive in order, so a refused
+    # message's event would have come before it
+    wait_for(lambda: any(e["kind"] == "operator" and e["data"]["action"] == "approve" for e in events), 10,
+             "the approve on the bus")
     refused = [e for e in events if e["kind"] == "operator" and e["data"]["action"] in ("dance", "reset")]
     assert not refused  # nothing refused reached the bus
     # The edge, without a browser: a WebSocket from another origin and a POST without the CSRF token are refused.

@@ -56,9 +56,13 @@ def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
     # A device cannot speak for another: the pipette's user puts a gantry state; nobody hears it.
     lan.op.ask("watch", key="rainbot/bench/gantry/state")
     forger = connect(lan.net, "pi", lan.sec / "as-pipette.toml", "forger")
+    lan.op.ask("watch", key="rainbot/bench/pipette/event")
     forger.ask("put", key="rainbot/bench/gantry/state", payload=json.dumps({"service": "forged"}))
+    # then what it may put, on the same link: once that has arrived, the forged state, sent first, would have too
+    forger.ask("put", key="rainbot/bench/pipette/event", payload=json.dumps({"service": "pipette", "kind": "marker"}))
     wait_for(lambda: lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"], 5, "the gantry's own states")
-    time.sleep(1.0)
+    wait_for(lambda: any(e.get("kind") == "marker" for e in lan.op.ask("seen", key="rainbot/bench/pipette/event")
+                         ["seen"]), 10, "the forger's own event")
     seen = {s.get("service") for s in lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"]}
     assert seen == {"gantry"}, seen
 
@@ -99,8 +103,7 @@ def test_a_cut_link_to_the_pi_mid_move_halts_and_latches_and_the_run_waits_for_t
     assert truth["printer_state"] == "shutdown"
     halted_after = truth["printer_shutdown_at"] - cut_at
     assert 0 < halted_after < DEADMAN_S + 0.5, halted_after  # the printer's M112 (benchmarks/multihost.py times it)
-    time.sleep(1.0)
-    assert bench_truth(op)["position"] == truth["position"]  # nothing moved
+    assert truth["printer_queued_s"] == 0  # shut down with nothing left queued: nothing moves it after
 
     wait_for(lambda: (op.ask("state", service="run")["state"] or {}).get("data", {}).get("waiting_for_operator"),
              60, "the run waiting for the operator")

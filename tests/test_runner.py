@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 
 import pytest
 from rainbot.services.bench.config import SimConfig
@@ -134,10 +135,11 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
     wait_for(lambda: "run" in lab.alive(), 20, "the run on the bus")
     assert _ctl(path, "pause").returncode == 0
     wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "paused", 60, "paused")
-    paused_at = lab.state("run").data["step"]
-    time.sleep(0.5)
-    assert lab.state("run").data["step"] == paused_at  # nothing moves while paused
-    assert _ctl(path, "resume").returncode == 0
+    logged, resumed_at = len(_records(log)), datetime.now(UTC)  # the engine logs a unit's stages as it runs it
+    assert _ctl(path, "resume").returncode == 0  # a command-line client's start-up: seconds paused
+    wait_for(lambda: len(_records(log)) > logged, 60, "the run going on")
+    after = [datetime.fromisoformat(r["ts"]) for r in _records(log)[logged:]]
+    assert min(after) > resumed_at, after  # nothing was done while it was paused
 
     # An e-stop mid-transfer: the run waits for the operator; reset, resume: the transfer completes once.
     wait_for(lambda: any(r.get("stage") == "aspirated" and r["unit"] == "step 3" for r in _records(log)), 60, "step 3")

@@ -357,6 +357,39 @@ def test_plots_and_events_go_out_once_a_second_as_one_chunk_each_keeping_every_r
     assert said == [f'[gantry] note: {{"i": {i}}}' for i in range(n)]
 
 
+def test_a_gantry_making_short_moves_draws_its_trail_and_target_once_a_second_and_the_last_of_each(tmp_path):
+    """Four 250 ms moves a second, each ending at rest at its target: the trail and the commanded point go out
+    at most once a second (each is a chunk the viewer takes in), and what the last move left is drawn by the
+    flush the twin makes on a quiet bus."""
+    from rainbot.services.twin.scene import Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+
+    rec = open_recording("bench", tmp_path / "b.rrd", None)
+    scene = Scene(rec, Limits(), None, bed_axis="x")
+    t0, ends = 10**18, []
+    for move in range(40):  # 10 s
+        target = [10.0 + move, 20.0, 30.0]
+        for step in range(6):  # 25 Hz: moving, then at rest at the target
+            t = t0 + (move * 250 + step * 40) * 1_000_000
+            at = [10.0 + move - 0.1 * (5 - step), 20.0, 30.0]
+            state = msgpack.unpackb(_state(0))
+            state["data"].update(position=at, target=target, moving=step < 5)
+            assert scene.draw("rainbot/bench/gantry/state", t, state)
+        ends.append(target)
+    scene.flush()
+    rec.flush()
+    del rec
+    rows = rrd_rows(tmp_path / "b.rrd")
+    trail = [r["bench_time"] for r in rows["/bench/deck/trail"] if r.get("LineStrips3D:strips")]
+    commanded = [r for r in rows["/bench/deck/commanded"] if r.get("Points3D:positions")]
+    assert 10 <= len(trail) <= 12 and 10 <= len(commanded) <= 12, (len(trail), len(commanded))  # not 40 each
+    assert all(b - a >= 1_000_000_000 for a, b in itertools.pairwise(trail[:-1]))
+    assert commanded[-1]["Points3D:positions"] == [ends[-1]]  # where the last move went
+    last = [r for r in rows["/bench/deck/trail"] if r.get("LineStrips3D:strips")][-1]["LineStrips3D:strips"]
+    assert last[0][-1] == ends[-1], last[0][-3:]  # the trail as far as the gantry went
+
+
 def test_a_viewer_opened_late_finds_the_levels_racks_and_tip_drawn_again_within_a_keyframe(tmp_path):
     """The server keeps a late viewer only the last minute or so: what changes seldom is drawn again as it is."""
     from rainbot.services.bench.simconfig import example_deck

@@ -82,8 +82,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             from .approval import Approval
 
             plan.gate = Approval(lab.config, plan.optimiser())
-            plan.gate.start()
         try:
+            if plan.gate is not None:
+                plan.gate.start()
             print(HEADER, flush=True)
             state = run_plan(lab.config, lab, plan, log_path, bool(args.resume), subscribers=(Terminal(),))
         finally:

@@ -296,8 +296,8 @@ class FleetCampaign:
         engine = Engine(lab.config, lab, CellPlan(self, cell, lab),
                         self.out / "cells" / f"{cell}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.jsonl",
                         wait_on_failure=False)
+        self._engines[cell] = engine  # first: an interrupt while it starts leaves it among those stopped
         engine.start()
-        self._engines[cell] = engine
 
         def on_alive(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.DELETE:
