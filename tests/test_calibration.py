@@ -14,6 +14,8 @@ from rainbot.services.pipette.config import PipetteConfig
 from rainbot.services.pipette.gravimetric import water_density
 from rainbot.shared.config import load_config
 
+from .conftest import wait_for
+
 READINGS = {200.0: [199.1, 199.6, 200.3, 198.9], 500.0: [497.2, 498.8, 498.1], 1000.0: [995.0, 997.5]}
 
 
@@ -84,7 +86,8 @@ def test_bad_readings_files_name_the_line_and_field_and_change_nothing(tmp_path,
 
 
 def test_bad_arguments_are_refused(tmp_path):
-    assert "give READINGS.csv or --simulate" in _calibrate().stderr
+    assert "give READINGS.csv, --bench or --simulate" in _calibrate().stderr
+    assert "--bench needs --config" in _calibrate("--bench").stderr
     assert "outside 0-40 C" in _calibrate(str(tmp_path / "x.csv"), "--temperature", "80").stderr
     assert "cannot read the readings file" in _calibrate(str(tmp_path / "missing.csv")).stderr
 
@@ -109,3 +112,30 @@ def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_pat
         assert float(stats[v]["cv_pct"]) < 2.5
     cal = {p.nominal_ul: p.factor for p in PipetteConfig.of(load_config(bench)).calibration}
     assert cal[1000.0] == pytest.approx(1 / 0.95, abs=0.03)
+
+
+@pytest.mark.slow
+def test_on_a_running_bench_the_dispenses_are_weighed_by_its_balance_service(procs, router, lab):
+    from .test_pipette_bench import start_bench
+
+    path, _ = router
+    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    out = _calibrate("--bench", "--volumes", "500", "--replicates", "2", "--config", str(path))
+    assert out.returncode == 2 and "weighs on the balance service" in out.stderr, out.stdout + out.stderr
+    procs.rainbot("balance", "--config", str(path), name="balance")
+    wait_for(lambda: "balance" in lab.alive(), 20, "the balance")
+    assert lab.state("balance").data["serial_number"]  # it named itself (I4) when it opened
+    def on_pan() -> float:  # uL in the balance's vessel, as the simulated world has it
+        return sum(sum(c.values()) for ref, c in lab.call("bench", "truth")["volumes"].items()
+                   if ref.split(":")[0] == "balance")
+
+    before = on_pan()
+    out = _calibrate("--bench", "--volumes", "500", "--replicates", "2", "--config", str(path))
+    assert out.returncode == 0, out.stdout + out.stderr
+    readings = next(path.parent.glob("gravimetric-*.csv"))
+    rows = list(csv.DictReader(readings.read_text().splitlines()))
+    delivered = on_pan() - before
+    assert [float(r["volume_ul"]) for r in rows] == [500.0, 500.0]
+    # what the balance weighed is what the simulated world holds: water at 0.998 mg/uL, to its 0.01 mg
+    assert sum(float(r["mass_mg"]) for r in rows) == pytest.approx(delivered * 0.9982, abs=0.05)
+    assert "density" in out.stdout and "500" in out.stdout

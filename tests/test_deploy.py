@@ -94,7 +94,7 @@ def test_each_secured_unit_sees_its_own_roles_file_alone_and_it_is_enough(tmp_pa
     for f in sec.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == (0o644 if f.suffix == ".crt" else 0o600), f.name
     units = sorted(UNITS.glob("rainbot-*@.service"))
-    assert len(units) == len(list((UNITS / "secured").iterdir())) == 7  # a drop-in for every unit
+    assert len(units) == len(list((UNITS / "secured").iterdir())) == 8  # a drop-in for every unit
     secrets_of = {}
     for unit in units:
         role = unit.name.split("@")[0].removeprefix("rainbot-")

@@ -37,6 +37,8 @@ class SimConfig(Section):
     drop_accel: float = Field(5000.0, gt=0)
     drop_ul: float = Field(2.0, ge=0, le=50)
     power_on_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the carriage is when the bench starts
+    # The labware on the simulated balance's pan ([balance] port is where the balance answers).
+    balance_vessel: str = "balance"
     # A webcam over the deck ([camera] holds its lens and markers): served as MJPEG on this loopback port.
     camera_port: int | None = Field(None, ge=0, le=65535)
     camera_at: tuple[float, float, float] = (215.0, 215.0, 900.0)  # its pinhole, printer coordinates (mm)

@@ -12,6 +12,7 @@ from ...shared.config import BenchConfig
 from ...shared.deck import DeckState
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
+from ..balance.config import BalanceConfig
 from ..gantry.config import GantryConfig, bench_deck
 from ..pipette.config import PipetteConfig
 from .config import SimConfig
@@ -23,11 +24,6 @@ from .relay_sim import LcusSim
 from .world import World
 
 SIM_WATER_MG_UL = 0.99820  # the simulated liquids weigh as water at 20 C
-BALANCE_READABILITY_MG = 0.01
-
-
-class Weigh(m.Args):
-    vessel: str = Field(description="the labware on the balance")
 
 
 class Inject(m.Args):
@@ -98,6 +94,13 @@ class BenchService(Service):
         self.devices.append(self.relay)
         self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
+        balance = BalanceConfig.of(self.config)
+        if balance.port and "://" not in balance.port:  # a simulated MT-SICS balance under one vessel
+            from .sics_sim import SicsBalanceSim
+
+            self.balance = SicsBalanceSim(balance.port, lambda: self._liquid_mg(sc.balance_vessel))
+            self.devices.append(self.balance)
+            self.ports["balance"] = balance.port
         if sc.camera_port is not None:
             from ..camera.config import CameraConfig
             from .camera_sim import CameraSim
@@ -154,15 +157,12 @@ class BenchService(Service):
                 "printer_late_pieces": th.late_pieces,
                 "relay_frames_lost": self.relay.dropped, "relays_undriven": getattr(self.relay, "undriven", [])}
 
-    @command("weigh", Weigh, motion=False)
-    def weigh(self, args: Weigh, ctx: Context) -> dict[str, Any]:
-        """A simulated analytical balance under one vessel: the true liquid mass, to 0.01 mg."""
-        if args.vessel not in self.deck.wells:
-            raise BadInput(f"args.vessel: unknown labware {args.vessel!r}", field="args.vessel")
+    def _liquid_mg(self, vessel: str) -> float:
+        """The true mass of the liquid in one vessel (nothing: no such labware on this deck)."""
+        if vessel not in self.deck.wells:
+            return 0.0
         with self.world.lock:
-            ul = sum(w.volume_ul for w in self.deck.wells[args.vessel].values())
-        mg = round(ul * SIM_WATER_MG_UL / BALANCE_READABILITY_MG) * BALANCE_READABILITY_MG
-        return {"mass_mg": round(mg, 2)}
+            return sum(w.volume_ul for w in self.deck.wells[vessel].values()) * SIM_WATER_MG_UL
 
     @command("inject", Inject, motion=False)
     def inject(self, args: Inject, ctx: Context) -> dict[str, Any]:

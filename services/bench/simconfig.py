@@ -6,6 +6,7 @@ from importlib import resources
 from pathlib import Path
 
 from ...shared.config import BenchConfig
+from ..balance.config import BalanceConfig
 from ..sensor.config import SensorConfig
 from .config import SIM_LENS, SimConfig
 
@@ -42,6 +43,7 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 2
                     {"driver": "lcus", "port": f"udp://127.0.0.1:{relay_port}"}),
         "sensor": {"gy33_port": str(run / "gy33"), "as7341_port": str(run / "as7341"),
                    "references": str(run / "sensor-refs.json")},
+        "balance": {"port": str(run / "balance")},  # under the deck's "balance" vessel (add "balance" to services)
         # Simulated seconds per wall second, one time for every process of this bench (shared/clock.py).
         "clock": {"scale": speed, "shared": str(run / "clock")},
         "bench": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
@@ -67,9 +69,10 @@ def sim_camera(port: int) -> dict:
 
 def sim_ports(cfg: BenchConfig) -> list[str]:
     """The pty paths the bench creates, so a supervisor can wait for them."""
-    run, sensors = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg)
-    names = ["klipper"] + [n for n, port in (("as7341", sensors.as7341_port), ("gy33", sensors.gy33_port)) if port]
-    return [str(run / n) for n in names]
+    run, sensors, balance = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg), BalanceConfig.of(cfg)
+    ports = [str(run / "klipper")] + [str(run / n) for n, port in (("as7341", sensors.as7341_port),
+                                                                   ("gy33", sensors.gy33_port)) if port]
+    return ports + ([balance.port] if balance.port and "://" not in balance.port else [])
 
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,

@@ -1,14 +1,15 @@
-"""`rainbot-svc calibrate gravimetric`: statistics from a readings file, or the whole procedure on a simulated bench."""
+"""`rainbot-svc calibrate gravimetric`: statistics from a readings file, or the whole procedure (dispenses
+weighed on the balance service) on the bench a config names or on a simulated one."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import tempfile
+import time
 from pathlib import Path
 
-from ...shared.errors import BadInput
-from ..bench.config import SimConfig
+from ...shared.errors import BadInput, DeviceError
 from . import gravimetric as g
 from .config import PipetteConfig
 
@@ -20,8 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     kinds = cal.add_subparsers(dest="kind", metavar="KIND", required=True)
     p = kinds.add_parser("gravimetric", help="accuracy and precision from weighed dispenses; fits the time correction",
                          description="Give READINGS.csv (header volume_ul,mass_mg, one row per weighed dispense), "
-                         "or --simulate to run the procedure on a simulated bench and weigh on its balance.")
+                         "or --bench to run the procedure on the bench --config names (its balance service "
+                         "weighs), or --simulate to run it on a simulated bench and its simulated balance.")
     p.add_argument("readings", nargs="?", help="CSV with the header volume_ul,mass_mg")
+    p.add_argument("--bench", action="store_true", help="dispense into the vessel on this bench's balance "
+                   "(--config; its gantry, pipette and balance services running)")
     p.add_argument("--simulate", action="store_true", help="dispense onto the simulated bench's balance vessel")
     dens = p.add_mutually_exclusive_group()
     dens.add_argument("--density", type=float, help=f"mg/uL (default {g.DEFAULT_DENSITY}, or from --temperature)")
@@ -30,8 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--write-config", action="store_true",
                    help="write the fitted correction into the bench config given by --config")
-    p.add_argument("--volumes", default="200,500,1000", help="with --simulate: nominal volumes in uL")
-    p.add_argument("--replicates", type=int, default=10, help="with --simulate: dispenses per volume")
+    p.add_argument("--volumes", default="200,500,1000", help="with --bench/--simulate: nominal volumes in uL")
+    p.add_argument("--replicates", type=int, default=10, help="with --bench/--simulate: dispenses per volume")
+    p.add_argument("--source", default="water", help="with --bench: the labware the water is taken from")
+    p.add_argument("--vessel", default="balance", help="with --bench: the labware on the balance's pan")
     p.add_argument("--speed", type=float, default=10.0, help="with --simulate: the bench runs this fast (x real time)")
     p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
     p.add_argument("--keep", metavar="DIR", help="with --simulate: keep the simulated bench's files (readings.csv, "
@@ -44,8 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_gravimetric(args: argparse.Namespace) -> int:
     from ...shared.config import load_config
 
-    if args.simulate == bool(args.readings):
-        raise BadInput("give READINGS.csv or --simulate (one of them)", field="readings")
+    if (args.simulate, args.bench, bool(args.readings)).count(True) != 1:
+        raise BadInput("give READINGS.csv, --bench or --simulate (one of them)", field="readings")
+    if args.bench and not args.config:
+        raise BadInput("--bench needs --config BENCH.toml (the bench to weigh on)", field="config")
     if args.write_config and not args.config:
         raise BadInput("--write-config needs --config BENCH.toml (the file to update)", field="config")
     cfg = load_config(args.config) if args.config else None
@@ -55,11 +63,20 @@ def cmd_gravimetric(args: argparse.Namespace) -> int:
         density = g.water_density(args.temperature if args.temperature is not None else 20.0)
     else:
         density = g.DEFAULT_DENSITY
-    if args.simulate:
+    if args.simulate or args.bench:
         volumes = _volumes(args.volumes)
         if args.replicates < 2:
             raise BadInput(f"--replicates: at least 2 are needed for a sample SD, got {args.replicates}",
                            field="replicates")
+    if args.bench:
+        from ...lab import Lab
+
+        with Lab.connect(cfg) as lab:
+            readings = weigh_dispenses(lab, volumes, args.replicates, args.source, args.vessel)
+        path = cfg.path(f"gravimetric-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.csv")
+        g.write_readings(readings, path)
+        print(f"{len(readings)} dispenses weighed: readings in {path}")
+    elif args.simulate:
         with contextlib.ExitStack() as stack:
             if args.keep:
                 out_dir = Path(args.keep)
@@ -101,14 +118,18 @@ def _volumes(text: str) -> list[float]:
 
 def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "water",
                     vessel: str = "balance") -> list[tuple[float, float]]:
-    """The procedure: tare, dispense `source` into the weighing vessel, read the increase, per replicate."""
+    """The procedure: dispense `source` into the vessel on the balance (the balance service: a bench's
+    own balance, real or simulated) and read the increase, per replicate."""
+    if "balance" not in lab.alive():
+        raise DeviceError("gravimetric calibration weighs on the balance service: add 'balance' to services and "
+                          "set [balance] port in the bench config, and start it")
     readings = []
     lab.gantry.home()
     for v in volumes:
         for _ in range(replicates):
-            before = lab.call("bench", "weigh", vessel=vessel)["mass_mg"]
+            before = lab.call("balance", "weigh")["mass_mg"]
             lab.transfer(source, vessel, v)
-            after = lab.call("bench", "weigh", vessel=vessel)["mass_mg"]
+            after = lab.call("balance", "weigh")["mass_mg"]
             readings.append((v, round(after - before, 2)))
     return readings
 
@@ -117,11 +138,12 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float,
              speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
     """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
     from ...shared.ports import free_port
+    from ..bench.config import SimConfig
     from ..bench.harness import simulated_bench
     from ..bench.simconfig import sim_config
 
     cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
-                     services=["gantry", "pipette"])
+                     services=["gantry", "pipette", "balance"])
     SimConfig.of(cfg).plunger_speed_error = speed_error
     if calibration:
         PipetteConfig.of(cfg).calibration = list(calibration)
