@@ -20,6 +20,7 @@ def start_actuators(procs, path, names):
     return out
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, bare_router, lab):
     path, _ = bare_router
     names = ["act1", "act2", "act3"]
@@ -64,6 +65,7 @@ def test_estop_reaches_three_busy_actuators_latches_and_reset_clears(procs, bare
         lab.call("act1", "set", level=4)
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_estop_exit_code_reflects_a_missing_ack(procs, bare_router, lab):
     path, cfg = bare_router
     # A frozen process's link is dropped after the lease (deadman_s): make it outlast a slow CLI start,
@@ -83,6 +85,7 @@ def test_estop_exit_code_reflects_a_missing_ack(procs, bare_router, lab):
         p["act2"].send_signal(signal.SIGCONT)
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_sigkill_removes_service_from_status_within_2s(procs, bare_router, lab):
     path, _ = bare_router
     p = start_actuators(procs, path, ["act1"])

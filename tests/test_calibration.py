@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -19,9 +22,24 @@ from .conftest import wait_for
 READINGS = {200.0: [199.1, 199.6, 200.3, 198.9], 500.0: [497.2, 498.8, 498.1], 1000.0: [995.0, 997.5]}
 
 
-def _calibrate(*args: str, cwd=None, env=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rainbot", "calibrate", "gravimetric", *args], capture_output=True,
-                          text=True, timeout=300, stdin=subprocess.DEVNULL, cwd=cwd, env=env)
+def _calibrate(*args: str, env=None) -> subprocess.CompletedProcess:
+    """The command as a user runs it: its own process when it brings up a bench (or is given an environment),
+    else rainbot-svc's main in this one (the same parsing, errors and exit codes, without a start-up each)."""
+    argv = ["calibrate", "gravimetric", *args]
+    if env is not None or "--simulate" in args or ("--bench" in args and "--config" in args):
+        return subprocess.run([sys.executable, "-m", "rainbot", *argv], capture_output=True, text=True,
+                              timeout=300, stdin=subprocess.DEVNULL, env=env)
+    from rainbot.cli import main
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGHUP)}  # main sets its own
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(argv)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def _write(path, rows, header="volume_ul,mass_mg"):

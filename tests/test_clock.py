@@ -57,6 +57,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # two processes racing for seconds: the full suite's, not the editing tier's
 def test_a_reader_never_sees_the_segment_count_fall_while_another_process_writes(tmp_path):
     """struct.pack_into zero-fills before it writes: a count written with it was read as 0 by another process
     (a relay frame then mapped 527 s into the past). Every write is one copy of packed bytes now."""

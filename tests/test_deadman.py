@@ -64,6 +64,7 @@ def _position(lab) -> list[float]:
     return bench_truth(lab)["position"]
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_a_killed_driver_halts_and_latches_every_actuator_and_nothing_moves_after(procs, bench):
     path, lab, _ = bench
     driver = _driver(procs, path, "move")

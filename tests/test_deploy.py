@@ -73,6 +73,7 @@ def unit_view(unit: Path, secure_dir: Path, credentials: Path) -> dict[str, str]
     return env
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 @needs_tool("openssl", "openssl")
 def test_each_secured_unit_sees_its_own_roles_file_alone_and_it_is_enough(tmp_path):
     """Every role's secrets are in its one file (0600, root's), which systemd copies into that unit's private

@@ -277,6 +277,7 @@ def test_gantry_service_refuses_bad_moves_without_sending_bytes(procs, router, l
     wait_for(lambda: any(g.startswith("G1") for g in gcode[sent:]), 2, "a valid move seen on the bus")  # control
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 @pytest.mark.parametrize("link", ["klipper", "moonraker"])
 def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
     """The stock printer.cfg (Z homes down with its probe, no override, no rainbot.cfg): the gantry says why

@@ -22,6 +22,7 @@ def _cli(path, *args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=60, stdin=subprocess.DEVNULL)
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_estop_and_status_name_a_declared_actuator_that_is_not_running(procs, router, lab):
     path, _ = router  # the bench config declares gantry, pipette and sensor
     start_bench(procs, path, lab, services=("pipette",))
@@ -38,6 +39,7 @@ def test_estop_and_status_name_a_declared_actuator_that_is_not_running(procs, ro
     assert "pipette    ESTOPPED (e-stop" in status.stdout
 
 
+@pytest.mark.slow  # several processes (or key generation): the full suite's, not the editing tier's
 def test_the_latch_survives_a_kill_and_an_unclean_end_starts_latched(procs, router, lab):
     path, _ = router
     procs.rainbot("bench", "--config", str(path), name="bench")
