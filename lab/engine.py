@@ -36,7 +36,7 @@ from ..shared.config import BenchConfig
 from ..shared.deadman import LeaseHolder
 from ..shared.errors import BadInput, EStopped, RainbotError, Refused
 from ..shared.identity import received
-from ..shared.jsonlog import JsonLog, file_part
+from ..shared.jsonlog import JsonLog, file_part, file_stamp
 from ..shared.service import Context, NoArgs, Service, command
 from .transfer import clear_cone
 
@@ -116,7 +116,7 @@ class Engine(Service):
         self._held = threading.Lock()  # a deck change and a resume: one, then the other
         self._t0 = time.monotonic()
         # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
-        self.run_id = f"{file_part(plan.name, 40)}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+        self.run_id = f"{file_part(plan.name, 40)}-{file_stamp()}"
         plan.bind(self)
 
     # ----------------------------------------------------------------- documents

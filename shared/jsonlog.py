@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,11 @@ class JsonLog:
 def file_part(text: str, limit: int = 64) -> str:
     """Text as part of a file's name: letters, digits, '-' and '_' kept, anything else '-' (no path escapes)."""
     return "".join(c if c.isalnum() or c in "-_" else "-" for c in text)[:limit].strip("-") or "run"
+
+
+def file_stamp() -> str:
+    """Now, UTC, as part of a file's name (sorts as it happened): 20261222T174900Z."""
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
 
 
 def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:

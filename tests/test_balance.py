@@ -98,6 +98,29 @@ def test_each_answer_to_a_weighing_is_a_weight_or_an_error_naming_what_came(tmp_
         dev.pty.close()
 
 
+@pytest.mark.parametrize("answer,outcome", [
+    (b"Z A\r\n", None),  # zeroed, as the manuals list it
+    (b"Z I\r\n", "cannot zero: it cannot do it now"),
+    (b"Z +\r\n", "cannot zero: it is overloaded"),
+    (b"Z -\r\n", "cannot zero: it is underloaded"),
+    (b"EL\r\n", "cannot carry it out"),
+    (b"S S 0.0 g\r\n", "'Z' answered 'S S 0.0 g', not Z A"),  # an answer to something else
+])
+def test_each_answer_to_zeroing_is_done_or_an_error_naming_what_came(tmp_path, answer, outcome):
+    dev = Scripted(tmp_path / "bal", [b'I4 A "0123456789"\r\n', answer])
+    bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3, stable_s=0.2)
+    try:
+        bal.open()
+        if outcome is None:
+            bal.zero()
+        else:
+            with pytest.raises(DeviceError, match=re.escape(outcome)):
+                bal.zero()
+    finally:
+        bal.close()
+        dev.pty.close()
+
+
 def test_a_device_that_does_not_answer_I4_as_a_balance_is_refused_at_open(tmp_path):
     dev = Scripted(tmp_path / "bal", [b"ok\r\n"])
     bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3)

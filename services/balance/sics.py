@@ -9,6 +9,7 @@ the balance's own time-out), `S +` (overload), `S -` (underload); `Z` (zero) as 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -63,7 +64,7 @@ class SicsBalance:
             mass = float(value)
         except ValueError:
             raise DeviceError(f"balance on {self.port}: weight {value!r} is not a number") from None
-        if mass != mass or mass in (float("inf"), float("-inf")):
+        if not math.isfinite(mass):
             raise DeviceError(f"balance on {self.port}: weight {value!r} is not a number")
         return mass * TO_MG[unit]
 

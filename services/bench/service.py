@@ -12,7 +12,6 @@ from ...shared.config import BenchConfig
 from ...shared.deck import DeckState
 from ...shared.errors import BadInput
 from ...shared.service import Context, NoArgs, Service, command
-from ..balance.config import BalanceConfig
 from ..gantry.config import GantryConfig, bench_deck
 from ..pipette.config import PipetteConfig
 from .config import SimConfig
@@ -21,6 +20,7 @@ from .klipper_pty import KlipperPty
 from .klipper_sim import KlipperSim
 from .printer_cfg import write_bench_printer
 from .relay_sim import LcusSim
+from .simconfig import sim_balance_port
 from .world import World
 
 SIM_WATER_MG_UL = 0.99820  # the simulated liquids weigh as water at 20 C
@@ -94,13 +94,13 @@ class BenchService(Service):
         self.devices.append(self.relay)
         self.ports["relay"] = self.relay.endpoint
         self._open_sensors()
-        balance = BalanceConfig.of(self.config)
-        if balance.port and "://" not in balance.port:  # a simulated MT-SICS balance under one vessel
+        balance = sim_balance_port(self.config)
+        if balance:  # a simulated MT-SICS balance under one vessel
             from .sics_sim import SicsBalanceSim
 
-            self.balance = SicsBalanceSim(balance.port, lambda: self._liquid_mg(sc.balance_vessel))
+            self.balance = SicsBalanceSim(balance, lambda: self._liquid_mg(sc.balance_vessel))
             self.devices.append(self.balance)
-            self.ports["balance"] = balance.port
+            self.ports["balance"] = balance
         if sc.camera_port is not None:
             from ..camera.config import CameraConfig
             from .camera_sim import CameraSim

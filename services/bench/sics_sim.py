@@ -35,9 +35,6 @@ class SicsBalanceSim:
                 line, self._buf = self._buf.split(b"\r\n", 1)
                 self.pty.write(self._answer(line) + b"\r\n")
 
-    def _net(self) -> float:
-        return round((self.mass_mg() - self.zero_mg) / READABILITY_MG) * READABILITY_MG
-
     def _answer(self, raw: bytes) -> bytes:
         try:
             line = raw.decode("ascii").strip()
@@ -45,8 +42,9 @@ class SicsBalanceSim:
             return b"ET"
         self.received.append(line)
         if line in ("S", "SI"):
-            net = self._net()
-            if self.mass_mg() > CAPACITY_MG:
+            mass = self.mass_mg()
+            net = round((mass - self.zero_mg) / READABILITY_MG) * READABILITY_MG
+            if mass > CAPACITY_MG:
                 return b"S +"
             if net < -READABILITY_MG:
                 return b"S -"

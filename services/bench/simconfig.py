@@ -67,12 +67,18 @@ def sim_camera(port: int) -> dict:
             "deck_markers": [{"id": i, "x": x, "y": y, "z": z} for i, (x, y, z) in enumerate(SIM_MARKERS)]}
 
 
+def sim_balance_port(cfg: BenchConfig) -> str | None:
+    """Where the simulated bench serves its balance: [balance] port when it is a path (not a serial server's URL)."""
+    port = BalanceConfig.of(cfg).port
+    return port if port and "://" not in port else None
+
+
 def sim_ports(cfg: BenchConfig) -> list[str]:
     """The pty paths the bench creates, so a supervisor can wait for them."""
-    run, sensors, balance = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg), BalanceConfig.of(cfg)
+    run, sensors, balance = cfg.path(SimConfig.of(cfg).run_dir), SensorConfig.of(cfg), sim_balance_port(cfg)
     ports = [str(run / "klipper")] + [str(run / n) for n, port in (("as7341", sensors.as7341_port),
                                                                    ("gy33", sensors.gy33_port)) if port]
-    return ports + ([balance.port] if balance.port and "://" not in balance.port else [])
+    return ports + ([balance] if balance else [])
 
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,

@@ -6,10 +6,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import tempfile
-import time
 from pathlib import Path
 
 from ...shared.errors import BadInput, DeviceError
+from ...shared.jsonlog import file_stamp
 from . import gravimetric as g
 from .config import PipetteConfig
 
@@ -73,7 +73,7 @@ def cmd_gravimetric(args: argparse.Namespace) -> int:
 
         with Lab.connect(cfg) as lab:
             readings = weigh_dispenses(lab, volumes, args.replicates, args.source, args.vessel)
-        path = cfg.path(f"gravimetric-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.csv")
+        path = cfg.path(f"gravimetric-{file_stamp()}.csv")
         g.write_readings(readings, path)
         print(f"{len(readings)} dispenses weighed: readings in {path}")
     elif args.simulate:

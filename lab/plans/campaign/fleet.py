@@ -37,7 +37,7 @@ from ....optimiser.optimiser import Observation, Optimiser
 from ....optimiser.space import Space
 from ....shared import messages as m
 from ....shared.errors import BadInput, RainbotError
-from ....shared.jsonlog import JsonLog
+from ....shared.jsonlog import JsonLog, file_stamp
 from ...engine import Document, Engine, Unit
 from .campaign import CampaignSpec, Trial, stop_reason, trial_line, write_results
 from .preparation import Preparation
@@ -294,7 +294,7 @@ class FleetCampaign:
             self.cell_lost(cell, f"not running: {', '.join(missing)}")
             return
         engine = Engine(lab.config, lab, CellPlan(self, cell, lab),
-                        self.out / "cells" / f"{cell}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.jsonl",
+                        self.out / "cells" / f"{cell}-{file_stamp()}.jsonl",
                         wait_on_failure=False)
         self._engines[cell] = engine  # first: an interrupt while it starts leaves it among those stopped
         engine.start()
