@@ -4,7 +4,9 @@ answer the reference manual lists, and each a wrong or broken device might give,
 
 from __future__ import annotations
 
+import contextlib
 import re
+from collections.abc import Iterator
 
 import pytest
 from rainbot.services.balance.sics import SicsBalance
@@ -59,6 +61,21 @@ class Scripted:
                 self.pty.write(self.answers.pop(0))
 
 
+@contextlib.contextmanager
+def scripted(tmp_path, answers: list[bytes]) -> Iterator[SicsBalance]:
+    """The driver (not yet open) on a device answering `answers` in turn; both closed after."""
+    dev = Scripted(tmp_path / "bal", answers)
+    bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3, stable_s=0.2)
+    try:
+        yield bal
+    finally:
+        bal.close()
+        dev.pty.close()
+
+
+IDENTIFIED = b'I4 A "0123456789"\r\n'
+
+
 @pytest.mark.parametrize("answer,outcome", [
     (b"S S     100.00 g\r\n", 100_000.0),  # the reference manual's example: 100.00 g
     (b"S S   12.3456 mg\r\n", 12.3456),
@@ -80,9 +97,7 @@ class Scripted:
     (b"", CommandTimeout),  # nothing there answers
 ])
 def test_each_answer_to_a_weighing_is_a_weight_or_an_error_naming_what_came(tmp_path, answer, outcome):
-    dev = Scripted(tmp_path / "bal", [b'I4 A "0123456789"\r\n', answer])
-    bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3, stable_s=0.2)
-    try:
+    with scripted(tmp_path, [IDENTIFIED, answer]) as bal:
         bal.open()
         assert bal.serial_number == "0123456789"
         if isinstance(outcome, float):
@@ -93,9 +108,6 @@ def test_each_answer_to_a_weighing_is_a_weight_or_an_error_naming_what_came(tmp_
         else:
             with pytest.raises(DeviceError, match=re.escape(outcome)):
                 bal.weigh_mg()
-    finally:
-        bal.close()
-        dev.pty.close()
 
 
 @pytest.mark.parametrize("answer,outcome", [
@@ -107,26 +119,15 @@ def test_each_answer_to_a_weighing_is_a_weight_or_an_error_naming_what_came(tmp_
     (b"S S 0.0 g\r\n", "'Z' answered 'S S 0.0 g', not Z A"),  # an answer to something else
 ])
 def test_each_answer_to_zeroing_is_done_or_an_error_naming_what_came(tmp_path, answer, outcome):
-    dev = Scripted(tmp_path / "bal", [b'I4 A "0123456789"\r\n', answer])
-    bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3, stable_s=0.2)
-    try:
+    with scripted(tmp_path, [IDENTIFIED, answer]) as bal:
         bal.open()
         if outcome is None:
             bal.zero()
         else:
             with pytest.raises(DeviceError, match=re.escape(outcome)):
                 bal.zero()
-    finally:
-        bal.close()
-        dev.pty.close()
 
 
 def test_a_device_that_does_not_answer_I4_as_a_balance_is_refused_at_open(tmp_path):
-    dev = Scripted(tmp_path / "bal", [b"ok\r\n"])
-    bal = SicsBalance(str(tmp_path / "bal"), timeout_s=0.3)
-    try:
-        with pytest.raises(DeviceError, match="'I4' answered 'ok'"):
-            bal.open()
-    finally:
-        bal.close()
-        dev.pty.close()
+    with scripted(tmp_path, [b"ok\r\n"]) as bal, pytest.raises(DeviceError, match="'I4' answered 'ok'"):
+        bal.open()
