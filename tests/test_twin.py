@@ -291,7 +291,8 @@ def _blueprint_rows(path: Path) -> dict[str, list[dict]]:
 
 
 @pytest.mark.parametrize("live,camera", [(True, False), (False, True)])
-def test_the_live_view_follows_the_newest_data_and_shows_a_camera_only_where_there_is_one(tmp_path, live, camera):
+def test_the_live_view_follows_the_newest_data_draws_one_plot_at_a_time_and_a_camera_where_one_is(
+        tmp_path, live, camera):
     from rainbot.services.twin.scene import blueprint
 
     blueprint(live=live, camera=camera).save("rainbot", tmp_path / "layout.rbl")  # what the viewer is sent
@@ -301,6 +302,23 @@ def test_the_live_view_follows_the_newest_data_and_shows_a_camera_only_where_the
     kinds = [r["ViewBlueprint:class_identifier"][0] for k, rs in rows.items() if k.startswith("/view/")
              for r in rs if r.get("ViewBlueprint:class_identifier")]
     assert ("2D" in kinds) == camera and "3D" in kinds, kinds  # the views' class names
+    # what a browser without a GPU draws each frame: live, the time panel folded to its row of controls
+    # (Rerun's PanelState 2: collapsed; a replay's opens for scrubbing) ...
+    folded = [r["TimePanelBlueprint:state"] for r in rows["/time_panel"] if r.get("TimePanelBlueprint:state")]
+    assert folded == ([[2]] if live else []), folded
+    # ... one plot at a time: every time series and bar chart is in one tabs container (ContainerKind 1)
+    tabs = [r for k, rs in rows.items() if k.startswith("/container/") for r in rs
+            if r.get("ContainerBlueprint:container_kind") == [1]]
+    assert len(tabs) == 1, tabs
+    inside = set(tabs[0]["ContainerBlueprint:contents"])
+    inside |= {c for k, rs in rows.items() if k.lstrip("/") in inside for r in rs
+               for c in r.get("ContainerBlueprint:contents") or []}  # a tab that is a container (the spectra)
+    plots = {k.lstrip("/") for k, rs in rows.items() if k.startswith("/view/") for r in rs
+             if r.get("ViewBlueprint:class_identifier", [""])[0] in ("TimeSeries", "BarChart")}
+    assert len(plots) >= 6 and plots <= inside, (plots - inside)
+    # ... and the 3D scene without its ground grid
+    grid = [r["LineGrid3D:visible"] for k, rs in rows.items() if k.endswith("/LineGrid3D") for r in rs]
+    assert grid == [[False]], grid
 
 
 def test_the_phone_layout_is_the_scene_large_with_the_plots_a_tab_away(tmp_path):

@@ -1,9 +1,9 @@
 """The served twin in the distribution's headless Chromium (software WebGL, as on a laptop without a GPU):
 while the simulated gantry moves (four short moves a second), the viewer reaches the live edge and stays on it,
 on a small laptop's screen with the desktop layout and on a phone's with the phone layout and a phone's user
-agent; and nothing the page fetches leaves the host. The laptop is 1024x640: software WebGL rasterises about
-two frames a second at 1280x800 and the viewer takes data in for at most 10 ms a frame, so at 1280x800 a
-machine with a core taken by something else stays 1-2 s behind (benchmarks/twin.py measures the larger sizes).
+agent; and nothing the page fetches leaves the host. The laptop is 1280x800: software WebGL rasterises two
+or three frames a second there and the viewer takes data in once a frame, so what the layout draws each frame
+decides whether it keeps up (benchmarks/twin.py measures the larger sizes).
 What the viewer shows is read from the viewer itself (tests/support/viewer.py).
 The goals' figures (p99 of a motion's appearance, time to live, the tab's memory over hours) are measured by
 benchmarks/twin.py --browser, not here."""
@@ -51,7 +51,7 @@ def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(pro
     stop = threading.Event()
     mover = _moving(lab, stop)
     try:
-        for size, url, layout in (((1024, 640), urls["url"], "desktop"), ((390, 844), urls["phone_url"], "phone")):
+        for size, url, layout in (((1280, 800), urls["url"], "desktop"), ((390, 844), urls["phone_url"], "phone")):
             drv = chromium(*size, webgl=True)
             try:
                 open_viewer(drv, url, TIMELINE)

@@ -54,30 +54,33 @@ def stream_plots(root: str = "") -> list[rrb.View]:
             rrb.TimeSeriesView(origin=f"{root}plots/ceid", name="campaign: distance and best")]
 
 
+def bench_view(root: str = "") -> rrb.Spatial3DView:
+    """The bench in 3D on a plain background without the ground grid: software WebGL fills every pixel of a
+    gradient and a grid each frame, and its frame rate bounds how fast the viewer takes data in."""
+    return rrb.Spatial3DView(origin=f"{root}bench", name="bench", line_grid=False,
+                             background=rrb.Background(kind="SolidColor", color=(32, 34, 40)))
+
+
 def bench_layout(root: str = "", name: str | None = None, camera: bool = True) -> rrb.Container:
-    """One bench: in 3D, the plots beside it, the event log below (`root`: a fleet's `<cell>/`); the camera's
-    panels only on a bench with a camera."""
-    scene: rrb.View | rrb.Container = rrb.Spatial3DView(origin=f"{root}bench", name="bench")
+    """One bench: in 3D, the plots beside it in tabs (one shown at a time: software WebGL draws a frame or two a
+    second at a laptop's size, and every view drawn slows what the viewer takes in), the event log under them
+    (`root`: a fleet's `<cell>/`); the camera's panels only on a bench with a camera."""
+    scene = bench_view(root)
+    plots: list[rrb.View | rrb.Container] = [
+        *stream_plots(root),
+        rrb.Vertical(rrb.BarChartView(origin=f"{root}spectra/target", name="target spectrum"),
+                     rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum"), name="spectra"),
+        plot(f"{root}plots/relays", "relays"),
+    ]
     if camera:
-        scene = rrb.Vertical(
-            scene,
-            rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
-                           plot(f"{root}plots/camera", "camera: commanded vs measured (mm)")),
-            row_shares=[3, 1],
-        )
-    return rrb.Vertical(
-        rrb.Horizontal(
-            scene,
-            rrb.Vertical(
-                *stream_plots(root),
-                rrb.Horizontal(rrb.BarChartView(origin=f"{root}spectra/target", name="target spectrum"),
-                               rrb.BarChartView(origin=f"{root}spectra/latest", name="latest spectrum")),
-                plot(f"{root}plots/relays", "relays"),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TextLogView(origin=f"{root}events", name="events"),
-        row_shares=[4, 1],
+        plots.insert(0, rrb.Vertical(rrb.Spatial2DView(origin=f"{root}camera", name="camera"),
+                                     plot(f"{root}plots/camera", "camera: commanded vs measured (mm)"),
+                                     name="camera"))
+    return rrb.Horizontal(
+        scene,
+        rrb.Vertical(rrb.Tabs(*plots, active_tab=0), rrb.TextLogView(origin=f"{root}events", name="events"),
+                     row_shares=[3, 2]),
+        column_shares=[3, 2],
         name=name,
     )
 
@@ -91,7 +94,7 @@ def phone_layout(root: str = "", name: str | None = None, camera: bool = True) -
         name="plots",
     )
     tabs: list[rrb.View | rrb.Container] = [
-        rrb.Vertical(rrb.Spatial3DView(origin=f"{root}bench", name="bench"),
+        rrb.Vertical(bench_view(root),
                      rrb.TextLogView(origin=f"{root}events", name="events"), row_shares=[3, 1], name="bench"),
         plots,
     ]
@@ -108,9 +111,11 @@ def blueprint(cells: list[str] | None = None, live: bool = False, camera: bool =
     status, the fleet's stops and faults) and a tab per cell; `phone`: each bench as phone_layout. Live, the
     time cursor follows the newest data (scrubbing back is the person's; the time panel's follow button
     returns); a recording opens paused."""
-    # a phone's time panel is its one row of controls (the follow button among them): the scene keeps the height
+    # Live, and on a phone, the time panel is its one row of controls (the follow button and the time slider
+    # among them; expanding it is one click): the scene keeps the height, and software WebGL is not asked to
+    # draw every stream's events each frame. A replay opens with it expanded, for scrubbing.
     panel = rrb.TimePanel(timeline=TIMELINE, play_state="following" if live else "paused",
-                          state="collapsed" if phone else None)
+                          state="collapsed" if phone or live else None)
     layout = phone_layout if phone else bench_layout
     if cells is None:
         return rrb.Blueprint(layout(camera=camera), panel, collapse_panels=True)
