@@ -2,16 +2,18 @@
 
 The bus tools use it to know which services a bench config declares are actuators (their silence at
 an e-stop is a failure, with what it means for the hardware), where each service's class is, how
-to halt its hardware directly when the service itself is dead (the guardian's path), and which
-frontend the lab client offers for it (`lab.gantry`). No central list names the services: a package
-under services/ that declares SERVICE is one, and its cli.py registers its commands. Importing a
-package's `__init__` is cheap: the service and its drivers load only when run.
+to halt its hardware directly when the service itself is dead (the guardian's path), which
+frontend the lab client offers for it (`lab.gantry`), and how the twin draws what it publishes. No
+central list names the services: a package under services/ that declares SERVICE is one, and its
+cli.py registers its commands. Importing a package's `__init__` is cheap: the service and its drivers
+load only when run.
 """
 
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,9 @@ class ServiceInfo:
     when_down: str = ""  # what it means for the hardware when this service does not answer an e-stop
     client: str | None = None  # "module:Class" of its frontend in the lab client, reached as lab.<name>
     config: str | None = None  # "module:Class": the model of its own [<name>] section of the bench config
+    # "module:function(scene, kind, data, t_s) -> bool": how the twin draws what it publishes (its state, its
+    # streams), True when it drew the sample's kind (services/twin/scene.py gives it the scene's primitives)
+    twin: str | None = None
     # On a secured bench (shared/roles.py) each service connects as its own role. A device holds the dead-man
     # leases and may send no command; the others (the console, the gate, the twin) watch every key and may
     # send what `sends` names, as (service, verb) pairs ("*": any). `watches`: other services' keys of this
@@ -58,6 +63,15 @@ def all_services() -> list[ServiceInfo]:
 def is_actuator(name: str) -> bool:
     info = service_info(name)
     return bool(info and info.actuator)
+
+
+def twin_drawer(name: str) -> Any:
+    """The function a package declares to draw its samples in the twin, or None."""
+    info = service_info(name)
+    if info is None or info.twin is None:
+        return None
+    module, _, fn = info.twin.partition(":")
+    return getattr(importlib.import_module(module), fn)
 
 
 def section_model(name: str) -> type | None:

@@ -89,3 +89,27 @@ def test_a_new_device_package_is_a_role_of_a_secured_bench_with_no_list_edited(t
         assert "watch-camera-in" in camera["rules"] and watch["key_exprs"] == ["rainbot/bench/gantry/state"]
     finally:
         roles.services.cache_clear()
+
+
+def test_a_new_device_package_is_drawn_by_the_twin_with_its_own_drawer(thermo_on_the_path, tmp_path):
+    """The twin draws a package's stream with the drawer the package declares (its twin.py); a kind that no
+    drawer knows is shown as unknown text, not dropped."""
+    from rainbot.services.twin.scene import Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+
+    from .test_twin import rrd_rows
+
+    rec = open_recording("bench", tmp_path / "t.rrd", None)
+    scene = Scene(rec, Limits(), None)
+    t0 = 10**18
+    for i in range(3):
+        assert scene.draw("rainbot/bench/thermo/temperature", t0 + i * 10**9, {"v": 1, "celsius": 20.0 + i})
+    assert not scene.draw("rainbot/bench/thermo/humidity", t0 + 4 * 10**9, {"v": 1, "percent": 40.0})
+    scene.flush()
+    rec.flush()
+    del rec
+    rows = rrd_rows(tmp_path / "t.rrd")
+    assert [r["Scalars:scalars"] for r in rows["/plots/thermo"] if r.get("Scalars:scalars")] == [[20.0], [21.0], [22.0]]
+    assert any("thermo/humidity" in t for r in rows["/events/unknown"] for t in r["TextLog:text"])
+

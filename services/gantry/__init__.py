@@ -8,5 +8,6 @@ SERVICE = ServiceInfo(
     halt="rainbot.services.gantry.halt:halt",
     when_down="gantry not running: the printer may still be moving; use the printer's own stop",
     client="rainbot.services.gantry.client:GantryClient",
+    twin="rainbot.services.gantry.twin:draw",
     config="rainbot.services.gantry.config:GantryConfig",
 )

@@ -8,5 +8,6 @@ SERVICE = ServiceInfo(
     halt="rainbot.services.pipette.halt:halt",
     when_down="pipette not running: relays may still be on; switch the relay board's power off",
     client="rainbot.services.pipette.client:PipetteClient",
+    twin="rainbot.services.pipette.twin:draw",
     config="rainbot.services.pipette.config:PipetteConfig",
 )

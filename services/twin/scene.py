@@ -23,11 +23,11 @@ from ...shared.clock import Clock
 from ...shared.deck import Deck, DeckSpec, LabwareSpec
 from ...shared.errors import RainbotError
 from ...shared.identity import FORGERIES
+from ...shared.registry import twin_drawer
 from .gather import Gathered
 
 TIMELINE = "bench_time"
 TRAIL = 400  # positions kept in the tip's trail
-READING_DRAW_S = 0.1  # sensors stream fast: each is drawn at most 10 times per second (the log keeps all)
 GANTRY_DRAW_S = 0.02  # the gantry's 25 Hz drawn in full; a faster stream at most 50 per second
 # The trail (its whole polyline each time) and the commanded point at most once a second between them: a
 # gantry making four short moves a second would otherwise send the viewer eight chunks a second for them.
@@ -181,7 +181,8 @@ class Scene:
         self.deck: Deck | None = None
         self.colors: dict[str, tuple[int, int, int]] = {}
         self.trail: deque[list[float]] = deque(maxlen=TRAIL)
-        self.last_reading: dict[str, float] = {}
+        self.last_drawn: dict[str, float] = {}  # each throttled stream's last drawing (every())
+        self.drawers: dict[str, Any] = {}  # each service's own drawer (its package's `twin`), by name
         self.last_gantry = -1e18
         self.rested_at: list[float] | None = None  # where the gantry last stood still
         self.relays: dict[str, bool] = {}
@@ -191,7 +192,7 @@ class Scene:
         self.wavelengths: list[float] = []
         self.unknown = 0  # samples of no shape the scene knows (kept in the log, drawn as text)
         self.leases: dict[str, bool] = {}  # each lease holder's last state drawn
-        self.series: dict[str, tuple[str, ...]] = {}  # plot entities and the names of their lines
+        self.line_names: dict[str, tuple[str, ...]] = {}  # plot entities and the names of their lines
         self.last_path = -1e18  # when the trail and the commanded point were last drawn
         self.drawn_to: list[float] | None = None  # the trail's last point drawn
         self.target: list[float] | None = None  # the commanded point (drawn once the path is next drawn)
@@ -333,7 +334,8 @@ class Scene:
             if lw.kind == "tiprack":
                 self._draw_tips(lw, self.used)
 
-    def _gantry(self, d: dict[str, Any], t_s: float) -> None:
+    def gantry_state(self, d: dict[str, Any], t_s: float) -> None:
+        """The carriage (and on a bed slinger the bed) where the gantry says it is, its plot, trail and target."""
         moving = bool(d.get("moving"))
         if t_s - self.last_gantry < GANTRY_DRAW_S and moving:
             return  # drawn often enough; the one that says it stopped always is
@@ -345,7 +347,7 @@ class Scene:
             else:  # the bed moves in Y under the carriage
                 self.rec.log("bench/carriage", rr.Transform3D(translation=[x, self.carriage_y, z]))
                 self.rec.log("bench/deck", rr.Transform3D(translation=[0.0, self.carriage_y - y, 0.0]))
-            self._series("plots/gantry", ("x", "y", "z"), (x, y, z))
+            self.plot_lines("plots/gantry", ("x", "y", "z"), (x, y, z))
             if not self.trail or self.trail[-1] != [x, y, z]:
                 self.trail.append([x, y, z])
         if d.get("target"):
@@ -377,24 +379,26 @@ class Scene:
         self.rec.log("bench/deck/commanded", rr.Points3D([self.target], radii=[2.5], colors=[(60, 140, 255)],
                                                          labels=["commanded"]))
 
-    def _series(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float],
+    def plot_lines(self, path: str, names: tuple[str, ...], values: tuple[float, ...] | list[float],
                 t_ns: int | None = None) -> None:
         """Several plot lines as one entity (one row a sample, not one per line), named once; gathered, at the
         sample's time unless `t_ns` says when."""
-        if self.series.get(path) != names:
-            self.series[path] = names
+        if self.line_names.get(path) != names:
+            self.line_names[path] = names
             self.rec.log(path, rr.SeriesLines(names=list(names)), static=True)
         self.gathered.scalar(path, self.t_ns if t_ns is None else t_ns, [float(v) for v in values])
 
-    def _plot(self, path: str, value: float) -> None:
+    def plot(self, path: str, value: float) -> None:
+        """One plot line's value at the sample's time (gathered)."""
         self.gathered.scalar(path, self.t_ns, [float(value)])
 
     def _relays_row(self, t_ns: int) -> None:
         """Every relay's on/off as one row of one entity, a line a channel."""
         names = tuple(sorted(self.relays))
-        self._series("plots/relays", names, [1.0 if self.relays[ch] else 0.0 for ch in names], t_ns)
+        self.plot_lines("plots/relays", names, [1.0 if self.relays[ch] else 0.0 for ch in names], t_ns)
 
-    def _pipette(self, d: dict[str, Any]) -> None:
+    def pipette_state(self, d: dict[str, Any]) -> None:
+        """The tip (on or off, what it holds) and the relays, as the pipette says."""
         tip = (bool(d["tip"]), float(d.get("tip_volume_ul") or 0.0), d.get("tip_liquid"))
         if tip != self.tip:
             self.tip = tip
@@ -418,7 +422,7 @@ class Scene:
         self.rec.log("bench/carriage/tip/liquid", rr.Cylinders3D(
             centers=[[0, 0, h / 2]], lengths=[max(h, 0.05)], radii=[2.6], colors=[color]))
 
-    def _actuation(self, d: dict[str, Any], t_ns: int) -> None:
+    def relay_pulse(self, d: dict[str, Any], t_ns: int) -> None:
         """A timed relay pulse (too short for the pipette's state to show it), drawn where it happened."""
         ch = str(d["channel"])
         start = t_ns - int(self.clock.wall(float(d["actual_s"])) * 1e9)
@@ -427,23 +431,21 @@ class Scene:
         self.relays[ch] = False
         self._relays_row(t_ns)
 
-    def _reading(self, d: dict[str, Any], t_s: float) -> None:
-        name = str(d["sensor"])
-        if t_s - self.last_reading.get(name, -1e18) < READING_DRAW_S:
-            return
-        self.last_reading[name] = t_s
-        channels = tuple(str(c) for c in d["channels"])
-        if len(channels) != len(d["counts"]):
-            raise ValueError("a reading's channels and counts differ in number")
-        self._series(f"plots/sensor/{name}", channels, d["counts"])
+    def every(self, name: str, t_s: float, period_s: float) -> bool:
+        """Whether stream `name` is due to be drawn again (its last drawing `period_s` old or more): a fast
+        stream drawn at most 1/period_s times a second (the bus log keeps every sample)."""
+        if t_s - self.last_drawn.get(name, -1e18) < period_s:
+            return False
+        self.last_drawn[name] = t_s
+        return True
 
     def _spectrum(self, path: str, values: list[float]) -> None:
         self.rec.log(path, rr.BarChart(np.asarray(values, float), abscissa=np.asarray(self.wavelengths, float)
                                        if len(self.wavelengths) == len(values) else None))
 
     def _observation(self, d: dict[str, Any]) -> None:
-        self._plot("plots/ceid/distance", d["value"])
-        self._plot("plots/ceid/best", d["best"])
+        self.plot("plots/ceid/distance", d["value"])
+        self.plot("plots/ceid/best", d["best"])
         self._spectrum("spectra/latest", d["spectrum"])
         looked = [lw.name for lw in self.deck.spec.labware if lw.sensor] if self.deck else []
         if looked and len(self.wavelengths) == len(d["spectrum"]):
@@ -452,20 +454,6 @@ class Scene:
             self._draw_liquids({looked[0]})
         self._event("ceid", None, "observation", f"trial {d['trial']}: {'/'.join(map(str, d['candidate']))} "
                     f"-> {d['value']:.4f} (best {d['best']:.4f})")
-
-    def _camera(self, d: dict[str, Any]) -> None:
-        """Commanded against measured, per axis, and the measured carriage as a point beside the drawn one."""
-        commanded, measured = d.get("commanded"), d.get("measured")
-        for i, axis in enumerate("xy"):
-            if commanded is not None:
-                self._plot(f"plots/camera/{axis}_commanded", commanded[i])
-            if measured is not None:
-                self._plot(f"plots/camera/{axis}_measured", measured[i])
-        if d.get("residual_mm") is not None:
-            self._plot("plots/camera/residual", d["residual_mm"])
-        if measured is not None and commanded is not None:
-            self.rec.log("bench/deck/camera_measured", rr.Points3D([[measured[0], measured[1], commanded[2]]],
-                                                              radii=3.0, colors=[(255, 60, 200)]))
 
     def _event(self, service: str, op: str | None, kind: str, text: str, level: str = "INFO") -> None:
         self.gathered.text("events", self.t_ns, f"[{service}] {kind}{f' op={op}' if op else ''}: {text}", level)
@@ -522,6 +510,8 @@ class Scene:
             return self._unknown(key, data)
 
     def _draw(self, service: str, kind: str, d: dict[str, Any], t_s: float) -> None:
+        """A service's own samples by the drawer its package declares (shared/registry.py: `twin`); every
+        service's events as text; the lab's deck, the campaign's and the runs' by the scene itself."""
         if service == "lease":  # a run's lease, renewed twice a second: an event when it is taken or let go
             held = bool(d["held"])
             if self.leases.get(kind) != held:
@@ -529,24 +519,20 @@ class Scene:
                 self._event(kind, None, "lease", f"{'held' if held else 'released'} "
                                                  f"(run {d.get('run_id') or '-'})")
             return
-        if kind == "state":
-            data = d["data"]
-            if service == "gantry":
-                self._gantry(data, t_s)
-            elif service == "pipette":
-                self._pipette(data)
-            elif service == "run":
-                float(data["progress"])  # a run's state: its progress is the fleet overview's, no bench view's
-        elif kind == "event":
-            if d["kind"] == "actuation":
-                self._actuation(d["data"], int(t_s * 1e9))
+        if service not in self.drawers:
+            self.drawers[service] = twin_drawer(service)
+        drawer = self.drawers[service]
+        drawn = drawer is not None and drawer(self, kind, d, t_s)
+        if kind == "event":
             level = {"estop": "ERROR", "fault": "WARN", "not_a_query": "WARN"}.get(d["kind"], "INFO")
             self._event(service, d.get("op"), d["kind"], json.dumps(d.get("data", {}), default=str)[:300],
                         level)
-        elif service == "gantry" and kind == "gcode":
-            return  # every line is in the bus log; the viewer has no use for a line a piece of motion
-        elif service == "sensor" and kind == "reading":
-            self._reading(d, t_s)
+        elif drawn:
+            return
+        elif kind == "state":
+            data = d["data"]
+            if service == "run":
+                float(data["progress"])  # a run's state: its progress is the fleet overview's, no bench view's
         elif service == "ceid" and kind == "observation":
             self._observation(d)
         elif service == "ceid" and kind == "target":
@@ -557,10 +543,6 @@ class Scene:
                         + "  ".join("/".join(map(str, c)) for c in d["batch"]))
         elif service == "lab" and kind == "deck":
             self._deck(d)
-        elif service == "camera" and kind == "frame":
-            self.rec.log("camera/image", rr.EncodedImage(contents=d["jpeg"], media_type="image/jpeg"))
-        elif service == "camera" and kind == "position":
-            self._camera(d)
         else:
             raise KeyError(kind)
 

@@ -5,4 +5,5 @@ from rainbot.shared.registry import ServiceInfo
 
 SERVICE = ServiceInfo("thermo", "rainbot.services.thermo.service:ThermoService", "run the thermometer service",
                       client="rainbot.services.thermo.client:ThermoClient",
+                      twin="rainbot.services.thermo.twin:draw",
                       config="rainbot.services.thermo.config:ThermoConfig")
