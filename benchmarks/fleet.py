@@ -31,7 +31,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rainbot.lab.plans.campaign.campaign import CampaignSpec
-from rainbot.lab.plans.campaign.fleet import FleetCampaign
+from rainbot.lab.plans.campaign.coordinator import Campaign
 from rainbot.services.bench.harness import simulated_fleet
 from rainbot.services.bench.simconfig import fleet_configs
 from rainbot.shared.ports import free_port
@@ -67,7 +67,7 @@ def campaign(cells: int, target: list[int], seed: int, out: Path) -> dict:
 
         sub = lab0.session.declare_subscriber("rainbot/**", count)
         spec = CampaignSpec(target_formulation=target, budget=24, batch=4, n_init=8, seed=seed)
-        fleet = FleetCampaign(labs, spec, out, out / "campaign.jsonl", say=lambda _t: None)
+        fleet = Campaign(labs, spec, out, out / "campaign.jsonl", say=lambda _t: None)
         cpu0, t0 = time.process_time(), time.monotonic()
         state = fleet.run()
         wall, cpu = time.monotonic() - t0, time.process_time() - cpu0

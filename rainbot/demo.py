@@ -6,6 +6,7 @@ import argparse
 import shutil
 import time
 from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,8 +27,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .lab.engine import run_plan
-    from .lab.plans.campaign.campaign import HEADER, CampaignPlan
     from .services.bench.harness import simulated_bench
     from .services.bench.simconfig import sim_config
     from .shared.ports import free_port
@@ -54,23 +53,48 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if console:
             print(f"  console: open {console}   (E-STOP, pause and abort from any browser)", flush=True)
         print("  up: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in sup.children), flush=True)
-        camp = CampaignPlan(lab, _spec(args), out)
-        print(HEADER, flush=True)
-        # Unattended: a failure stops the campaign (its log resumable) instead of waiting for an operator.
-        run_plan(cfg, lab, camp, log, resume=False, subscribers=(_print_said,), wait_on_failure=False)
-        csv_path, png = camp.write_results()
-    best = camp.best
-    print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
-          f"found at trial {best.trial} of {len(camp.trials)}")
-    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {log}")
+        state, camp, files = _campaign(args, {cfg.cell: lab}, out, log)
     if url:
-        print(f"       twin recording {out / 'twin' / 'bench.rrd'} (open it: rerun {out / 'twin' / 'bench.rrd'}); "
-              f"every bus sample in {out / 'twin' / 'buslog'}")
+        files.append(f"twin recording {out / 'twin' / 'bench.rrd'} (open it: rerun {out / 'twin' / 'bench.rrd'}); "
+                     f"every bus sample in {out / 'twin' / 'buslog'}")
     else:
-        print("       (no twin recording: pip install 'rainbot[twin]')")
-    print(f"       services' logs {out / 'logs'}")
+        files.append("(no twin recording: pip install 'rainbot[twin]')")
+    return _report(state, camp, [*files, f"services' logs {out / 'logs'}"], t0)
+
+
+def _campaign(args: argparse.Namespace, labs: dict, out: Path, log: Path) -> tuple[str, Any, list[str]]:
+    """The published campaign on the simulated cells, unattended (a failure ends a cell's part, the log
+    resumable, rather than waiting for an operator): its end state, the campaign, the files it wrote."""
+    from .lab.plans.campaign.campaign import HEADER
+    from .lab.plans.campaign.coordinator import Campaign
+
+    camp = Campaign(labs, _spec(args), out, log, wait_on_failure=False)
+    print(HEADER + ("  cell" if len(labs) > 1 else ""), flush=True)
+    state = camp.run()
+    if not camp.trials:
+        return state, camp, [f"log {log}"]
+    csv_path, png = camp.write_results()
+    return state, camp, [f"trajectory {csv_path}", f"plot {png}",
+                         f"log {log}" + (" (which cell measured what)" if len(labs) > 1 else "")]
+
+
+def _report(state: str, camp: Any, files: list[str], t0: float) -> int:
+    """What the demo found, where its files are, how long it took."""
+    if state == "interrupted":  # Ctrl-C or a stop signal: every process stopped, as for any command
+        print(f"\nthe campaign was interrupted after {len(camp.trials)} observations; "
+              + next(f for f in files if f.startswith("log ")))
+        return 130
+    if not camp.trials:
+        print(f"\nthe campaign {state} before any observation; " + next(f for f in files if f.startswith("log ")))
+        return 3
+    best, fleet = camp.best, len(camp.labs) > 1
+    print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
+          f"found at trial {best.trial} of {len(camp.trials)}" + (f" on {best.cell}" if fleet else ""))
+    for cell, why in camp.lost.items():
+        print(f"  {cell} was given up: {why}")
+    print("files: " + "\n       ".join(files))
     print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
-    return 0
+    return 0 if state == "done" else 3
 
 
 def _fresh(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -93,8 +117,6 @@ def _spec(args: argparse.Namespace):  # -> CampaignSpec
 
 def _fleet_demo(args: argparse.Namespace) -> int:
     """The same campaign across N simulated cells on one router, one twin and one console for all."""
-    from .lab.plans.campaign.campaign import HEADER
-    from .lab.plans.campaign.fleet import FleetCampaign
     from .services.bench.harness import simulated_fleet
     from .services.bench.simconfig import fleet_configs
     from .shared.ports import free_port
@@ -115,26 +137,7 @@ def _fleet_demo(args: argparse.Namespace) -> int:
         console = start_console(sup, lab, cells=cells)
         if console:
             print(f"  console: open {console}   (a panel per cell; E-STOP stops every cell)", flush=True)
-        fleet = FleetCampaign({b[1].config.cell: b[1] for b in benches}, _spec(args), out, log)
-        print(HEADER + "  cell", flush=True)
-        state = fleet.run()
-        csv_path, png = fleet.write_results() if fleet.trials else (None, None)
-    if not fleet.trials:
-        print(f"\nthe campaign {state} before any observation; log {log}")
-        return 3
-    best = fleet.best
-    print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
-          f"found at trial {best.trial} of {len(fleet.trials)} on {best.cell}")
-    for cell, why in fleet.lost.items():
-        print(f"  {cell} was given up: {why}")
-    print(f"files: trajectory {csv_path}\n       plot {png}\n       log {log} (which cell measured what)")
+        state, camp, files = _campaign(args, {b[1].config.cell: b[1] for b in benches}, out, log)
     if url:
-        print(f"       twin recording {out / 'twin' / 'bench.rrd'}; each cell's bus log in {out / 'twin' / 'buslog'}")
-    print(f"demo took {time.monotonic() - t0:.0f} s; every process it started has stopped.")
-    return 0 if state == "done" else 3
-
-
-def _print_said(doc: dict) -> None:
-    """The campaign's own lines (the trial table), without the engine's progress bar."""
-    if doc["kind"] == "say":
-        print(doc["text"], flush=True)
+        files.append(f"twin recording {out / 'twin' / 'bench.rrd'}; each cell's bus log in {out / 'twin' / 'buslog'}")
+    return _report(state, camp, files, t0)

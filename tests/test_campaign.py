@@ -144,8 +144,9 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
                           "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert res.returncode == 0, res.stdout + res.stderr
     log = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
-    wheres = [r["where"] for r in log if "where" in r]
-    assert wheres == ["plate:A1", "plate:A2", "plate:A3", "plate:A4"]  # blank, target, two experiments
+    wheres = [r["where"] for r in log if r["kind"] in ("references", "reference", "observation")]
+    assert wheres == ["plate:A1", "plate:A2", "plate:A3", "plate:A4"]  # blank, target (the reference), two trials
+    assert next(r for r in log if r["kind"] == "target")["where"] == "plate:A2"
     vols = lab.call("bench", "truth")["volumes"]
     assert sum(vols["plate:A1"].values()) == pytest.approx(1300, rel=VOL_REL) and set(vols["plate:A1"]) == {"water"}
     target = vols["plate:A2"]
@@ -189,5 +190,5 @@ def test_an_abort_while_a_batch_waits_for_approval_ends_the_campaign_resumably(p
     assert run.wait(timeout=30) == 3, procs.log("campaign")  # aborted while it waited, not after an approval
     assert "--resume" in procs.log("campaign")
     records = [json.loads(x) for x in (out / "campaign.jsonl").read_text().splitlines()]
-    assert records[-1]["kind"] == "finished" and records[-1]["state"] == "aborted"
+    assert records[-1]["kind"] == "summary" and records[-1]["state"] == "aborted"
     assert not any(r["kind"] in ("observation", "decision") for r in records)

@@ -64,7 +64,10 @@ def test_demo_runs_the_campaign_and_keeps_its_files(idle_demo):
     log = (out / "campaign.jsonl").read_text().splitlines()
     assert sum('"observation"' in line for line in log) == len(rows)
     records = [json.loads(line) for line in log]
-    assert [r["kind"] for r in records[:5]] == ["start", "references", "done", "target", "done"]
+    # a campaign of one cell: its run on the bench's engine, the references, the target formulation (the
+    # common reference, uncorrected on its own frame cell) as the target
+    assert [r["kind"] for r in records[:6]] == ["start", "cell_run", "references", "frame", "reference", "target"]
+    assert next(r for r in records if r["kind"] == "reference")["gains"] == [1.0] * len(records[5]["spectrum"])
     # The live twin: its page announced; its recording read back with Rerun's reader holds the campaign.
     assert "twin: open http://127.0.0.1:" in r.stdout and "console: open http://127.0.0.1:" in r.stdout
     rec = rrd_rows(out / "twin" / "bench.rrd")
@@ -74,7 +77,7 @@ def test_demo_runs_the_campaign_and_keeps_its_files(idle_demo):
     # Its bus log: every sample, in files named by the campaign's run id.
     from rainbot.services.twin.buslog import LogReader
 
-    run_id = records[0]["run_id"]
+    run_id = records[1]["run_id"]
     files = sorted((out / "twin" / "buslog").glob("*.rblog"))
     assert any(f.name.startswith(f"bench-{run_id}-") for f in files), [f.name for f in files]
     bus = list(LogReader(out / "twin" / "buslog"))

@@ -1,31 +1,20 @@
-"""A CEID campaign as an adaptive plan for the procedure engine (`lab/engine.py`): references, the target,
-then one unit per experiment (prepare the formulation, measure it, tell the optimiser), the next batch
-asked of the optimiser as the last one ends.
-
-Every observation is in the run log before the next experiment starts; the engine gives a campaign the
-same pause, resume, abort, waiting for the operator after a failure, and `--resume LOG` as a protocol run.
-"""
+"""What a CEID campaign is asked to do (CAMPAIGN.toml: the target, the space, the budget, when to stop) and
+what it gives back (the trials, their table and plot). The campaign itself, on one bench or several, is
+the coordinator's (coordinator.py)."""
 
 from __future__ import annotations
 
 import csv
-import functools
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import Field, model_validator
 
-from ....optimiser.objectives import spectral_distance
-from ....optimiser.optimiser import WAVELENGTHS, Observation, Optimiser
+from ....optimiser.optimiser import Optimiser
 from ....optimiser.space import Space
-from ....shared import messages as m
-from ....shared.errors import BadInput
 from ....shared.model import Model, read_toml, validate
 from ....shared.vocab import SensorName
-from ...engine import Document, Engine, Unit
-from .preparation import Preparation
 
 UNIT_UL = 100.0
 
@@ -108,9 +97,9 @@ def stop_reason(spec: CampaignSpec, opt: Optimiser) -> str | None:
     return None
 
 
-def write_results(out: Path, space: Space, objective: str, trials: list[Trial]) -> tuple[Path, Path | None]:
+def write_results(out: Path, space: Space, objective: str, trials: list[Trial],
+                  fleet: bool = False) -> tuple[Path, Path | None]:
     """trajectory.csv (with the measuring cell, in a fleet) and best_so_far.png (when matplotlib is here)."""
-    fleet = any(t.cell for t in trials)
     csv_path = out / "trajectory.csv"
     with csv_path.open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -135,170 +124,6 @@ def write_results(out: Path, space: Space, objective: str, trials: list[Trial]) 
     fig.savefig(png, dpi=120)
     plt.close(fig)
     return csv_path, png
-
-
-class CampaignPlan:
-    def __init__(self, lab: Any, spec: CampaignSpec, out_dir: str | Path, gate: Any = None) -> None:
-        self.lab = lab
-        self.spec = spec
-        self.name = "CEID campaign"
-        self.out = Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.space = Space.load(spec.space)
-        self.trials: list[Trial] = []
-        self.gate = gate  # an Approval service in approve mode (started by the caller, given the optimiser)
-        self.opt: Optimiser | None = None
-        self.engine: Engine | None = None
-        self.target: list[float] | None = spec.target_spectrum
-        self.stopped_early: str | None = None  # why the campaign ended before its budget
-        self.prep = Preparation(lab, spec)
-
-    # ----------------------------------------------------------------- the plan protocol
-    def bind(self, engine: Engine) -> None:
-        self.engine = self.prep.engine = engine
-
-    def header(self) -> Document:
-        return {"campaign": self.spec.model_dump(mode="json")}
-
-    def check_log(self, start: Document) -> None:
-        if "campaign" not in start:
-            raise BadInput("the run log is not a campaign's (a protocol run wrote it)", field="resume")
-
-    def size(self) -> int:
-        return self.spec.budget + 2  # references, target, experiments
-
-    def resume(self, records: list[Document]) -> None:
-        """The optimiser, the target and the trials so far, from the log."""
-        prior: list[Observation] = []
-        self.prep.used_wells |= {r["where"] for r in records if "where" in r}  # wells a stopped run filled
-        for r in records:
-            if r["kind"] in ("references", "target") and "wavelengths" in r:
-                self.prep.wavelengths = r["wavelengths"]
-            if r["kind"] == "target":
-                self.target = r["spectrum"]
-            elif r["kind"] == "observation":
-                prior.append(Observation(tuple(r["candidate"]), r["value"], tuple(r["spectrum"])))
-        opt = self.optimiser()
-        opt.resume(prior)
-        for r in records:
-            if r["kind"] == "decision" and r["action"] == "rejected":
-                opt.exclude([tuple(c) for c in r["batch"]])
-        best = float("inf")
-        for i, o in enumerate(prior, start=1):
-            best = min(best, o.value)
-            self.trials.append(Trial(i, o.candidate, o.value, best, list(o.spectrum or ())))
-        if prior:
-            self._say(f"resumed with {len(prior)} observations")
-
-    def recovered(self, records: list[Document]) -> None:
-        """Nothing to rebuild: an experiment that failed is prepared afresh (a rinsed vessel, a new well)."""
-
-    def units(self) -> Iterator[Unit]:
-        yield Unit("references", "references", self.references)
-        yield Unit("target", "target", self._prepare_target)
-        opt = self.optimiser()
-        opt.wavelengths = list(self.wavelengths)
-        assert self.target is not None
-        opt.set_target(self.target)
-        self.lab.put(self.lab.keys.target(), m.Target(spectrum=list(self.target), wavelengths=list(self.wavelengths),
-                                                      candidate=self.spec.target_formulation))
-        while len(opt.history) < self.spec.budget:
-            self.stopped_early = stop_reason(self.spec, opt)
-            if self.stopped_early:
-                self._record({"kind": "stopped_early", "reason": self.stopped_early, "trials": len(opt.history)})
-                self._say(f"stopped early after {len(opt.history)} experiments: {self.stopped_early}")
-                return
-            batch = self._decide(opt, min(self.spec.batch, self.spec.budget - len(opt.history)))
-            if not batch:
-                return
-            for cand in batch:
-                trial = len(opt.history) + 1
-                yield Unit(f"trial {trial}", "experiment", functools.partial(self._experiment, trial, cand))
-
-    # ----------------------------------------------------------------- bench steps
-    def _say(self, text: str) -> None:
-        if self.engine is not None:
-            self.engine.say(text)
-
-    def _record(self, doc: Document) -> None:
-        assert self.engine is not None
-        self.engine.record(doc)
-
-    @property
-    def wavelengths(self) -> list[float]:
-        """The sensor's channels (the published ones until it has measured)."""
-        return self.prep.wavelengths or list(WAVELENGTHS)
-
-    def prepare_and_measure(self, candidate: tuple[int, ...]) -> tuple[list[float], str]:
-        return self.prep.prepare_and_measure(candidate)
-
-    def references(self) -> None:
-        """Dark and blank before the first experiment."""
-        where = self.prep.references()
-        self._record({"kind": "references", "where": where, "wavelengths": self.wavelengths})
-
-    def _prepare_target(self) -> None:
-        if self.target is not None:  # given as a spectrum: nothing to prepare
-            return
-        assert self.spec.target_formulation is not None  # CampaignSpec requires one of the two targets
-        self._say(f"preparing the target {tuple(self.spec.target_formulation)}")
-        self.target, where = self.prepare_and_measure(tuple(self.spec.target_formulation))
-        self._record({"kind": "target", "candidate": self.spec.target_formulation, "spectrum": self.target,
-                      "wavelengths": self.wavelengths, "where": where})
-
-    def _experiment(self, trial: int, cand: tuple[int, ...]) -> None:
-        opt = self.optimiser()
-        assert self.target is not None
-        s, where = self.prepare_and_measure(cand)
-        value = spectral_distance(self.spec.objective, self.wavelengths, s, self.target)
-        opt.tell(cand, value, s)
-        best = min([t.value for t in self.trials] + [value])
-        t = Trial(trial, cand, value, best, s)
-        self.trials.append(t)
-        self._record({"kind": "observation", "trial": t.trial, "candidate": list(cand), "value": value,
-                      "spectrum": s, "where": where})
-        self.lab.put(self.lab.keys.observation(), m.Observation(trial=t.trial, candidate=list(cand), value=value,
-                                                                best=best, spectrum=s))
-        self._say(trial_line(t.trial, cand, value, best))
-
-    def optimiser(self) -> Optimiser:
-        """The campaign's optimiser (made once; an Approval gate checks edits against it)."""
-        if self.opt is None:
-            self.opt = Optimiser(self.space, self.spec.strategy, self.spec.seed, self.spec.n_init,
-                                 objective=self.spec.objective)
-        return self.opt
-
-    def _decide(self, opt: Optimiser, n: int) -> list[tuple[int, ...]]:
-        """The next batch: as proposed (auto), or as the operator approved or edited it (approve)."""
-        trial = len(opt.history) + 1
-        while True:
-            batch = opt.ask(n)
-            if not batch:
-                return []
-            if self.gate is None:
-                self.lab.put(self.lab.keys.proposal(), m.Proposal(batch=[list(b) for b in batch], trial=trial,
-                                                               status="auto"))
-                return batch
-            self._say(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
-                      + "  ".join("/".join(map(str, c)) for c in batch)
-                      + "  (rainbot-svc ceid approve | edit | reject)")
-            assert self.engine is not None
-            action, decided = self.gate.propose(trial, batch, cancelled=self.engine.abort_requested)
-            self._record({"kind": "decision", "trial": trial, "action": action,
-                          "proposed": [list(c) for c in batch], "batch": [list(c) for c in decided]})
-            self._say(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
-                                       if decided != batch and action == "approved" else ""))
-            if action == "approved":
-                return decided
-            opt.exclude(decided)
-
-    # ----------------------------------------------------------------- results
-    @property
-    def best(self) -> Trial:
-        return min(self.trials, key=lambda t: t.value)
-
-    def write_results(self) -> tuple[Path, Path | None]:
-        return write_results(self.out, self.space, self.spec.objective, self.trials)
 
 
 HEADER = "trial  vR  vY  vB  vW   value    best"

@@ -68,36 +68,35 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
+    """One campaign, on the bench of the config given or across --cells (a fleet of one, or of several)."""
+    from ....shared.config import load_config
     from ... import Lab
-    from ...engine import Terminal, run_plan
-    from .campaign import HEADER, CampaignPlan, load_campaign
+    from .campaign import HEADER, load_campaign
+    from .coordinator import Campaign
 
     spec = load_campaign(args.campaign)
     log_path = Path(args.resume) if args.resume else Path(args.out) / "campaign.jsonl"
-    if args.cells:
-        return cmd_fleet_campaign(args, spec, log_path)
-    with Lab.connect(args.config) as lab:
-        plan = CampaignPlan(lab, spec, args.out)
-        if spec.mode == "approve":
-            from .approval import Approval
-
-            plan.gate = Approval(lab.config, plan.optimiser())
-        try:
-            if plan.gate is not None:
-                plan.gate.start()
-            print(HEADER, flush=True)
-            state = run_plan(lab.config, lab, plan, log_path, bool(args.resume), subscribers=(Terminal(),))
-        finally:
-            if plan.gate is not None:
-                plan.gate.stop()
-        if plan.trials:
-            csv_path, png = plan.write_results()
+    cfgs = cell_configs(args.config, args.cells) if args.cells else [load_config(args.config)]
+    labs = {cfg.cell: Lab.connect(cfg) for cfg in cfgs}
+    try:
+        camp = Campaign(labs, spec, args.out, log_path)
+        print(HEADER + ("  cell" if len(labs) > 1 else ""), flush=True)
+        state = camp.run(resume=bool(args.resume))
+        csv_path, png = camp.write_results() if camp.trials else (None, None)
+    finally:
+        for lab in labs.values():
+            lab.close()
+    if len(labs) > 1:
+        for cell, why in camp.lost.items():
+            print(f"{cell}: given up ({why})", flush=True)
     if state != "done":
-        print(f"campaign {state} after {len(plan.trials)} observations; continue with: rainbot-svc ceid campaign "
-              f"{args.campaign} --resume {log_path}", flush=True)
-        return 3
-    best = plan.best
-    print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}); table {csv_path}; plot {png}")
+        cells = f" --cells {args.cells}" if args.cells else ""
+        print(f"campaign {state} after {len(camp.trials)} observations; continue with: rainbot-svc ceid campaign "
+              f"{args.campaign}{cells} --resume {log_path}", flush=True)
+        return 130 if state == "interrupted" else 3  # interrupted: as Ctrl-C ends any command
+    best = camp.best
+    print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}"
+          + (f", on {best.cell}" if len(labs) > 1 else "") + f"); table {csv_path}; plot {png}")
     return 0
 
 
@@ -124,32 +123,6 @@ def cell_configs(config: str | None, cells: str) -> list:  # -> list[BenchConfig
             raise BadInput(f"--cells: {found} is cell {cfg.cell!r}, not {name!r}", field="cells")
         out.append(cfg)
     return out
-
-
-def cmd_fleet_campaign(args: argparse.Namespace, spec, log_path: Path) -> int:
-    from ... import Lab
-    from .campaign import HEADER
-    from .fleet import FleetCampaign
-
-    labs = {cfg.cell: Lab.connect(cfg) for cfg in cell_configs(args.config, args.cells)}
-    try:
-        fleet = FleetCampaign(labs, spec, args.out, log_path)
-        print(HEADER + "  cell", flush=True)
-        state = fleet.run(resume=bool(args.resume))
-        csv_path, png = fleet.write_results() if fleet.trials else (None, None)
-    finally:
-        for lab in labs.values():
-            lab.close()
-    for cell, why in fleet.lost.items():
-        print(f"{cell}: given up ({why})", flush=True)
-    if state != "done":
-        print(f"campaign {state} after {len(fleet.trials)} observations; continue with: rainbot-svc ceid campaign "
-              f"{args.campaign} --cells {args.cells} --resume {log_path}", flush=True)
-        return 3
-    best = fleet.best
-    print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}, on {best.cell}); table {csv_path}; "
-          f"plot {png}")
-    return 0
 
 
 def cmd_operator(args: argparse.Namespace) -> int:

@@ -1,21 +1,29 @@
-"""One CEID campaign across several cells (benches on one Zenoh network): each candidate of a batch goes to
-an idle cell, the cells prepare and measure in parallel, observations come back as they complete.
+"""The CEID campaign: one coordinator for one bench or several cells (benches on one Zenoh network). A
+campaign on one bench is a fleet of one. Each candidate of a batch goes to an idle cell, the cells prepare
+and measure in parallel, observations come back as they complete.
 
     coordinator (this thread)            cell workers (a thread and an engine each)
-    ask a batch -> queue ------------->  take a job, prepare, measure
+    ask a batch (approved, in approve    take a job, prepare, measure
+    mode) -> queue ------------------->
                  <---------------------  observation (corrected into the frame cell's terms), or
                                          the cell lost: its job goes back to the front of the queue
 
-- Each cell runs its part on its own procedure engine (`rainbot/<cell>/run`: its state, pause and abort,
-  its dead-man lease, so a dead coordinator halts every cell), unattended: a failed unit ends that
-  cell's part. A cell that fails, is e-stopped or whose declared services leave the bus gets no more
-  work; its job is rerun by another cell. An observation arriving from a cell already given up is
-  logged as late and not used: every trial is observed exactly once.
+- Each cell runs its part on its own procedure engine (`rainbot/<cell>/run`): its state, `run-ctl`'s pause,
+  resume and abort, its dead-man lease (a dead coordinator halts every cell). A failed unit waits for the
+  operator on a campaign of one cell (nobody else can take its job); with several, the cell is given up
+  and its job rerun by another, as for a cell that is e-stopped, aborted or whose declared services leave
+  the bus. An observation arriving from a cell already given up is logged as late and not used: every
+  trial is observed exactly once. With no cell left the campaign ends, resumable: `aborted` when every
+  cell was aborted by an operator, `stopped` otherwise.
 - Every cell measures its dark, blank and the common reference (bias.py); the first to finish is the
-  frame cell, whose reading of the target formulation is the target.
-- The campaign log (one, fsynced, under a lock) says which cell measured what; each cell's engine
-  keeps its own run log beside it. `--resume LOG` keeps every observation, reruns the trials that
-  were dispatched and never observed, and has every cell measure its references again.
+  frame cell, whose reading of the target formulation is the target (on one bench: its own reading,
+  uncorrected).
+- Approve mode: each batch waits in the ask step for the operator (approval.py, on the first cell's bus
+  keys); a rejected batch's candidates are not proposed again.
+- The campaign log (one, fsynced, under a lock) says which cell measured what; each cell's engine keeps
+  its own run log under `cells/`, named in the campaign log. `--resume LOG` keeps every observation and
+  decision, reruns the trials that were dispatched and never observed, and has every cell measure its
+  references again.
 """
 
 from __future__ import annotations
@@ -38,7 +46,8 @@ from ....optimiser.space import Space
 from ....shared import messages as m
 from ....shared.errors import BadInput, RainbotError
 from ....shared.jsonlog import JsonLog, file_stamp
-from ...engine import Document, Engine, Unit
+from ...engine import Aborted, Document, Engine, Unit
+from .approval import Approval
 from .campaign import CampaignSpec, Trial, stop_reason, trial_line, write_results
 from .preparation import Preparation
 
@@ -54,17 +63,17 @@ class Job:
 class CellPlan:
     """One cell's part, as a plan for its engine: references, the common reference, then jobs."""
 
-    def __init__(self, fleet: FleetCampaign, cell: str, lab: Any) -> None:
-        self.fleet, self.cell, self.lab = fleet, cell, lab
+    def __init__(self, campaign: Campaign, cell: str, lab: Any) -> None:
+        self.campaign, self.cell, self.lab = campaign, cell, lab
         self.name = f"CEID campaign on {cell}"
-        self.prep = Preparation(lab, fleet.spec)
+        self.prep = Preparation(lab, campaign.spec)
         self.engine: Engine | None = None
 
     def bind(self, engine: Engine) -> None:
         self.engine = self.prep.engine = engine
 
     def header(self) -> Document:
-        return {"fleet_log": str(self.fleet.log.path), "cell": self.cell}
+        return {"campaign_log": str(self.campaign.log.path), "cell": self.cell}
 
     def check_log(self, start: Document) -> None:
         """Each start is a fresh run of the cell's part (the campaign log is what resumes)."""
@@ -78,48 +87,54 @@ class CellPlan:
     def size(self) -> int:
         """For progress: the references, the common reference, and this cell's share of the budget (jobs go
         to whichever cell is free, and the frame cell may prepare the target besides: an estimate)."""
-        fleet = self.fleet
-        return 1 + (fleet.reference is not None) + -(-fleet.spec.budget // len(fleet.labs))
+        camp = self.campaign
+        return 1 + (camp.reference is not None) + -(-camp.spec.budget // len(camp.labs))
 
     def units(self) -> Iterator[Unit]:
         yield Unit("references", "references", self._references)
-        if self.fleet.reference is not None:
+        if self.campaign.reference is not None:
             yield Unit("common reference", "reference", self._common_reference)
-        if self.fleet.must_prepare_target(self.cell):
+        if self.campaign.must_prepare_target(self.cell):
             yield Unit("target", "target", self._target)
         assert self.engine is not None
-        while (job := self.fleet.next_job(self.cell, self.engine.abort_requested)) is not None:
+        while (job := self.campaign.next_job(self.cell, self.engine.abort_requested)) is not None:
             yield Unit(f"trial {job.trial}", "experiment", functools.partial(self._experiment, job))
+        if self.engine.abort_requested():  # an operator's abort (or the campaign's end): not done
+            raise Aborted
 
     def _references(self) -> None:
         where = self.prep.references()
-        self.fleet.record({"kind": "references", "cell": self.cell, "where": where,
+        self.campaign.record({"kind": "references", "cell": self.cell, "where": where,
                            "wavelengths": self.prep.wavelengths})
 
     def _common_reference(self) -> None:
-        assert self.fleet.reference is not None
-        spectrum, where = self.prep.prepare_and_measure(self.fleet.reference)
-        self.fleet.reference_measured(self.cell, spectrum, where, self.prep.wavelengths)
+        assert self.campaign.reference is not None
+        spectrum, where = self.prep.prepare_and_measure(self.campaign.reference)
+        self.campaign.reference_measured(self.cell, spectrum, where, self.prep.wavelengths)
 
     def _target(self) -> None:
-        assert self.fleet.spec.target_formulation is not None
-        spectrum, where = self.prep.prepare_and_measure(tuple(self.fleet.spec.target_formulation))
-        self.fleet.target_measured(self.cell, spectrum, where, self.prep.wavelengths)
+        assert self.campaign.spec.target_formulation is not None
+        spectrum, where = self.prep.prepare_and_measure(tuple(self.campaign.spec.target_formulation))
+        self.campaign.target_measured(self.cell, spectrum, where, self.prep.wavelengths)
 
     def _experiment(self, job: Job) -> None:
         spectrum, where = self.prep.prepare_and_measure(job.candidate)
-        self.fleet.observed(self.cell, job, spectrum, where)
+        self.campaign.observed(self.cell, job, spectrum, where)
 
 
-class FleetCampaign:
+class Campaign:
+    """The campaign's coordinator: the optimiser, the queue of jobs, the cells' engines, the campaign log."""
+
     def __init__(self, labs: dict[str, Any], spec: CampaignSpec, out_dir: str | Path, log_path: str | Path,
-                 say: Callable[[str], None] = print) -> None:
+                 say: Callable[[str], None] = print, wait_on_failure: bool | None = None) -> None:
+        """`labs`: each cell's Lab, by cell name (one for a campaign on one bench). `wait_on_failure`: a cell's
+        failed unit waits for the operator (default: on a campaign of one cell) instead of giving it up."""
         if not labs:
             raise BadInput("--cells: name at least one cell", field="cells")
-        if spec.mode == "approve":
-            raise BadInput("mode: 'approve' runs on one bench (a fleet campaign runs its batches unattended)",
-                           field="mode")
         self.labs, self.spec, self.say = labs, spec, say
+        self.wait_on_failure = len(labs) == 1 if wait_on_failure is None else wait_on_failure
+        self.gate: Approval | None = None  # approve mode: the operator's say on each batch (run() starts it)
+        self._wells: dict[str, set[str]] = {}  # the wells each cell filled (a resumed run's wells mode)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.space = Space.load(spec.space)
@@ -141,6 +156,7 @@ class FleetCampaign:
         self._queue: deque[Job] = deque()
         self._running: dict[str, Job] = {}
         self._lost: dict[str, str] = {}
+        self._aborted: set[str] = set()  # cells an operator aborted (run-ctl abort, the console)
         self._finished = False
         self._next_trial = 1
         self._engines: dict[str, Engine] = {}
@@ -156,15 +172,20 @@ class FleetCampaign:
         """The observations, the target and the frame from the log; dispatched, unobserved trials queued."""
         records = self.log.read()
         start = next((r for r in records if r.get("kind") == "start"), None)
-        if start is None or "fleet" not in start:
-            raise BadInput(f"{self.log.path}: not a fleet campaign's log (resume a one-bench campaign without "
-                           "--cells)", field="resume")
+        if start is None or "cells" not in start:
+            raise BadInput(f"{self.log.path}: not a campaign's log (a protocol run's, or an earlier rainbot's "
+                           "one-bench campaign log, which this version does not resume)", field="resume")
         prior: list[Observation] = []
+        rejected: list[tuple[int, ...]] = []
         observed: set[int] = set()
         dispatched: dict[int, tuple[int, ...]] = {}
         for r in records:
             kind = r.get("kind")
-            if kind == "frame":
+            if "cell" in r and "where" in r:
+                self._wells.setdefault(r["cell"], set()).add(r["where"])
+            if kind == "decision" and r["action"] == "rejected":
+                rejected.extend(tuple(c) for c in r["batch"])
+            elif kind == "frame":
                 self.frame = (r["cell"], r["spectrum"])
             elif kind == "target":
                 self.target, self.wavelengths = r["spectrum"], r["wavelengths"]
@@ -179,6 +200,7 @@ class FleetCampaign:
         if self.target is None:  # no target yet: every cell measures its reference again, the first is the frame
             self.frame = None
         self.opt.resume(prior)
+        self.opt.exclude(rejected)
         self._queue.extend(Job(t, c) for t, c in sorted(dispatched.items()) if t not in observed)
         self._next_trial = max([*dispatched, 0]) + 1
         self.say(f"resumed with {len(prior)} observations" +
@@ -250,14 +272,16 @@ class FleetCampaign:
             self._lock.notify_all()
         self.labs[cell].put(self.labs[cell].keys.observation(), m.Observation(
             trial=job.trial, candidate=list(job.candidate), value=value, best=best, spectrum=spectrum))
-        self.say(f"{trial_line(job.trial, job.candidate, value, best)}   {cell}")
+        self.say(trial_line(job.trial, job.candidate, value, best) + (f"   {cell}" if len(self.labs) > 1 else ""))
 
-    def cell_lost(self, cell: str, why: str) -> None:
+    def cell_lost(self, cell: str, why: str, aborted: bool = False) -> None:
         """No more work for `cell`; the job it had goes to the front of the queue for another."""
         with self._lock:
             if cell in self._lost or self._finished:
                 return
             self._lost[cell] = why
+            if aborted:
+                self._aborted.add(cell)
             job = self._running.pop(cell, None)
             if job is not None:
                 self._queue.appendleft(job)
@@ -267,22 +291,29 @@ class FleetCampaign:
         engine = self._engines.get(cell)
         if engine is not None:
             engine.request_abort()
-        self.say(f"  {cell} gets no more work: {why}" + (f"; trial {job.trial} goes to another cell" if job else ""))
+        if len(self.labs) > 1:
+            self.say(f"  {cell} gets no more work: {why}" + (f"; trial {job.trial} goes to another cell" if job
+                                                             else ""))
 
     # ----------------------------------------------------------------- the run
     def run(self, resume: bool = False) -> str:
-        """The campaign to its end: 'done', 'stopped' (no cell left; the log resumes) or 'interrupted'."""
+        """The campaign to its end: 'done'; 'aborted' (every cell by an operator) or 'stopped' (no cell left),
+        both resumable from the log; or 'interrupted' (Ctrl-C)."""
         if resume:
             self.resume()
         else:
-            self.record({"kind": "start", "fleet": list(self.labs), "campaign": self.spec.model_dump(mode="json")})
-        for cell, lab in self.labs.items():
-            self._start_cell(cell, lab)
+            self.record({"kind": "start", "cells": list(self.labs), "campaign": self.spec.model_dump(mode="json")})
         try:
+            if self.spec.mode == "approve":
+                self.gate = Approval(next(iter(self.labs.values())).config, self.opt)
+                self.gate.start()
+            for cell, lab in self.labs.items():
+                self._start_cell(cell, lab)
             state = self._coordinate()
         except KeyboardInterrupt:
             state = "interrupted"
-        self._finish()
+        finally:
+            self._finish()
         self.record({"kind": "summary", "state": state, "trials": len(self.trials), "lost": dict(self._lost),
                      "stopped_early": self.stopped_early})
         return state
@@ -293,10 +324,13 @@ class FleetCampaign:
         if missing:  # not even homed: a cell without its services takes no part
             self.cell_lost(cell, f"not running: {', '.join(missing)}")
             return
-        engine = Engine(lab.config, lab, CellPlan(self, cell, lab),
-                        self.out / "cells" / f"{cell}-{file_stamp()}.jsonl",
-                        wait_on_failure=False)
+        plan = CellPlan(self, cell, lab)
+        plan.prep.used_wells |= self._wells.get(cell, set())
+        engine = Engine(lab.config, lab, plan, self.out / "cells" / f"{cell}-{file_stamp()}.jsonl",
+                        wait_on_failure=self.wait_on_failure)
+        engine.subscribe(functools.partial(self._cell_said, cell))
         self._engines[cell] = engine  # first: an interrupt while it starts leaves it among those stopped
+        self.record({"kind": "cell_run", "cell": cell, "run_id": engine.run_id, "log": str(engine.log.path)})
         engine.start()
 
         def on_alive(sample: zenoh.Sample) -> None:
@@ -309,13 +343,14 @@ class FleetCampaign:
             if name in declared:
                 self.cell_lost(cell, f"{name} left the bus")
 
-        self._watches.append(lab.session.liveliness().declare_subscriber(lab.keys.all_alive, on_alive))
+        if not self.wait_on_failure:  # a cell that waits for its operator waits out a service restarted too
+            self._watches.append(lab.session.liveliness().declare_subscriber(lab.keys.all_alive, on_alive))
 
         def work() -> None:
             try:
                 state = engine.execute(resume=False)
                 if state != "done":
-                    self.cell_lost(cell, f"its run {state}")
+                    self.cell_lost(cell, f"its run {state}", aborted=state == "aborted")
             except RainbotError as exc:
                 self.cell_lost(cell, str(exc))
             except Exception as exc:  # a bug in one cell's part must not hang the others
@@ -325,14 +360,57 @@ class FleetCampaign:
         self._workers[cell] = t
         t.start()
 
+    def _cell_said(self, cell: str, doc: Document) -> None:
+        """What a cell's engine says (a resume, a recovery) and asks of the operator (a failure it waits on)."""
+        who = f"{cell}: " if len(self.labs) > 1 else ""
+        if doc["kind"] == "say":
+            self.say(f"  {who}{doc['text'].strip()}")
+        elif doc["kind"] == "operator":
+            self.say(f"\n  {who}[{doc['state']}] {doc['message']}" + (f"\n  error: {doc['error']}" if doc["error"]
+                                                                     else "")
+                     + f"\n  (rainbot-svc run-ctl resume | abort{f' -c <{cell} config>' if who else ''})")
+
     def _usable(self) -> int:
         return sum(1 for c in self.labs if c not in self._lost)
+
+    def _ended(self) -> str:
+        """Why a campaign with no cell left ends: every cell aborted by an operator, or given up."""
+        return "aborted" if self._aborted and self._aborted == set(self._lost) else "stopped"
+
+    def _decide(self, n: int) -> list[tuple[int, ...]] | None:
+        """The next batch: as proposed, or as the operator approved or edited it (approve mode; a rejected
+        batch's candidates are excluded and a new one asked). None: no cell left while it waited."""
+        trial = self._next_trial
+        while True:
+            batch = self.opt.ask(n)
+            if not batch:
+                return []
+            if self.gate is None:
+                for lab in self.labs.values():
+                    lab.put(lab.keys.proposal(), m.Proposal(batch=[list(b) for b in batch], trial=trial,
+                                                            status="auto"))
+                return batch
+            self.say(f"batch for trials {trial}-{trial + len(batch) - 1} waits for approval: "
+                     + "  ".join("/".join(map(str, c)) for c in batch)
+                     + "  (rainbot-svc ceid approve | edit | reject)")
+            try:
+                action, decided = self.gate.propose(trial, batch,
+                                                    cancelled=lambda: self._finished or not self._usable())
+            except Aborted:
+                return None
+            self.record({"kind": "decision", "trial": trial, "action": action,
+                         "proposed": [list(c) for c in batch], "batch": [list(c) for c in decided]})
+            self.say(f"  {action}" + (f" with edits: {'  '.join('/'.join(map(str, c)) for c in decided)}"
+                                      if decided != batch and action == "approved" else ""))
+            if action == "approved":
+                return decided
+            self.opt.exclude(decided)
 
     def _coordinate(self) -> str:
         with self._lock:
             while self.target is None or (self.reference is not None and not self.corrections):
                 if not self._usable():
-                    return "stopped"
+                    return self._ended()
                 if self.target is None and self.frame is not None and self.frame[0] in self._lost:
                     self.say(f"  the frame cell {self.frame[0]} was lost before it measured the target: resume "
                              "to start again with the cells left")
@@ -349,7 +427,7 @@ class FleetCampaign:
             with self._lock:  # the batch in hand (a resumed run's unobserved trials first) all observed
                 while self._queue or self._running:
                     if not self._usable():
-                        return "stopped"
+                        return self._ended()
                     self._lock.wait(0.2)
                 if len(self.opt.history) >= self.spec.budget:
                     return "done"
@@ -359,9 +437,13 @@ class FleetCampaign:
                                      "trials": len(self.opt.history), "ts": m.utcnow()})
                     self.say(f"stopped early after {len(self.opt.history)} experiments: {self.stopped_early}")
                     return "done"
-                batch = self.opt.ask(min(self.spec.batch, self.spec.budget - len(self.opt.history)))
-                if not batch:
-                    return "done"
+            # every cell is idle here: the optimiser is the coordinator's while it asks (and the operator decides)
+            batch = self._decide(min(self.spec.batch, self.spec.budget - len(self.opt.history)))
+            if batch is None:
+                return self._ended()
+            if not batch:
+                return "done"
+            with self._lock:
                 jobs = [Job(self._next_trial + i, c) for i, c in enumerate(batch)]
                 self._next_trial += len(jobs)
                 self.log.append({"kind": "batch", "trials": [[j.trial, list(j.candidate)] for j in jobs],
@@ -382,6 +464,8 @@ class FleetCampaign:
             w.undeclare()
         for engine in self._engines.values():
             engine.stop()
+        if self.gate is not None:
+            self.gate.stop()
 
     # ----------------------------------------------------------------- results
     @property
@@ -393,4 +477,5 @@ class FleetCampaign:
         return dict(self._lost)
 
     def write_results(self) -> tuple[Path, Path | None]:
-        return write_results(self.out, self.space, self.spec.objective, sorted(self.trials, key=lambda t: t.trial))
+        return write_results(self.out, self.space, self.spec.objective, sorted(self.trials, key=lambda t: t.trial),
+                             fleet=len(self.labs) > 1)
