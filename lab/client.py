@@ -10,7 +10,6 @@ Every non-device component (CLI, runner, campaigns, notebooks) commands the benc
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from ..shared.config import BenchConfig, load_config
 from ..shared.errors import CommandTimeout, NotAlive, RainbotError, Refused, error_for
 from ..shared.identity import received
 from ..shared.keys import ALL_CELLS_ALIVE, ALL_CELLS_ESTOPS, Keys, check_name
-from ..shared.registry import is_actuator, service_info
+from ..shared.registry import is_actuator, resolve, service_info
 from ..shared.roles import may_call
 
 if TYPE_CHECKING:
@@ -99,8 +98,7 @@ class Lab:
         info = None if name.startswith("_") else service_info(name)
         if info is None or info.client is None:
             raise AttributeError(f"Lab has no {name!r}: no service package declares a client by that name")
-        module, _, cls = info.client.partition(":")
-        frontend = getattr(importlib.import_module(module), cls)(self)
+        frontend = resolve(info.client)(self)
         setattr(self, name, frontend)  # made once
         return frontend
 

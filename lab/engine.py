@@ -384,6 +384,13 @@ def run_plan(config: BenchConfig, lab: Any, plan: Plan, log_path: str | Path, re
         engine.stop()
 
 
+def operator_text(doc: Document, cell: str | None = None) -> str:
+    """What a run waiting for a person asks of them (an `operator` document); `cell`: which of a fleet's."""
+    who = f"{cell}: " if cell else ""
+    return (f"\n  {who}[{doc['state']}] {doc['message']}" + (f"\n  error: {doc['error']}" if doc["error"] else "")
+            + f"\n  (rainbot-svc run-ctl resume | abort{f' -c <{cell} config>' if cell else ''})")
+
+
 class Terminal:
     """The terminal's view of a run (a subscriber): a progress bar redrawn in place on a tty, and the
     plan's own lines; everything line by line when the output is a file."""
@@ -401,8 +408,7 @@ class Terminal:
         elif kind == "say":
             self._line(doc["text"])
         elif kind == "operator":
-            self._line(f"\n  [{doc['state']}] {doc['message']}" + (f"\n  error: {doc['error']}" if doc["error"] else "")
-                       + "\n  (rainbot-svc run-ctl resume | abort)")
+            self._line(operator_text(doc))
         elif kind == "summary":
             self._line(f"\n{doc['plan']}: {doc['state']}; {doc['done']} of {doc['of']} units done in "
                        f"{doc['elapsed_s']:.0f} s; log {doc['log']}")

@@ -61,7 +61,7 @@ def fleet_cells(args: argparse.Namespace) -> list[str] | None:
 
 def add_service(sub: argparse._SubParsersAction, name: str) -> None:
     """`rainbot-svc <name> [--config]`: run the service its package declares (imported lazily)."""
-    from .shared.registry import service_info
+    from .shared.registry import resolve, service_info
 
     info = service_info(name)
     assert info is not None, f"rainbot.services.{name} declares no SERVICE"
@@ -69,8 +69,7 @@ def add_service(sub: argparse._SubParsersAction, name: str) -> None:
     def run(args: argparse.Namespace) -> int:
         from .shared.config import load_config
 
-        module, _, cls = info.target.partition(":")
-        return getattr(importlib.import_module(module), cls)(load_config(args.config)).run()
+        return resolve(info.target)(load_config(args.config)).run()
 
     p = sub.add_parser(name, help=info.help)
     add_config(p)

@@ -65,29 +65,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _campaign(args: argparse.Namespace, labs: dict, out: Path, log: Path) -> tuple[str, Any, list[str]]:
     """The published campaign on the simulated cells, unattended (a failure ends a cell's part, the log
     resumable, rather than waiting for an operator): its end state, the campaign, the files it wrote."""
-    from .lab.plans.campaign.campaign import HEADER
     from .lab.plans.campaign.coordinator import Campaign
 
     camp = Campaign(labs, _spec(args), out, log, wait_on_failure=False)
-    print(HEADER + ("  cell" if len(labs) > 1 else ""), flush=True)
+    print(camp.table_header, flush=True)
     state = camp.run()
     if not camp.trials:
-        return state, camp, [f"log {log}"]
+        return state, camp, []
     csv_path, png = camp.write_results()
     return state, camp, [f"trajectory {csv_path}", f"plot {png}",
-                         f"log {log}" + (" (which cell measured what)" if len(labs) > 1 else "")]
+                         f"log {log}" + (" (which cell measured what)" if camp.is_fleet else "")]
 
 
 def _report(state: str, camp: Any, files: list[str], t0: float) -> int:
     """What the demo found, where its files are, how long it took."""
     if state == "interrupted":  # Ctrl-C or a stop signal: every process stopped, as for any command
-        print(f"\nthe campaign was interrupted after {len(camp.trials)} observations; "
-              + next(f for f in files if f.startswith("log ")))
+        print(f"\nthe campaign was interrupted after {len(camp.trials)} observations; log {camp.log.path}")
         return 130
     if not camp.trials:
-        print(f"\nthe campaign {state} before any observation; " + next(f for f in files if f.startswith("log ")))
+        print(f"\nthe campaign {state} before any observation; log {camp.log.path}")
         return 3
-    best, fleet = camp.best, len(camp.labs) > 1
+    best, fleet = camp.best, camp.is_fleet
     print(f"\nbest formulation vR/vY/vB/vW = {'/'.join(map(str, best.candidate))}, distance {best.value:.4f}, "
           f"found at trial {best.trial} of {len(camp.trials)}" + (f" on {best.cell}" if fleet else ""))
     for cell, why in camp.lost.items():

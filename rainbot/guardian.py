@@ -9,12 +9,11 @@ restarted service comes up latched.
 from __future__ import annotations
 
 import argparse
-import importlib
 import time
 from dataclasses import dataclass
 
 from .shared.latch import LatchFile
-from .shared.registry import service_info
+from .shared.registry import resolve, service_info
 
 
 @dataclass(frozen=True)
@@ -31,9 +30,8 @@ def halt_service(config, name: str, why: str) -> Halted:  # config: BenchConfig
     info = service_info(name)
     ok, detail = False, "no halt path: not an actuator"
     if info is not None and info.halt:
-        module, _, fn = info.halt.partition(":")
         try:
-            detail = getattr(importlib.import_module(module), fn)(config)
+            detail = resolve(info.halt)(config)
             ok = True
         except Exception as exc:  # the device may be gone too: say so, and latch anyway
             detail = f"halt failed: {exc}"

@@ -65,19 +65,20 @@ def is_actuator(name: str) -> bool:
     return bool(info and info.actuator)
 
 
+def resolve(ref: str) -> Any:
+    """What a declaration names, "module:name" (a service class, a halt path, a frontend, a model, a drawer),
+    imported only now."""
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def twin_drawer(name: str) -> Any:
     """The function a package declares to draw its samples in the twin, or None."""
     info = service_info(name)
-    if info is None or info.twin is None:
-        return None
-    module, _, fn = info.twin.partition(":")
-    return getattr(importlib.import_module(module), fn)
+    return None if info is None or info.twin is None else resolve(info.twin)
 
 
 def section_model(name: str) -> type | None:
     """The settings model a package declares for its [<name>] section of the bench config, or None."""
     info = service_info(name)
-    if info is None or info.config is None:
-        return None
-    module, _, cls = info.config.partition(":")
-    return getattr(importlib.import_module(module), cls)
+    return None if info is None or info.config is None else resolve(info.config)

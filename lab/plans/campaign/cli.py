@@ -71,7 +71,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     """One campaign, on the bench of the config given or across --cells (a fleet of one, or of several)."""
     from ....shared.config import load_config
     from ... import Lab
-    from .campaign import HEADER, load_campaign
+    from .campaign import load_campaign
     from .coordinator import Campaign
 
     spec = load_campaign(args.campaign)
@@ -80,13 +80,13 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     labs = {cfg.cell: Lab.connect(cfg) for cfg in cfgs}
     try:
         camp = Campaign(labs, spec, args.out, log_path)
-        print(HEADER + ("  cell" if len(labs) > 1 else ""), flush=True)
+        print(camp.table_header, flush=True)
         state = camp.run(resume=bool(args.resume))
         csv_path, png = camp.write_results() if camp.trials else (None, None)
     finally:
         for lab in labs.values():
             lab.close()
-    if len(labs) > 1:
+    if camp.is_fleet:
         for cell, why in camp.lost.items():
             print(f"{cell}: given up ({why})", flush=True)
     if state != "done":
@@ -96,7 +96,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         return 130 if state == "interrupted" else 3  # interrupted: as Ctrl-C ends any command
     best = camp.best
     print(f"best {best.candidate} value {best.value:.4f} (trial {best.trial}"
-          + (f", on {best.cell}" if len(labs) > 1 else "") + f"); table {csv_path}; plot {png}")
+          + (f", on {best.cell}" if camp.is_fleet else "") + f"); table {csv_path}; plot {png}")
     return 0
 
 

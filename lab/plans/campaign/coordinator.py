@@ -46,9 +46,9 @@ from ....optimiser.space import Space
 from ....shared import messages as m
 from ....shared.errors import BadInput, RainbotError
 from ....shared.jsonlog import JsonLog, file_stamp
-from ...engine import Aborted, Document, Engine, Unit
+from ...engine import Aborted, Document, Engine, Unit, operator_text
 from .approval import Approval
-from .campaign import CampaignSpec, Trial, stop_reason, trial_line, write_results
+from .campaign import HEADER, CampaignSpec, Trial, stop_reason, trial_line, write_results
 from .preparation import Preparation
 
 JOIN_S = 30.0  # how long the end waits for a cell still finishing a command
@@ -272,7 +272,7 @@ class Campaign:
             self._lock.notify_all()
         self.labs[cell].put(self.labs[cell].keys.observation(), m.Observation(
             trial=job.trial, candidate=list(job.candidate), value=value, best=best, spectrum=spectrum))
-        self.say(trial_line(job.trial, job.candidate, value, best) + (f"   {cell}" if len(self.labs) > 1 else ""))
+        self.say(trial_line(job.trial, job.candidate, value, best) + (f"   {cell}" if self.is_fleet else ""))
 
     def cell_lost(self, cell: str, why: str, aborted: bool = False) -> None:
         """No more work for `cell`; the job it had goes to the front of the queue for another."""
@@ -291,7 +291,7 @@ class Campaign:
         engine = self._engines.get(cell)
         if engine is not None:
             engine.request_abort()
-        if len(self.labs) > 1:
+        if self.is_fleet:
             self.say(f"  {cell} gets no more work: {why}" + (f"; trial {job.trial} goes to another cell" if job
                                                              else ""))
 
@@ -362,13 +362,11 @@ class Campaign:
 
     def _cell_said(self, cell: str, doc: Document) -> None:
         """What a cell's engine says (a resume, a recovery) and asks of the operator (a failure it waits on)."""
-        who = f"{cell}: " if len(self.labs) > 1 else ""
+        which = cell if self.is_fleet else None
         if doc["kind"] == "say":
-            self.say(f"  {who}{doc['text'].strip()}")
+            self.say(f"  {which + ': ' if which else ''}{doc['text'].strip()}")
         elif doc["kind"] == "operator":
-            self.say(f"\n  {who}[{doc['state']}] {doc['message']}" + (f"\n  error: {doc['error']}" if doc["error"]
-                                                                     else "")
-                     + f"\n  (rainbot-svc run-ctl resume | abort{f' -c <{cell} config>' if who else ''})")
+            self.say(operator_text(doc, which))
 
     def _usable(self) -> int:
         return sum(1 for c in self.labs if c not in self._lost)
@@ -469,6 +467,16 @@ class Campaign:
 
     # ----------------------------------------------------------------- results
     @property
+    def is_fleet(self) -> bool:
+        """Several cells: the table, the messages and trajectory.csv name the cell."""
+        return len(self.labs) > 1
+
+    @property
+    def table_header(self) -> str:
+        """The header of the trial table it prints (trial_line's, and the cell in a fleet)."""
+        return HEADER + ("  cell" if self.is_fleet else "")
+
+    @property
     def best(self) -> Trial:
         return min(self.trials, key=lambda t: t.value)
 
@@ -478,4 +486,4 @@ class Campaign:
 
     def write_results(self) -> tuple[Path, Path | None]:
         return write_results(self.out, self.space, self.spec.objective, sorted(self.trials, key=lambda t: t.trial),
-                             fleet=len(self.labs) > 1)
+                             fleet=self.is_fleet)
