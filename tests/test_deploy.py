@@ -150,8 +150,11 @@ def test_services_tell_systemd_they_are_ready_keep_pinging_its_watchdog_and_say_
     assert got and got[0][1] == "READY=1" and sum(m == "WATCHDOG=1" for _, m in got) >= 2, got
     got.clear()
     twin = procs.rainbot("twin", "-c", str(path), "--no-serve", "--out", str(tmp_path / "twin"), name="twin", **env)
-    drain(time.monotonic() + 8.0)
+    ready_by = time.monotonic() + 60  # the twin imports rerun-sdk first: seconds on a busy machine
+    while "READY=1" not in [m for _, m in got] and time.monotonic() < ready_by:
+        drain(time.monotonic() + 0.5)
     assert "READY=1" in [m for _, m in got], got
+    drain(time.monotonic() + 4.5)  # the router's and the twin's pings, each at half of WatchdogSec
     pings = [t for t, m in got if m == "WATCHDOG=1"]
     assert len(pings) >= 3 and max(b - a for a, b in itertools.pairwise(pings)) < 3.0, pings  # within WatchdogSec
     got.clear()
@@ -183,3 +186,20 @@ def test_an_endpoint_started_inside_a_process_tells_systemd_nothing(tmp_path, ro
     with pytest.raises(TimeoutError):
         sock.recv(4096)  # neither READY=1 nor STOPPING=1
     assert sys.getswitchinterval() == before
+
+
+def test_every_package_folder_is_in_the_wheel():
+    """pyproject lists its packages by hand (the folders map into one namespace): a folder left off is missing
+    from a wheel (pip install rainbot, not -e), as services/balance was."""
+    import tomllib
+
+    tool = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(tool["packages"])
+    found = set()
+    for name, folder in tool["package-dir"].items():
+        for init in (REPO / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(REPO / folder).parts
+            if ".venv" not in rel and "__pycache__" not in rel:
+                found.add(".".join((name, *rel)))
+    assert found - listed == set(), "packages missing from pyproject's [tool.setuptools] packages"
+    assert listed - found == set(), "packages listed that have no folder"

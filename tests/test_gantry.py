@@ -319,7 +319,8 @@ def test_long_move_goes_out_in_pieces_with_bounded_lookahead_and_an_estop_cuts_i
         420, 420, 500, speed=5.0))))
     th.start()
     wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"], 5, "moving")
-    time.sleep(1.0)
+    # Pieces go out as earlier ones finish: by the fourth the lookahead has been full and drained.
+    wait_for(lambda: sum(ln.startswith("G1") for ln in lines) >= 4, 20, "four pieces of the move sent")
     # Never more than the bound queued in the printer (+0.1 s: at x20 the pty's millisecond latency is 20x).
     queued = lab.call("bench", "truth")["printer_max_queued_s"]
     assert queued <= GantryConfig.of(cfg).lookahead_s + 0.1, queued

@@ -9,9 +9,12 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
+from pathlib import Path
 
 import pytest
 from rainbot.shared.errors import EStopped, Refused
+from rainbot.shared.jsonlog import JsonLog
 
 from .conftest import TRACK_REL, VOL_REL, start_long_move, wait_for
 from .test_pipette_bench import start_bench
@@ -268,12 +271,14 @@ def test_a_campaign_pauses_survives_a_killed_pipette_aborts_and_resumes_from_its
         wait_for(lambda: len(obs()) >= 1, 240, "one observation")
         assert _cli(path, "run-ctl", "pause").returncode == 0
         wait_for(lambda: _run_state(lab).get("state") == "paused", 120, "paused at the next experiment")
-        n = len(obs())
-        time.sleep(1.0)
-        assert len(obs()) == n  # nothing runs while paused
+        cell_log = Path(next(r["log"] for r in JsonLog(log).read() if r["kind"] == "cell_run"))
+        logged, resumed_at = len(JsonLog(cell_log).read()), datetime.now(UTC)  # its engine logs each stage it runs
         resumed = _cli(path, "run-ctl", "resume")
         assert resumed.returncode == 0 and re.search(r"state=(resuming|running)", resumed.stdout), resumed.stdout
         wait_for(lambda: lab.call("bench", "truth")["tip"] is not None, 60, "a transfer under way")
+        wait_for(lambda: len(JsonLog(cell_log).read()) > logged, 60, "the transfer in the cell's log")
+        after = [datetime.fromisoformat(r["ts"]) for r in JsonLog(cell_log).read()[logged:]]
+        assert min(after) > resumed_at, after  # nothing was done while it was paused
         _kill_and_recover(sup, lab, path, "pipette", latched=True)  # it waits for the operator, as a run does
         assert _cli(path, "run-ctl", "abort").returncode == 0
         output = run.communicate(timeout=240)[0]
