@@ -298,6 +298,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --sim and no --config: also the simulated webcam and the camera service")
     p.add_argument("--port", type=int, default=7447,
                    help="with --sim and no --config: the loopback router's port (default 7447, the default config's)")
+    p.add_argument("--deck", default=None, metavar="DECK.toml",
+                   help="with --sim and no --config: the simulated bench's deck (default the shipped example, "
+                        "deploy/deck.example.toml): try your own deck file before the printer runs it")
     p.add_argument("--run-dir", default=None,
                    help="with --sim and no --config: the simulated bench's folder (its bench.toml, ptys, deck state "
                         "and logs); default $TMPDIR/rainbot-sim, i.e. /tmp/rainbot-sim")
@@ -309,6 +312,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
     if args.cells > 1 and (args.config or not args.sim):
         raise BadInput("--cells: with --sim only (a real fleet is one `up --config` per bench)", field="cells")
+    if args.deck and (args.config or not args.sim):
+        raise BadInput("--deck: with --sim only (a bench config names its own deck)", field="deck")
     if args.config:
         config_path = Path(args.config)
         cfgs = [load_config(config_path)]
@@ -318,7 +323,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         run_dir.mkdir(parents=True, exist_ok=True)
         from .services.bench.simconfig import fleet_configs
 
-        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera)
+        deck = Path(args.deck).resolve() if args.deck else None
+        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera, deck=deck)
+        if deck is not None:  # refused here, naming the labware, before anything starts
+            from .services.gantry.config import bench_deck
+
+            bench_deck(cfgs[0], state=False)
         paths = []
         for cfg in cfgs:
             if args.camera:

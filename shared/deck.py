@@ -14,10 +14,11 @@ import string
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Discriminator, Field, Tag, model_validator
 
+from . import labware
 from .config import Limits
 from .errors import BadInput, Refused
 from .jsonlog import write_json_atomic
@@ -32,8 +33,48 @@ class LiquidSpec(Model):
     color: str = "#3080ff"  # display colour for the twin
 
 
-class LabwareSpec(Model):
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z][A-Za-z0-9_-]*$")
+NAME = r"^[A-Za-z][A-Za-z0-9_-]*$"
+
+
+def opening_area(diameter: float | None, size: tuple[float, float] | None) -> float:
+    """A well's opening, mm^2: round (`diameter`) or rectangular (`size`, X by Y)."""
+    if diameter is not None:
+        return math.pi * (diameter / 2) ** 2
+    assert size is not None
+    return size[0] * size[1]
+
+
+class WellSetup(Model):
+    """One well's own settings: what protocols call it (`red` for tubes:A1) and what it holds at the start."""
+
+    name: str | None = Field(None, pattern=NAME)
+    liquid: str | None = None
+    volume_ul: float = Field(0.0, ge=0)
+
+
+class _LabwareSpec(Model):
+    """What every deck entry may say, drawn by hand or from a definition."""
+
+    name: str = Field(min_length=1, pattern=NAME)
+    liquid: str | None = None  # initial liquid in every well
+    volume_ul: float = Field(0.0, ge=0)  # initial volume in every well
+    wells: dict[str, WellSetup] = Field(default_factory=dict)  # per well, by the labware's own well name
+    stirred: bool = False
+    sensor: bool = False  # the colour sensor looks into this vessel
+
+    @model_validator(mode="after")
+    def _contents(self) -> _LabwareSpec:
+        if self.volume_ul > 0 and self.liquid is None:
+            raise ValueError("volume_ul given without a liquid")
+        for wn, ws in self.wells.items():
+            if ws.volume_ul > 0 and ws.liquid is None:
+                raise ValueError(f"wells.{wn}: volume_ul given without a liquid")
+        return self
+
+
+class DrawnLabware(_LabwareSpec):
+    """Labware described by its geometry: a grid of identical wells (or one)."""
+
     kind: Literal["vessel", "plate", "tiprack", "waste"]
     x: float  # centre of the vessel, or of well A1
     y: float
@@ -45,13 +86,9 @@ class LabwareSpec(Model):
     columns: int = Field(1, ge=1, le=48)
     pitch: float = Field(9.0, gt=0)
     capacity_ul: float | None = Field(None, gt=0)  # per well; default: what the well's geometry holds
-    liquid: str | None = None  # initial liquid in every well
-    volume_ul: float = Field(0.0, ge=0)  # initial volume in every well
-    stirred: bool = False
-    sensor: bool = False  # the colour sensor looks into this vessel
 
     @model_validator(mode="after")
-    def _shape(self) -> LabwareSpec:
+    def _shape(self) -> DrawnLabware:
         if (self.diameter is None) == (self.size is None):
             raise ValueError("give exactly one of diameter or size")
         if self.size is not None and min(self.size) <= 0:
@@ -63,38 +100,57 @@ class LabwareSpec(Model):
             self.capacity_ul = geometric
         if self.volume_ul > self.capacity_ul:
             raise ValueError(f"volume_ul {self.volume_ul} exceeds capacity_ul {self.capacity_ul}")
-        if self.volume_ul > 0 and self.liquid is None:
-            raise ValueError("volume_ul given without a liquid")
         if self.capacity_ul > geometric * 1.001:
             raise ValueError(f"capacity_ul {self.capacity_ul:g} is more than the well holds ({geometric:.0f})")
         return self
 
     @property
     def area_mm2(self) -> float:
-        if self.diameter is not None:
-            return math.pi * (self.diameter / 2) ** 2
-        assert self.size is not None
-        return self.size[0] * self.size[1]
+        return opening_area(self.diameter, self.size)
 
-    @property
-    def half_extent(self) -> tuple[float, float]:
-        if self.diameter is not None:
-            return self.diameter / 2, self.diameter / 2
-        assert self.size is not None
-        return self.size[0] / 2, self.size[1] / 2
 
-    def footprint(self) -> tuple[float, float, float, float]:
-        """The labware's outline (x0, y0, x1, y1), wells plus a half-pitch border for grids."""
-        hx, hy = self.half_extent
-        if self.rows * self.columns > 1:
-            hx = max(hx, self.pitch / 2)
-            hy = max(hy, self.pitch / 2)
-        return (
-            self.x - hx,
-            self.y - hy,
-            self.x + (self.columns - 1) * self.pitch + hx,
-            self.y + (self.rows - 1) * self.pitch + hy,
-        )
+class DefinedLabware(_LabwareSpec):
+    """Labware from an Opentrons definition (shared/labware.py), placed on this deck."""
+
+    load: str | None = None  # a Labware Library load name
+    version: int | None = Field(None, ge=1)  # of `load`; default its newest
+    definition: str | dict[str, Any] | None = None  # a Labware Creator file (relative to the deck file), or itself
+    at: tuple[float, float, float]  # where the definition's origin (front-left-bottom corner) sits, printer mm
+    rotation: Literal[0, 90, 180, 270] = 0  # counter-clockwise seen from above, about `at`
+    kind: Literal["vessel", "plate", "tiprack", "waste"] | None = None  # default: what the definition is
+    pick_depth_mm: float | None = Field(None, ge=0, le=20)  # a tip rack's: the cone pressed below the tip's seat
+
+    @model_validator(mode="after")
+    def _source(self) -> DefinedLabware:
+        if (self.load is None) == (self.definition is None):
+            raise ValueError("give exactly one of load (a Labware Library name) or definition (a file)")
+        if self.version is not None and self.load is None:
+            raise ValueError("version goes with load")
+        return self
+
+
+def _drawn_or_defined(v: Any) -> str:
+    if isinstance(v, dict):
+        return "<defined>" if "load" in v or "definition" in v else "<drawn>"
+    return "<defined>" if isinstance(v, DefinedLabware) else "<drawn>"
+
+
+LabwareSpec = Annotated[Annotated[DrawnLabware, Tag("<drawn>")] | Annotated[DefinedLabware, Tag("<defined>")],
+                        Discriminator(_drawn_or_defined)]
+
+
+@dataclass(frozen=True)
+class Labware:
+    """A deck entry as placed: its kind and outline in printer mm (its wells are the deck's)."""
+
+    name: str
+    kind: str
+    footprint: tuple[float, float, float, float]  # x0, y0, x1, y1
+    top: float  # its highest point (printer Z)
+    stirred: bool = False
+    sensor: bool = False
+    tip_length_mm: float | None = None  # a tip rack's tips, as its definition gives them
+    title: str = ""  # what it is: the definition's display name
 
 
 class CarriageSensor(Model):
@@ -120,15 +176,37 @@ class Well:
     y: float
     z_bottom: float
     z_top: float
-    area_mm2: float
     capacity_ul: float
+    diameter: float | None = None  # a round opening, else `size` (X by Y mm)
+    size: tuple[float, float] | None = None
     single: bool = False  # the labware's only well: referred to by the labware's name alone
+    alias: str | None = None  # its own name on the deck ("red" for tubes:A1): how every record names it
     contents: dict[str, float] = field(default_factory=dict)  # liquid -> uL
     on_change: Callable[[], None] | None = field(default=None, repr=False, compare=False)  # persists the deck
 
     @property
     def ref(self) -> str:
+        if self.alias:
+            return self.alias
         return self.labware if self.single else f"{self.labware}:{self.name}"
+
+    @property
+    def area_mm2(self) -> float:
+        return opening_area(self.diameter, self.size)
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        if self.diameter is not None:
+            return self.diameter / 2, self.diameter / 2
+        assert self.size is not None
+        return self.size[0] / 2, self.size[1] / 2
+
+    def contains(self, x: float, y: float) -> bool:
+        """(x, y) is over this well's opening."""
+        hx, hy = self.half_extent
+        if self.diameter is not None:
+            return (x - self.x) ** 2 + (y - self.y) ** 2 <= hx**2
+        return abs(x - self.x) <= hx and abs(y - self.y) <= hy
 
     @property
     def volume_ul(self) -> float:
@@ -170,6 +248,68 @@ def well_names(rows: int, columns: int) -> list[str]:
     return [f"{string.ascii_uppercase[r]}{c + 1}" for r in range(rows) for c in range(columns)]
 
 
+def place(spec: DrawnLabware | DefinedLabware) -> tuple[Labware, list[Well]]:
+    """A deck entry in printer mm: its outline and its wells (empty), in the order tips are taken."""
+    if isinstance(spec, DrawnLabware):
+        return _place_drawn(spec)
+    return _place_defined(spec)
+
+
+def _place_drawn(spec: DrawnLabware) -> tuple[Labware, list[Well]]:
+    if spec.diameter is not None:
+        hx = hy = spec.diameter / 2
+    else:
+        assert spec.size is not None
+        hx, hy = spec.size[0] / 2, spec.size[1] / 2
+    one = spec.rows * spec.columns == 1
+    wells = []
+    for idx, wn in enumerate(well_names(spec.rows, spec.columns)):
+        r, c = divmod(idx, spec.columns)
+        wells.append(Well(labware=spec.name, name=wn, x=spec.x + c * spec.pitch, y=spec.y + r * spec.pitch,
+                          z_bottom=spec.z_bottom, z_top=spec.z_bottom + spec.depth,
+                          capacity_ul=spec.capacity_ul or 0.0, diameter=spec.diameter, size=spec.size, single=one))
+    if not one:  # a grid's outline: its wells plus half a pitch
+        hx, hy = max(hx, spec.pitch / 2), max(hy, spec.pitch / 2)
+    outline = (spec.x - hx, spec.y - hy, spec.x + (spec.columns - 1) * spec.pitch + hx,
+               spec.y + (spec.rows - 1) * spec.pitch + hy)
+    return Labware(spec.name, spec.kind, outline, spec.z_bottom + spec.depth, spec.stirred, spec.sensor,
+                   title=spec.name), wells
+
+
+def _place_defined(spec: DefinedLabware) -> tuple[Labware, list[Well]]:
+    if spec.load is not None:
+        d = labware.library_definition(spec.load, spec.version)
+    elif isinstance(spec.definition, dict):
+        d = labware.parse_definition(spec.definition, "definition")
+    else:  # load_deck reads a file into the spec; a path left here was never read
+        raise BadInput(f"definition: {spec.definition!r} was not read (load the deck with load_deck)",
+                       field="definition")
+    kind = spec.kind or ("tiprack" if d.tiprack else "vessel" if len(d.wells) == 1 else "plate")
+    if (kind == "tiprack") != d.tiprack:
+        raise BadInput(f"kind: {d.origin} is {'' if d.tiprack else 'not '}a tip rack, so it cannot be a {kind}",
+                       field="kind")
+    if kind in ("vessel", "waste") and len(d.wells) != 1:
+        raise BadInput(f"kind: a {kind} has one well; {d.origin} has {len(d.wells)}", field="kind")
+    if kind == "tiprack" and spec.pick_depth_mm is None:
+        raise BadInput("pick_depth_mm: a tip rack needs it (how far below a tip's seat the cone presses to take "
+                       "it; measured on this bench, see docs/labware.md)", field="pick_depth_mm")
+    ax, ay, az = spec.at
+    press = spec.pick_depth_mm or 0.0
+    wells = []
+    for wn, ws in d.wells.items():
+        dx, dy = labware.turn(ws.x, ws.y, spec.rotation)
+        size = ws.size if ws.size is None or spec.rotation in (0, 180) else (ws.size[1], ws.size[0])
+        bottom = az + ws.z
+        wells.append(Well(labware=spec.name, name=wn, x=ax + dx, y=ay + dy,
+                          z_bottom=bottom - press if kind == "tiprack" else bottom, z_top=bottom + ws.depth,
+                          capacity_ul=ws.capacity_ul, diameter=ws.diameter, size=size, single=len(d.wells) == 1))
+    corners = [labware.turn(cx, cy, spec.rotation) for cx in (0.0, d.dimensions[0]) for cy in (0.0, d.dimensions[1])]
+    outline = (ax + min(c[0] for c in corners), ay + min(c[1] for c in corners),
+               ax + max(c[0] for c in corners), ay + max(c[1] for c in corners))
+    top = max(az + d.dimensions[2], *(w.z_top for w in wells))
+    return Labware(spec.name, kind, outline, top, spec.stirred, spec.sensor, d.tip_length_mm, d.display_name), wells
+
+
 class Deck:
     """A validated deck with tracked liquids and tips. Copy it with `clone()` to simulate."""
 
@@ -191,48 +331,72 @@ class Deck:
 
     def _build(self) -> None:
         lim = self.limits
-        for i, lw in enumerate(self.spec.labware):
-            if lw.name in self.labware:
-                raise self._err(i, f"duplicate labware name {lw.name!r}")
-            if lw.liquid is not None and lw.liquid not in self.spec.liquids:
-                known = ", ".join(sorted(self.spec.liquids)) or "none"
-                raise self._err(i, f"{lw.name}: unknown liquid {lw.liquid!r} (liquids defined: {known})")
-            x0, y0, x1, y1 = lw.footprint()
+        self.aliases: dict[str, Well] = {}
+        for i, spec in enumerate(self.spec.labware):
+            if spec.name in self.labware:
+                raise self._err(i, f"duplicate labware name {spec.name!r}")
+            try:
+                lw, wells = place(spec)
+            except BadInput as exc:
+                raise self._err(i, f"{spec.name}: {exc.message}") from exc
+            x0, y0, x1, y1 = lw.footprint
             if x0 < lim.x.min or x1 > lim.x.max or y0 < lim.y.min or y1 > lim.y.max:
                 raise self._err(
                     i,
                     f"{lw.name}: footprint x {x0:.1f}..{x1:.1f}, y {y0:.1f}..{y1:.1f} is outside the gantry's "
                     f"travel (x {lim.x.min:g}..{lim.x.max:g}, y {lim.y.min:g}..{lim.y.max:g})",
                 )
-            if lw.z_bottom < lim.z.min or lw.z_bottom + lw.depth > lim.z.max:
-                raise self._err(i, f"{lw.name}: z {lw.z_bottom:g}..{lw.z_bottom + lw.depth:g} outside Z travel")
-            for j, other in enumerate(self.spec.labware[:i]):
-                if _overlap(lw.footprint(), other.footprint()):
+            low = min(w.z_bottom for w in wells)
+            if low < lim.z.min or lw.top > lim.z.max:
+                raise self._err(i, f"{lw.name}: z {low:g}..{lw.top:g} outside Z travel "
+                                f"({lim.z.min:g}..{lim.z.max:g})")
+            for j, other in enumerate(self.labware.values()):
+                if _overlap(lw.footprint, other.footprint):
                     raise self._err(i, f"{lw.name} overlaps {other.name} (labware[{j}])")
+            self._fill(i, spec, lw, wells)
             self.labware[lw.name] = lw
-            wells: dict[str, Well] = {}
-            for idx, wn in enumerate(well_names(lw.rows, lw.columns)):
-                r, c = divmod(idx, lw.columns)
-                w = Well(
-                    labware=lw.name,
-                    name=wn,
-                    x=lw.x + c * lw.pitch,
-                    y=lw.y + r * lw.pitch,
-                    z_bottom=lw.z_bottom,
-                    z_top=lw.z_bottom + lw.depth,
-                    area_mm2=lw.area_mm2,
-                    capacity_ul=lw.capacity_ul,
-                    single=lw.rows * lw.columns == 1,
-                )
-                if lw.liquid and lw.volume_ul > 0:
-                    w.contents[lw.liquid] = lw.volume_ul
-                wells[wn] = w
-            self.wells[lw.name] = wells
+            self.wells[lw.name] = {w.name: w for w in wells}
+        clash = set(self.aliases) & set(self.labware)
+        if clash:
+            raise self._err(None, f"well name {sorted(clash)[0]!r} is also a labware's name")
         if self.spec.safe_z is not None and self.spec.safe_z < self.highest_top() + self.spec.clearance_mm:
             raise self._err(None, f"safe_z {self.spec.safe_z:g} is below the highest labware top plus clearance "
                             f"({self.highest_top() + self.spec.clearance_mm:g})")
         if self.safe_z > lim.z.max:
             raise self._err(None, f"safe travel height {self.safe_z:g} is above Z travel ({lim.z.max:g})")
+
+    def _fill(self, i: int, spec: DrawnLabware | DefinedLabware, lw: Labware, wells: list[Well]) -> None:
+        """The entry's liquids and its wells' own names, each checked."""
+        by_name = {w.name: w for w in wells}
+
+        def known(liquid: str | None, where: str) -> None:
+            if liquid is not None and liquid not in self.spec.liquids:
+                have = ", ".join(sorted(self.spec.liquids)) or "none"
+                raise self._err(i, f"{lw.name}: {where}unknown liquid {liquid!r} (liquids defined: {have})")
+
+        known(spec.liquid, "")
+        for w in wells:
+            if spec.liquid and spec.volume_ul > 0:
+                if spec.volume_ul > w.capacity_ul + 1e-6:
+                    raise self._err(i, f"{lw.name}: volume_ul {spec.volume_ul:g} exceeds {w.name}'s capacity "
+                                    f"({w.capacity_ul:g} uL)")
+                w.contents[spec.liquid] = spec.volume_ul
+        for wn, setup in spec.wells.items():
+            if wn not in by_name:
+                raise self._err(i, f"{lw.name}: wells.{wn}: no such well (wells {wells[0].name}..{wells[-1].name})")
+            w = by_name[wn]
+            known(setup.liquid, f"wells.{wn}: ")
+            if setup.liquid and setup.volume_ul > 0:
+                if setup.volume_ul > w.capacity_ul + 1e-6:
+                    raise self._err(i, f"{lw.name}: wells.{wn}: volume_ul {setup.volume_ul:g} exceeds its capacity "
+                                    f"({w.capacity_ul:g} uL)")
+                w.contents = {setup.liquid: setup.volume_ul}
+            if setup.name is not None:
+                if setup.name in self.aliases:
+                    raise self._err(i, f"{lw.name}: wells.{wn}: name {setup.name!r} is taken by "
+                                    f"{self.aliases[setup.name].labware}:{self.aliases[setup.name].name}")
+                w.alias = setup.name
+                self.aliases[setup.name] = w
 
     def clone(self) -> Deck:
         """A copy to simulate on: nothing it does is persisted."""
@@ -284,24 +448,28 @@ class Deck:
 
     # ----------------------------------------------------------------- queries
     def highest_top(self) -> float:
-        return max((lw.z_bottom + lw.depth for lw in self.spec.labware), default=self.limits.z.min)
+        return max((lw.top for lw in self.labware.values()), default=self.limits.z.min)
 
     @property
     def safe_z(self) -> float:
         return self.spec.safe_z if self.spec.safe_z is not None else self.highest_top() + self.spec.clearance_mm
 
     def well(self, ref: str, well: str | None = None) -> Well:
-        """A well by reference: 'mix', 'plate:B3' or ('plate', 'B3')."""
+        """A well by reference: 'mix', 'plate:B3', ('plate', 'B3') or a well's own name ('red')."""
+        if ref in self.aliases:  # one well, as a vessel is: its only well is A1
+            w = self.aliases[ref]
+            if well not in (None, "A1"):
+                raise BadInput(f"{ref} names one well ({w.labware}:{w.name}): it has no well {well!r}", field="well")
+            return w
         name, _, wn = ref.partition(":")
         wn = well or wn or "A1"
         if name not in self.wells:
-            known = ", ".join(sorted(self.wells)) or "none"
+            known = ", ".join(sorted([*self.wells, *self.aliases])) or "none"
             raise BadInput(f"unknown labware {name!r} (deck has: {known})", field="labware")
         wells = self.wells[name]
         if wn not in wells:
-            lw = self.labware[name]
-            raise BadInput(f"{name} has no well {wn!r} (wells A1..{well_names(lw.rows, lw.columns)[-1]})",
-                           field="well")
+            names = list(wells)
+            raise BadInput(f"{name} has no well {wn!r} (wells {names[0]}..{names[-1]})", field="well")
         return wells[wn]
 
     def sensor_vessel(self, tip_xy: tuple[float, float] | None = None) -> Well | None:
@@ -310,23 +478,19 @@ class Deck:
         cs = self.spec.carriage_sensor
         if cs is not None:
             return None if tip_xy is None else self.well_at(tip_xy[0] + cs.dx, tip_xy[1] + cs.dy)
-        for lw in self.spec.labware:
+        for lw in self.labware.values():
             if lw.sensor:
-                return self.wells[lw.name]["A1"]
+                return next(iter(self.wells[lw.name].values()))
         return None
 
-    def of_kind(self, kind: str) -> list[LabwareSpec]:
-        return [lw for lw in self.spec.labware if lw.kind == kind]
+    def of_kind(self, kind: str) -> list[Labware]:
+        return [lw for lw in self.labware.values() if lw.kind == kind]
 
     def well_at(self, x: float, y: float) -> Well | None:
         """The well whose opening contains (x, y), if any."""
-        for name, lw in self.labware.items():
-            hx, hy = lw.half_extent
-            for w in self.wells[name].values():
-                if lw.diameter is not None:
-                    if (x - w.x) ** 2 + (y - w.y) ** 2 <= hx**2:
-                        return w
-                elif abs(x - w.x) <= hx and abs(y - w.y) <= hy:
+        for wells in self.wells.values():
+            for w in wells.values():
+                if w.contains(x, y):
                     return w
         return None
 
@@ -337,9 +501,9 @@ class Deck:
             return w.z_bottom
         floor = self.limits.z.min
         for lw in self.labware.values():
-            x0, y0, x1, y1 = lw.footprint()
+            x0, y0, x1, y1 = lw.footprint
             if x0 <= x <= x1 and y0 <= y <= y1:
-                floor = max(floor, lw.z_bottom + lw.depth)
+                floor = max(floor, lw.top)
         return floor
 
     def check_path(self, start: tuple[float, float, float], end: tuple[float, float, float]) -> None:
@@ -382,7 +546,7 @@ class Deck:
         racks = [r.name for r in self.of_kind("tiprack")]
         if rack is not None and rack not in racks:
             raise BadInput(f"rack: {rack!r} is not a tip rack on this deck ({', '.join(racks)})", field="rack")
-        freed = {t for t in self.used_tips if rack is None or t.startswith(f"{rack}:")}
+        freed = {w.ref for r in racks if rack in (None, r) for w in self.wells[r].values()} & self.used_tips
         self.used_tips -= freed
         self.save()
         return len(freed)
@@ -391,7 +555,7 @@ class Deck:
         wastes = self.of_kind("waste")
         if not wastes:
             raise Refused("the deck has no waste", code="no_waste")
-        return self.wells[wastes[0].name]["A1"]
+        return next(iter(self.wells[wastes[0].name].values()))
 
     def volumes(self) -> dict[str, dict[str, float]]:
         """Contents of every non-empty well, by reference."""
@@ -433,6 +597,13 @@ class DeckState:
 def load_deck(path: str | Path, limits: Limits | None = None, state: str | Path | None = None) -> Deck:
     """The deck from its file; with `state`, as it is now (tips used, contents) and kept so."""
     spec = validate(DeckSpec, read_toml(path), str(path))
+    # A Labware Creator file is read here, once: from then on the deck carries the definition (on the bus too).
+    for i, lw in enumerate(spec.labware):
+        if isinstance(lw, DefinedLabware) and isinstance(lw.definition, str):
+            try:
+                lw.definition = labware.file_definition(Path(path).parent / lw.definition).raw
+            except BadInput as exc:
+                raise BadInput(f"{path}: labware[{i}]: {lw.name}: {exc.message}", field=f"labware[{i}]") from exc
     deck = Deck(spec, limits, source=str(path))
     if state is not None:
         ds = DeckState(state)

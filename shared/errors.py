@@ -63,7 +63,8 @@ def from_validation(exc: ValidationError, prefix: str = "") -> BadInput:
             first_field = first_field or ctx["field"]
             parts.append(ctx["message"])
             continue
-        loc = ".".join(str(p) for p in err["loc"]) or "(root)"
+        # A tagged union's tag (written <tag>: shared/deck.py's drawn or defined labware) is not a field's name.
+        loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("<")) or "(root)"
         loc = f"{prefix}{loc}" if prefix else loc
         first_field = first_field or loc
         parts.append(f"{loc}: {err['msg']}")

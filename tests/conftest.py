@@ -17,6 +17,9 @@ from rainbot.shared.ports import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
 REPO = Path(__file__).resolve().parents[1]
+# The published bench with every labware drawn by its geometry (the shipped deck takes its labware from the
+# Labware Library): for drawn labware's own tests, and the liquid physics' (its tubes are 10 mm below the rim).
+DRAWN_DECK = REPO / "tests" / "data" / "deck-drawn.toml"
 # Volumes against what was asked, on a simulated bench: every relay pulse is as long as asked whatever the
 # load (the bench's shared time stands still while the pulse's timer is late: shared/clock.py), so what is
 # left is the simulated actuator's own volume error (world.DISPENSE_CV, 0.25 % per actuation).
@@ -144,7 +147,7 @@ def router(procs: Procs, tmp_path: Path):
     from rainbot.services.bench.simconfig import sim_config
 
     port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, speed=20.0)
+    cfg = sim_config(tmp_path / "run", router_port=port, speed=20.0, deck=DRAWN_DECK)
     path = tmp_path / "bench.toml"
     cfg.save(path)
     procs.rainbot("router", "--config", str(path), name="router")

@@ -17,7 +17,7 @@ from rainbot.services.pipette.config import PipetteConfig
 from rainbot.services.pipette.gravimetric import water_density
 from rainbot.shared.config import load_config
 
-from .conftest import wait_for
+from .conftest import DRAWN_DECK, wait_for
 
 READINGS = {200.0: [199.1, 199.6, 200.3, 198.9], 500.0: [497.2, 498.8, 498.1], 1000.0: [995.0, 997.5]}
 
@@ -113,7 +113,7 @@ def test_bad_arguments_are_refused(tmp_path):
 @pytest.mark.slow
 def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_path):
     bench = tmp_path / "bench.toml"
-    sim_config(tmp_path / "run").save(bench)
+    sim_config(tmp_path / "run", deck=DRAWN_DECK).save(bench)
     # x5: a press lasts as long as the pipette's process is scheduled, and a busy VM can deschedule it for
     # tens of ms; the balance weighs what was delivered, so the time scale sets how much that shows.
     tmp = tmp_path / "tmp"  # the temporary folder the simulated bench uses, removed at the end

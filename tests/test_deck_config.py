@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from rainbot.services.bench.simconfig import example_deck
 from rainbot.shared.config import load_config
 from rainbot.shared.deck import load_deck
 from rainbot.shared.errors import BadInput
+
+from .conftest import DRAWN_DECK
 
 BASE = '''
 [liquids]
@@ -37,8 +38,8 @@ def lw(name, x, y, **kw):
     return f'\n[[labware]]\nname = "{name}"\nx = {x}\ny = {y}\n{body}'
 
 
-def test_example_deck_queries():
-    d = load_deck(example_deck())
+def test_drawn_deck_queries():
+    d = load_deck(DRAWN_DECK)
     assert d.safe_z == pytest.approx(115.0)
     w = d.well("plate:B3")
     assert (w.x, w.y, w.z_top, w.z_bottom) == (176.0, 313.0, 29.0, 12.0)

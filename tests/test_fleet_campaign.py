@@ -17,7 +17,7 @@ from rainbot.lab.plans.campaign.cli import cell_configs
 from rainbot.optimiser.bias import Correction
 from rainbot.shared.errors import BadInput
 
-from .conftest import wait_for
+from .conftest import DRAWN_DECK, wait_for
 from .test_fleet import _svc
 
 CAMPAIGN = "target_formulation = [4, 3, 4, 2]\nbudget = {budget}\nbatch = 4\nn_init = 4\n"
@@ -35,7 +35,7 @@ def _fleet(procs, tmp_path: Path, cells: int) -> Path:
     from rainbot.shared.ports import free_port
 
     procs.rainbot("up", "--sim", "--cells", str(cells), "--run-dir", str(tmp_path / "fleet"),
-                  "--port", str(free_port()), "--no-twin", name="up")
+                  "--port", str(free_port()), "--no-twin", "--deck", str(DRAWN_DECK), name="up")
     wait_for(lambda: f"{cells} benches up on one router" in procs.log("up"), 180, f"{cells} benches up")
     return tmp_path / "fleet" / "bench1" / "bench.toml"
 

@@ -11,7 +11,7 @@ import pytest
 from rainbot.services.bench.slosh import G_MM_S2, Mode, Shape, _run
 from rainbot.services.bench.toolhead_sim import Segment
 
-from .conftest import wait_for
+from .conftest import DRAWN_DECK, wait_for
 from .test_pipette_bench import start_bench
 
 
@@ -38,11 +38,10 @@ def test_what_rises_over_the_rim_is_the_tilted_surfaces_volume_above_it():
 
 
 def test_a_y_move_shakes_the_bed_and_an_x_move_the_tip():
-    from rainbot.services.bench.simconfig import example_deck
     from rainbot.services.bench.slosh import Slosh
     from rainbot.shared.deck import load_deck
 
-    deck = load_deck(example_deck())
+    deck = load_deck(DRAWN_DECK)
     deck.well("water").contents["water"] = 45000.0  # full: 1.4 mm below the rim
     slosh = Slosh(deck, drop_accel=2000.0, drop_ul=2.0)
     along_y = Segment((300, 60, 100), (300, 200, 100), 0.0, 150.0, 3000.0)
@@ -51,7 +50,7 @@ def test_a_y_move_shakes_the_bed_and_an_x_move_the_tip():
     assert slosh.spills(along_x) == {}  # the bed stood still
     assert slosh.drop_falls(along_x) and not slosh.drop_falls(along_y)
     gentle = Segment((300, 200, 100), (300, 60, 100), 100.0, 100.0, 1500.0)
-    assert Slosh(load_deck(example_deck()), 2000.0, 2.0).spills(gentle) == {}  # 40 mL: 10 mm below the rim
+    assert Slosh(load_deck(DRAWN_DECK), 2000.0, 2.0).spills(gentle) == {}  # 40 mL: 10 mm below the rim
 
 
 def _bench_files(tmp: Path, cfg, liquid: bool) -> Path:
@@ -60,7 +59,7 @@ def _bench_files(tmp: Path, cfg, liquid: bool) -> Path:
     from rainbot.services.gantry.config import GantryConfig
 
     deck = tmp / "deck-full.toml"
-    text = Path(cfg.deck).read_text()
+    text = DRAWN_DECK.read_text()
     deck.write_text(text.replace("volume_ul = 40000.0          # 10 mm", "volume_ul = 45000.0          # 1 mm"))
     cfg.deck = str(deck)
     cfg.section("bench").drop_accel = 1000.0  # the water-to-mix travel: 1170 mm/s^2 along X at the stock 3000

@@ -13,10 +13,10 @@ from datetime import UTC, datetime
 
 import pytest
 from rainbot.services.bench.config import SimConfig
-from rainbot.services.bench.simconfig import example_deck, sim_config
+from rainbot.services.bench.simconfig import sim_config
 from rainbot.shared.model import read_toml
 
-from .conftest import TRACK_REL, VOL_REL, dead_man_tripped, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -62,7 +62,7 @@ def test_invalid_protocol_lists_every_problem_with_its_step(tmp_path):
 
 
 def test_dry_run_reports_each_problem_with_its_step_and_nothing_runs(tmp_path):
-    deck = read_toml(example_deck())
+    deck = read_toml(DRAWN_DECK)
     for lw in deck["labware"]:
         if lw["kind"] == "tiprack":
             lw["rows"], lw["columns"] = 1, 2  # 4 tips on the deck

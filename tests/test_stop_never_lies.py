@@ -16,7 +16,7 @@ import pytest
 from rainbot.shared.errors import EStopped, Refused
 from rainbot.shared.jsonlog import JsonLog
 
-from .conftest import TRACK_REL, VOL_REL, start_long_move, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, start_long_move, wait_for
 from .test_pipette_bench import start_bench
 
 
@@ -89,7 +89,7 @@ def supervised(tmp_path):
     from rainbot.services.bench.simconfig import sim_config
     from rainbot.shared.ports import free_port
 
-    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0)
+    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0, deck=DRAWN_DECK)
     with simulated_bench(cfg, tmp_path, watch=True) as bench:
         yield bench
 

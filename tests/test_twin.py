@@ -237,7 +237,7 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     assert twin.wait(timeout=30) == 0
     wait_for(lambda: not _servers(grpc), 10, "the twin's rerun server gone with it")
     rows = rrd_rows(out / "bench.rrd")
-    for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
+    for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/sources", "/bench/deck/plate",
                    "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
                    "/bench/carriage/tip", "/bench/deck/trail", "/bench/deck/commanded", "/bench/deck/sensor",
                    "/plots/gantry", "/plots/relays", "/events"):
@@ -419,7 +419,7 @@ def test_a_viewer_opened_late_finds_the_levels_racks_and_tip_drawn_again_within_
     deck = load_deck(example_deck())
     spec = deck.spec
     full = next(w for w in deck.all_wells() if w.contents)
-    rack = next(lw for lw in spec.labware if lw.kind == "tiprack")
+    rack = deck.of_kind("tiprack")[0]
     taken = f"{rack.name}:A1"
     rec = open_recording("bench", tmp_path / "k.rrd", None)
     scene = Scene(rec, Limits(), spec)
@@ -437,7 +437,7 @@ def test_a_viewer_opened_late_finds_the_levels_racks_and_tip_drawn_again_within_
     rec.flush()
     del rec
     rows = rrd_rows(tmp_path / "k.rrd")
-    lw = full.ref.split(":")[0]
+    lw = full.labware
     for entity in (f"/bench/deck/{lw}/liquid", f"/bench/deck/{rack.name}/tips", "/bench/carriage/tip/liquid"):
         times = [r["bench_time"] for r in rows[entity] if r.get("bench_time")]
         assert all(b - a <= period for a, b in itertools.pairwise(times)) and times[-1] >= t0 + 3 * period - period, \

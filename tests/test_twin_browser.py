@@ -55,8 +55,10 @@ def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(pro
             drv = chromium(*size, webgl=True)
             try:
                 open_viewer(drv, url, TIMELINE)
-                # the live edge: generous here (the benchmark measures how soon), never reached if it falls behind
-                wait_for(lambda d=drv: (look(d, TIMELINE).behind_s or 1e9) < 1.0, 90, f"the {layout} viewer live")
+                # The live edge: generous here, as the suite runs other tests beside it on two cores and the
+                # software rasteriser gets what they leave (the benchmark measures how soon on a quiet machine);
+                # never reached if the viewer falls behind.
+                wait_for(lambda d=drv: (look(d, TIMELINE).behind_s or 1e9) < 1.0, 240, f"the {layout} viewer live")
                 looks = []
                 for _ in range(LOOKS):
                     looks.append(look(drv, TIMELINE))

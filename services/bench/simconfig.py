@@ -82,16 +82,16 @@ def sim_ports(cfg: BenchConfig) -> list[str]:
 
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
-                  speed: float = 20.0) -> list[BenchConfig]:
+                  speed: float = 20.0, deck: Path | None = None) -> list[BenchConfig]:
     """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
     error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
     cells that are not identical, as real ones are not."""
     if cells == 1:
-        return [sim_config(run_dir, router_port=router_port, camera=camera, speed=speed)]
+        return [sim_config(run_dir, router_port=router_port, camera=camera, speed=speed, deck=deck)]
     out = []
     for k in range(1, cells + 1):
         cfg = sim_config(run_dir / f"bench{k}", router_port=router_port, seed=k, cell=f"bench{k}", camera=camera,
-                         speed=speed)
+                         speed=speed, deck=deck)
         sim = cfg.section("bench")
         i = k - 1  # bench1 as designed, then +1 step, -1 step, +2 steps, ...
         step = (1 if i % 2 else -1) * ((i + 1) // 2)

@@ -49,10 +49,9 @@ class Shape:
     width_x: float | None
 
     @classmethod
-    def of(cls, deck: Deck, well: Well) -> Shape:
-        spec = deck.labware[well.labware]
-        hx, hy = spec.half_extent
-        return cls(hy, None if spec.diameter is not None else 2 * hx)
+    def of(cls, well: Well) -> Shape:
+        hx, hy = well.half_extent
+        return cls(hy, None if well.diameter is not None else 2 * hx)
 
     def natural_w(self, depth: float) -> float:
         """The first mode's angular frequency at a liquid depth (mm)."""
@@ -102,7 +101,7 @@ class Slosh:
         return out
 
     def _drive(self, well: Well, seg: Segment, share: float) -> float:
-        shape = Shape.of(self.deck, well)
+        shape = Shape.of(well)
         depth = well.volume_ul / well.area_mm2
         freeboard = (well.z_top - well.z_bottom) - depth
         w = shape.natural_w(depth)

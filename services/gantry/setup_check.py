@@ -52,7 +52,7 @@ def problems(setup: PrinterSetup | None, limits: Limits, deck: Deck | None = Non
         out.append(f"[respond] is missing: the link check echoes its marker with RESPOND ({INSTALL})")
     if deck is not None:
         for name, lw in deck.labware.items():
-            x0, y0, x1, y1 = lw.footprint()
+            x0, y0, x1, y1 = lw.footprint
             if x0 < setup.axis_minimum[0] or x1 > setup.axis_maximum[0] or y0 < setup.axis_minimum[1] or \
                     y1 > setup.axis_maximum[1]:
                 out.append(f"labware {name} ({x0:g}..{x1:g} x {y0:g}..{y1:g}) lies outside the printer's travel")

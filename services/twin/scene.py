@@ -20,7 +20,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ...shared.clock import Clock
-from ...shared.deck import Deck, DeckSpec, LabwareSpec
+from ...shared.deck import Deck, DeckSpec, Labware, Well
 from ...shared.errors import RainbotError
 from ...shared.identity import FORGERIES
 from ...shared.registry import twin_drawer
@@ -225,61 +225,76 @@ class Scene:
         self.deck = Deck(spec, self.limits, source="bus")
         self.tips_drawn = {}
         self.colors = {name: rgb(liq.color) for name, liq in spec.liquids.items()}
-        for lw in spec.labware:
+        for lw in self.deck.labware.values():
             self._draw_labware(lw)
         self._draw_sensor()
         self.contents = {w.ref: dict(w.contents) for w in self.deck.all_wells() if w.contents}
         self._draw_liquids(set(self.deck.wells))
 
-    def _wells(self, lw: LabwareSpec) -> list[Any]:
+    def _wells(self, lw: Labware) -> list[Well]:
         assert self.deck is not None
         return list(self.deck.wells[lw.name].values())
 
-    def _draw_labware(self, lw: LabwareSpec) -> None:
+    def _shapes(self, path: str, wells: list[Well], heights: list[float], colors: list[Any], *, shrink: float = 1.0,
+                label: str | None = None, static: bool = False, **how: Any) -> None:
+        """A column per well from its bottom up to `heights`, each of its own opening (a tube rack holds two
+        sizes): the round ones as cylinders, the rectangular as boxes (under path/boxes when both)."""
+        def pick(i: list[int], values: list[Any]) -> list[Any]:
+            return [values[k % len(values)] for k in i]
+
+        centers = [[w.x, w.y, w.z_bottom + h / 2] for w, h in zip(wells, heights, strict=True)]
+        round_ = [i for i, w in enumerate(wells) if w.diameter is not None]
+        square = [i for i, w in enumerate(wells) if w.diameter is None]
+        if round_:
+            labels = {"labels": [label] + [""] * (len(round_) - 1)} if label else {}
+            self.rec.log(path, rr.Cylinders3D(
+                centers=pick(round_, centers), lengths=pick(round_, heights), colors=pick(round_, colors),
+                radii=[(wells[i].diameter or 0.0) / 2 * shrink for i in round_], **labels, **how), static=static)
+        if square:
+            labels = {"labels": [label] + [""] * (len(square) - 1)} if label and not round_ else {}
+            sizes = [[*(v * shrink for v in wells[i].size or (0.0, 0.0)), heights[i]] for i in square]
+            self.rec.log(f"{path}/boxes" if round_ else path, rr.Boxes3D(
+                centers=pick(square, centers), sizes=sizes, colors=pick(square, colors), **labels, **how),
+                static=static)
+
+    def _draw_labware(self, lw: Labware) -> None:
         wells = self._wells(lw)
         path = f"bench/deck/{lw.name}"
         if lw.kind == "tiprack":
-            x0, y0, x1, y1 = lw.footprint()
-            self.rec.log(path, rr.Boxes3D(mins=[[x0, y0, lw.z_bottom - 2]], sizes=[[x1 - x0, y1 - y0, 2]],
+            x0, y0, x1, y1 = lw.footprint
+            low = min(w.z_bottom for w in wells)
+            self.rec.log(path, rr.Boxes3D(mins=[[x0, y0, low - 2]], sizes=[[x1 - x0, y1 - y0, 2]],
                                           colors=[(80, 80, 90)], labels=[lw.name]), static=True)
             self._draw_tips(lw)
             return
-        centers = [[w.x, w.y, lw.z_bottom + lw.depth / 2] for w in wells]
         outline = (150, 150, 160) if lw.kind != "waste" else (120, 90, 60)
-        if lw.diameter is not None:
-            self.rec.log(path, rr.Cylinders3D(centers=centers, lengths=[lw.depth] * len(wells),
-                                              radii=[lw.diameter / 2] * len(wells), colors=[outline],
-                                              fill_mode="MajorWireframe", labels=[lw.name] + [""] * (len(wells) - 1)),
-                         static=True)
-        else:
-            assert lw.size is not None
-            self.rec.log(path, rr.Boxes3D(centers=centers, sizes=[[*lw.size, lw.depth]] * len(wells),
-                                          colors=[outline], fill_mode="MajorWireframe",
-                                          labels=[lw.name] + [""] * (len(wells) - 1)), static=True)
+        self._shapes(path, wells, [w.z_top - w.z_bottom for w in wells], [outline], fill_mode="MajorWireframe",
+                     label=lw.name, static=True)
 
-    def _draw_tips(self, lw: LabwareSpec, used: set[str] | None = None, again: bool = False) -> None:
+    def _draw_tips(self, lw: Labware, used: set[str] | None = None, again: bool = False) -> None:
         wells = self._wells(lw)
         mine = frozenset(w.ref for w in wells) & frozenset(used or ())
         if self.tips_drawn.get(lw.name) == mine and not again:
             return  # a deck message a second: a rack of 96 is drawn again only when a tip was taken or refilled
         self.tips_drawn[lw.name] = mine
+        length = lw.tip_length_mm or TIP_LENGTH_MM
         colors = [(60, 60, 60) if w.ref in mine else (235, 235, 225) for w in wells]
         self.rec.log(f"bench/deck/{lw.name}/tips", rr.Cylinders3D(
-            centers=[[w.x, w.y, lw.z_bottom + TIP_LENGTH_MM / 2] for w in wells],
-            lengths=[TIP_LENGTH_MM] * len(wells), radii=[2.5] * len(wells), colors=colors))
+            centers=[[w.x, w.y, w.z_bottom + length / 2] for w in wells],
+            lengths=[length] * len(wells), radii=[2.5] * len(wells), colors=colors))
 
     def _draw_sensor(self) -> None:
         assert self.deck is not None
-        looked = [lw for lw in self.deck.spec.labware if lw.sensor]
         if self.deck.spec.carriage_sensor is not None:
             cs = self.deck.spec.carriage_sensor
             self.rec.log("bench/carriage/sensor", rr.Boxes3D(centers=[[cs.dx, cs.dy, 10]], sizes=[[12, 12, 8]],
                                                              colors=[(40, 160, 90)], labels=["sensor"]), static=True)
             self.rec.log("bench/carriage/sensor/view", rr.Arrows3D(origins=[[cs.dx, cs.dy, 6]], vectors=[[0, 0, -20]],
                                                                    colors=[(40, 160, 90)]), static=True)
-        for lw in looked:
-            hx = lw.half_extent[0]
-            at = [lw.x + hx + 12, lw.y, lw.z_bottom + lw.depth / 3]
+        w = self.deck.sensor_vessel()
+        if w is not None:
+            hx = w.half_extent[0]
+            at = [w.x + hx + 12, w.y, w.z_bottom + (w.z_top - w.z_bottom) / 3]
             self.rec.log("bench/deck/sensor", rr.Boxes3D(centers=[at], sizes=[[10, 14, 14]], colors=[(40, 160, 90)],
                                                          labels=["sensor"]), static=True)  # beside its vessel
             self.rec.log("bench/deck/sensor/view", rr.Arrows3D(origins=[at], vectors=[[-(hx + 7), 0, 0]],
@@ -303,21 +318,13 @@ class Scene:
             if lw.kind == "tiprack":
                 continue
             wells = self._wells(lw)
-            heights, centers, colors = [], [], []
+            heights, colors = [], []
             for w in wells:
                 held = self.contents.get(w.ref, {})
-                h = min(sum(held.values()) / w.area_mm2, lw.depth) if held else 0.0
+                h = min(sum(held.values()) / w.area_mm2, w.z_top - w.z_bottom) if held else 0.0
                 heights.append(max(h, 0.05))  # an empty well keeps a sliver: the entity stays, the level is 0
-                centers.append([w.x, w.y, lw.z_bottom + h / 2])
                 colors.append(self.measured.get(w.ref) or (self._mix(held) if held else (240, 240, 240)))
-            path = f"bench/deck/{name}/liquid"
-            if lw.diameter is not None:
-                self.rec.log(path, rr.Cylinders3D(centers=centers, lengths=heights,
-                                                  radii=[lw.diameter / 2 * 0.96] * len(wells), colors=colors))
-            else:
-                assert lw.size is not None
-                self.rec.log(path, rr.Boxes3D(centers=centers, sizes=[[lw.size[0] * .96, lw.size[1] * .96, h]
-                                                                      for h in heights], colors=colors))
+            self._shapes(f"bench/deck/{name}/liquid", wells, heights, colors, shrink=0.96)
 
     def _deck(self, d: dict[str, Any]) -> None:
         spec = DeckSpec.model_validate(d["spec"])
@@ -328,11 +335,11 @@ class Scene:
         for ref in changed:
             self.measured.pop(ref, None)  # its liquid changed since it was measured
         self.contents = new
-        self._draw_liquids({ref.split(":")[0] for ref in changed if ref.split(":")[0] in self.deck.labware})
+        labware_of = {w.ref: w.labware for w in self.deck.all_wells()}
+        self._draw_liquids({labware_of[ref] for ref in changed if ref in labware_of})
         self.used = set(d["used"])
-        for lw in spec.labware:
-            if lw.kind == "tiprack":
-                self._draw_tips(lw, self.used)
+        for lw in self.deck.of_kind("tiprack"):
+            self._draw_tips(lw, self.used)
 
     def gantry_state(self, d: dict[str, Any], t_s: float) -> None:
         """The carriage (and on a bed slinger the bed) where the gantry says it is, its plot, trail and target."""
@@ -447,11 +454,10 @@ class Scene:
         self.plot("plots/ceid/distance", d["value"])
         self.plot("plots/ceid/best", d["best"])
         self._spectrum("spectra/latest", d["spectrum"])
-        looked = [lw.name for lw in self.deck.spec.labware if lw.sensor] if self.deck else []
-        if looked and len(self.wavelengths) == len(d["spectrum"]):
-            ref = f"{looked[0]}:A1"
-            self.measured[ref] = spectrum_rgb(self.wavelengths, d["spectrum"])
-            self._draw_liquids({looked[0]})
+        looked = self.deck.sensor_vessel() if self.deck else None
+        if looked is not None and len(self.wavelengths) == len(d["spectrum"]):
+            self.measured[looked.ref] = spectrum_rgb(self.wavelengths, d["spectrum"])
+            self._draw_liquids({looked.labware})
         self._event("ceid", None, "observation", f"trial {d['trial']}: {'/'.join(map(str, d['candidate']))} "
                     f"-> {d['value']:.4f} (best {d['best']:.4f})")
 
@@ -477,9 +483,8 @@ class Scene:
         self.last_keyframe = t_ns
         if self.deck is not None:
             self._draw_liquids(set(self.deck.wells))
-            for lw in self.deck.spec.labware:
-                if lw.kind == "tiprack":
-                    self._draw_tips(lw, self.used, again=True)
+            for lw in self.deck.of_kind("tiprack"):
+                self._draw_tips(lw, self.used, again=True)
         if self.tip is not None:
             self._draw_tip()
         if self.target is not None:

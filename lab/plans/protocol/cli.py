@@ -14,8 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("run", help="run a protocol file on the bench (--dry-run: check it against the deck)")
     add_config(p)
-    p.add_argument("protocol", help="protocol TOML, or the name of one shipped with rainbot: "
-                   + ", ".join(shipped_protocols()))
+    p.add_argument("protocol", help="a protocol file (TOML, or Python with def run(lab): docs/protocols.md), or the "
+                   "name of one shipped with rainbot: " + ", ".join(shipped_protocols()))
     p.add_argument("--dry-run", action="store_true", help="simulate against the deck only: volumes, tips, duration")
     p.add_argument("--resume", metavar="RUNLOG", help="continue the run this log records (no step repeated)")
     p.add_argument("--log", help="run log to write (default: runs/<protocol file name>-<time>.jsonl beside the "
@@ -44,7 +44,7 @@ def resolve_protocol(name: str) -> Path:
     from importlib import resources
 
     path = Path(name)
-    if path.exists() or path.suffix == ".toml":
+    if path.exists() or path.suffix in (".toml", ".py"):
         return path
     return Path(str(resources.files("rainbot.lab.plans.protocol") / "protocols" / f"{name}.toml"))
 
@@ -54,11 +54,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ....shared.config import load_config
     from . import plan
     from .protocol import load_protocol
+    from .python import load_python_protocol
 
     path = resolve_protocol(args.protocol)
-    proto, digest = load_protocol(path)
     cfg = load_config(args.config)
     deck = bench_deck(cfg)
+    proto, digest = load_python_protocol(path, deck) if path.suffix == ".py" else load_protocol(path)
     dry = plan.dry_run(proto, deck, cfg)
     if args.dry_run or (dry.problems and not args.resume):
         print(f"{proto.name}: {len(proto.steps)} steps (dry run against {cfg.deck})")

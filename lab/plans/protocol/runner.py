@@ -46,8 +46,9 @@ class ProtocolPlan:
 
     def check_log(self, start: Document) -> None:
         if start.get("digest") != self.digest:
-            raise BadInput(f"the run log was written by another protocol (digest {start.get('digest')}, this file "
-                           f"is {self.digest})", field="resume")
+            raise BadInput(f"the run log was written by another protocol (digest {start.get('digest')}, this one "
+                           f"is {self.digest}; a Python protocol's digest covers the steps it lists, so one that "
+                           "lists other steps now cannot say which of them are done)", field="resume")
 
     def resume(self, records: list[Document]) -> None:
         self._rebuild(records)
