@@ -39,16 +39,25 @@ def check_transfer(deck: Deck, source: str, destination: str, volume_ul: float, 
         if deck.labware[w.labware].kind == "tiprack":
             raise BadInput(f"{role}: {w.ref} is a tip rack", field=role)
     parts = plan_volumes(volume_ul, min_ul, max_ul)
+    check_source(src, volume_ul)
+    check_destination(dst, volume_ul)
+    if deck.tips_left() < 1:
+        raise Refused("out of tips", code="out_of_tips")
+    return src, dst, parts
+
+
+def check_source(src: Well, volume_ul: float) -> None:
+    """The source keeps enough below the tip for it to stay submerged once `volume_ul` is drawn."""
     dead = src.area_mm2 * (SUBMERGE_MM + BOTTOM_GAP_MM)  # below this the tip cannot stay submerged
     if src.volume_ul - volume_ul < dead - 1e-6:
         raise Refused(f"{src.ref} holds {src.volume_ul:.0f} uL: too little for {volume_ul:g} uL "
                       f"(keeps {dead:.0f} uL so the tip stays submerged)", code="source_low")
+
+
+def check_destination(dst: Well, volume_ul: float) -> None:
     if dst.volume_ul + volume_ul > dst.capacity_ul + 1e-6:
         raise Refused(f"{dst.ref} would overflow: {dst.volume_ul:.0f} + {volume_ul:g} > {dst.capacity_ul:g} uL",
                       code="overflow")
-    if deck.tips_left() < 1:
-        raise Refused("out of tips", code="out_of_tips")
-    return src, dst, parts
 
 
 def aspirate_z(src: Well, volume_ul: float) -> float:
@@ -68,6 +77,46 @@ def book_part(src: Well, dst: Well | None, volume_ul: float) -> dict[str, float]
 Stage = Callable[..., None]
 
 
+def _none(*_args: Any, **_kw: Any) -> None:
+    return None
+
+
+def pick_up(lab: Any, tip: Well, taken: Callable[[], None] = _none) -> None:
+    """The bare cone onto `tip` (booked used as soon as it is on), then up to safe height."""
+    g = lab.gantry
+    g.to_well(tip.labware, tip.name, "above")
+    g.to_well(tip.labware, tip.name, "bottom")
+    lab.pipette.pick_tip(tip.ref)
+    lab.deck.use_tip(tip)
+    taken()
+    g.to_well(tip.labware, tip.name, "above")
+
+
+def aspirate(lab: Any, src: Well, volume_ul: float, drawn: Callable[[float], None] = _none) -> float:
+    """Press, dip to the depth the tracked level gives, release: what the pipette measured it drew (uL)."""
+    g, p = lab.gantry, lab.pipette
+    p.press(volume_ul)
+    g.to_well(src.labware, src.name, z=aspirate_z(src, volume_ul))  # an absolute height from the tracked level
+    got = p.release(source=src.ref)["tip_volume_ul"]  # as the pipette measured its press
+    drawn(got)
+    lab.sleep(SETTLE_S)
+    g.to_well(src.labware, src.name, "above")
+    return got
+
+
+def dispense(lab: Any, src: Well, dst: Well, got: float, delivered: Callable[[float], None] = _none
+             ) -> dict[str, float]:
+    """All the tip holds into `dst` (drawn from `src`), booked; the plunger released in air at safe height."""
+    g, p = lab.gantry, lab.pipette
+    g.to_well(dst.labware, dst.name, "top", offset=-2.0)
+    p.dispense()
+    parts = book_part(src, dst, got)  # the tracked deck follows what the pipette did
+    delivered(got)
+    g.to_well(dst.labware, dst.name, "above")
+    p.release()  # in air, at safe height
+    return parts
+
+
 def transfer(lab: Any, source: str, destination: str, volume_ul: float,
              on_stage: Stage | None = None) -> dict[str, Any]:
     """One transfer with a fresh tip. `on_stage(stage, **data)` hears tip / aspirated / dispensed / ejected,
@@ -75,30 +124,14 @@ def transfer(lab: Any, source: str, destination: str, volume_ul: float,
     deck: Deck = lab.deck
     pc = PipetteConfig.of(lab.config)
     src, dst, parts = check_transfer(deck, source, destination, volume_ul, pc.min_ul, pc.max_ul)
-    g, p = lab.gantry, lab.pipette
-    note = on_stage or (lambda stage, **data: None)
+    note = on_stage or _none
     tip = deck.next_tip()
-    g.to_well(tip.labware, tip.name, "above")
-    g.to_well(tip.labware, tip.name, "bottom")
-    p.pick_tip(tip.ref)
-    deck.use_tip(tip)
-    note("tip", tip=tip.ref)
-    g.to_well(tip.labware, tip.name, "above")
+    pick_up(lab, tip, lambda: note("tip", tip=tip.ref))
     moved: dict[str, float] = {}
     for v in parts:
-        p.press(v)
-        g.to_well(src.labware, src.name, z=aspirate_z(src, v))  # an absolute height from the tracked level
-        got = p.release(source=src.ref)["tip_volume_ul"]  # as the pipette measured its press
-        note("aspirated", ul=got)
-        lab.sleep(SETTLE_S)
-        g.to_well(src.labware, src.name, "above")
-        g.to_well(dst.labware, dst.name, "top", offset=-2.0)
-        p.dispense()
-        for k, q in book_part(src, dst, got).items():  # the tracked deck follows what the pipette did
+        got = aspirate(lab, src, v, lambda ul: note("aspirated", ul=ul))
+        for k, q in dispense(lab, src, dst, got, lambda ul: note("dispensed", ul=ul)).items():
             moved[k] = moved.get(k, 0.0) + q
-        note("dispensed", ul=got)
-        g.to_well(dst.labware, dst.name, "above")
-        p.release()  # in air, at safe height
     discard_tip(lab)
     note("ejected")
     return {"source": src.ref, "destination": dst.ref, "volume_ul": volume_ul, "tip": tip.ref, "moved": moved}

@@ -29,6 +29,37 @@ VOL_REL = 0.02
 TRACK_REL = 0.015
 
 
+# ----------------------------------------------------------------- the suite's order, and tests that run alone
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests marked `alone` first, then the modules that hold slow tests, then the rest (stable within each):
+    with three workers (pyproject's addopts), the longest modules start early and short ones fill the end."""
+    slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: 0 if item.get_closest_marker("alone") else
+               1 if item.module.__name__ in slow_modules else 2)
+
+
+@pytest.fixture(autouse=True)
+def _alone_or_together(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """A test marked `alone` (the browser's viewer, drawn by a software rasteriser that needs both cores) waits
+    for the other workers' tests to end and keeps new ones from starting; every other test runs beside the
+    rest. Two file locks in the session's shared folder: the gate gives a waiting `alone` test precedence."""
+    import fcntl
+
+    shared = tmp_path_factory.getbasetemp()
+    shared = shared.parent if shared.name.startswith("popen-gw") else shared  # xdist: one folder per worker
+    alone = request.node.get_closest_marker("alone") is not None
+    with open(shared / "alone.gate", "a") as gate, open(shared / "alone.lock", "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)
+
+
 def needs_tool(tool: str, package: str) -> pytest.MarkDecorator:
     """A test that needs a system tool: skipped, with the reason, on a machine without it; under CI (where
     .ci/run installs `package`) it runs, and fails if the tool is missing."""

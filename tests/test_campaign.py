@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from .conftest import TRACK_REL, VOL_REL, dead_man_tripped, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -125,11 +125,10 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
 def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage_sensor(procs, router, lab,
                                                                                          tmp_path):
     import tomli_w
-    from rainbot.services.bench.simconfig import example_deck
     from rainbot.shared.model import read_toml
 
     path, cfg = router
-    deck = read_toml(example_deck())
+    deck = read_toml(DRAWN_DECK)
     for lw in deck["labware"]:
         lw.pop("sensor", None)
     deck["carriage_sensor"] = {"dx": 30.0, "dy": 0.0}

@@ -130,3 +130,22 @@ def test_zenoh_cli_and_a_plain_zenoh_script_drive_the_bench(tmp_path):
     assert len(re.findall(r"'service': '(gantry|pipette)', [^\n]*'latched': True", out)) == 2  # the script's
     assert '"did": "printer restarted' in out
     assert "move_to {'v': 1" in out and "'position': [100.0, 100.0, 400.0]" in out  # the plain script
+
+
+@pytest.mark.slow
+def test_the_pylabrobot_example_runs_as_written_on_the_simulated_bench(tmp_path, procs):
+    pytest.importorskip("pylabrobot", reason="the plr extra: pip install 'rainbot[plr]'")
+    from rainbot.shared.ports import free_port
+
+    from .conftest import wait_for
+
+    run_dir = tmp_path / "sim"
+    procs.rainbot("up", "--sim", "--run-dir", str(run_dir), "--port", str(free_port()), "--no-twin",
+                  "--no-console", name="up")
+    wait_for(lambda: "bench up (config" in procs.log("up"), 120, "the simulated bench up")
+    out = subprocess.run([sys.executable, str(REPO / "examples" / "plr_transfers.py"), str(run_dir / "bench.toml")],
+                         capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+                         env={**os.environ, "RERUN_ANALYTICS": "0"})
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    held = float(re.search(r"^plate:A1 holds (\d+) uL$", out.stdout, re.M)[1])
+    assert held == pytest.approx(800, rel=0.03)  # 300 uL of red and 500 of water, as PyLabRobot's tracker has it

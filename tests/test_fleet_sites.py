@@ -112,7 +112,10 @@ def test_cutting_one_sites_cable_moves_its_trials_to_the_other_site_and_the_camp
     recs = _records(log)
     lost = {r["cell"]: r for r in recs if r["kind"] == "cell_lost"}
     assert set(lost) == {"bench1", "bench2"}, lost  # the cut site's cells, and only those
-    assert all("left the bus" in r["why"] or "no reply" in r["why"] for r in lost.values()), lost
+    # the cut site's cells are gone from the bus: seen by the watch, by a call no one answered, or by a call
+    # that found the service's liveliness already gone
+    assert all(any(why in r["why"] for why in ("left the bus", "no reply", "is not running on cell"))
+               for r in lost.values()), lost
     obs = [r for r in recs if r["kind"] == "observation"]
     assert Counter(r["trial"] for r in obs) == Counter(range(1, 13))  # every trial once: none lost, none twice
     for cell, r in lost.items():  # what each lost cell had in hand (until the loss it may still get work)

@@ -237,7 +237,7 @@ def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab
     assert twin.wait(timeout=30) == 0
     wait_for(lambda: not _servers(grpc), 10, "the twin's rerun server gone with it")
     rows = rrd_rows(out / "bench.rrd")
-    for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/sources", "/bench/deck/plate",
+    for entity in ("/bench/deck/volume", "/bench/deck/bed", "/bench/deck/red", "/bench/deck/plate",
                    "/bench/deck/tips/tips", "/bench/deck/mix/liquid", "/bench/carriage", "/bench/carriage/pipette",
                    "/bench/carriage/tip", "/bench/deck/trail", "/bench/deck/commanded", "/bench/deck/sensor",
                    "/plots/gantry", "/plots/relays", "/events"):

@@ -40,6 +40,7 @@ def _moving(lab, stop: threading.Event) -> threading.Thread:
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # Chromium's software rasteriser takes both cores: with other tests beside it, it falls behind
 def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(procs, router, lab):
     path, _ = router
     start_bench(procs, path, lab, services=("gantry",))
@@ -55,10 +56,8 @@ def test_the_viewer_follows_the_moving_bench_live_on_a_laptop_and_on_a_phone(pro
             drv = chromium(*size, webgl=True)
             try:
                 open_viewer(drv, url, TIMELINE)
-                # The live edge: generous here, as the suite runs other tests beside it on two cores and the
-                # software rasteriser gets what they leave (the benchmark measures how soon on a quiet machine);
-                # never reached if the viewer falls behind.
-                wait_for(lambda d=drv: (look(d, TIMELINE).behind_s or 1e9) < 1.0, 240, f"the {layout} viewer live")
+                # the live edge: generous here (the benchmark measures how soon), never reached if it falls behind
+                wait_for(lambda d=drv: (look(d, TIMELINE).behind_s or 1e9) < 1.0, 90, f"the {layout} viewer live")
                 looks = []
                 for _ in range(LOOKS):
                     looks.append(look(drv, TIMELINE))
