@@ -133,19 +133,37 @@ def test_one_cells_gantry_credential_speaks_for_no_other_cell(bench):
     """The operator may watch and query every cell; the gantry's credential of cell bench may neither publish
     nor answer as cell other's gantry (a router shared by cells, or linked with another's)."""
     b = bench
-    b.viewer.ask("watch", key="rainbot/other/gantry/state")
+    state, event = "rainbot/other/gantry/state", "rainbot/bench/gantry/event"
+    b.viewer.ask("watch", key=state)
+    b.viewer.ask("watch", key=event)
     b.gantry_thief.ask("answer", key="rainbot/other/estop/gantry", payload=_ack("gantry"))
-    for _ in range(10):
-        b.gantry_thief.ask("put", key="rainbot/other/gantry/state", payload=_state("gantry", True))
-    b.op.ask("put", key="rainbot/other/gantry/state", payload=_state("gantry", True))  # the watch works
-    wait_for(lambda: b.viewer.ask("seen", key="rainbot/other/gantry/state")["seen"], 5, "the operator's put")
+    marker = json.dumps({"service": "gantry", "kind": "marker"})
+
+    def put_until_seen(who, key: str, payload: str, n: int) -> int:
+        """Put until the viewer has seen `n` samples on `key` (a watch reaches the router a moment after it is
+        declared); how many it has seen."""
+        sent = 0.0
+
+        def seen() -> bool:
+            nonlocal sent
+            if len(b.viewer.ask("seen", key=key)["seen"]) >= n:
+                return True
+            if time.monotonic() - sent > 0.5:
+                who.ask("put", key=key, payload=payload)
+                sent = time.monotonic()
+            return False
+
+        wait_for(seen, 30, f"a put on {key} seen")
+        return len(b.viewer.ask("seen", key=key)["seen"])
+
+    put_until_seen(b.op, state, _state("gantry", True), 1)  # the watch works: the operator may put
+    marks = put_until_seen(b.gantry_thief, event, marker, 1)  # and the credential's link is up
+    for _ in range(10):  # forged: this cell's gantry credential speaking as cell other's gantry
+        b.gantry_thief.ask("put", key=state, payload=_state("gantry", False, forged=True))
     # then a put the credential may make, on the same link: once it has arrived, the ten sent before it would have
-    b.viewer.ask("watch", key="rainbot/bench/gantry/event")
-    b.gantry_thief.ask("put", key="rainbot/bench/gantry/event", payload=json.dumps(
-        {"service": "gantry", "kind": "marker"}))
-    wait_for(lambda: any(e.get("kind") == "marker" for e in b.viewer.ask("seen", key="rainbot/bench/gantry/event")
-                         ["seen"]), 10, "the credential's own event")
-    assert len(b.viewer.ask("seen", key="rainbot/other/gantry/state")["seen"]) == 1  # only the operator's
+    put_until_seen(b.gantry_thief, event, marker, marks + 1)
+    seen = b.viewer.ask("seen", key=state)["seen"]
+    assert seen and not any(s.get("data", {}).get("forged") for s in seen), seen  # only the operator's
     assert b.op.ask("raw_get", key="rainbot/other/estop/gantry")["ok_replies"] == 0
     all_cells = b.op.ask("estop_all_cells")
     assert "other" not in all_cells["cells"], all_cells
