@@ -22,7 +22,7 @@ import time
 import pytest
 
 from .conftest import wait_for
-from .support.netns import CONSOLE_PORT, connect, lan_for, operator_run, secured_bench
+from .support.netns import CONSOLE_PORT, connect, lan_for, operator_run, put_until_seen, secured_bench
 
 pytestmark = pytest.mark.slow
 
@@ -139,29 +139,12 @@ def test_one_cells_gantry_credential_speaks_for_no_other_cell(bench):
     b.gantry_thief.ask("answer", key="rainbot/other/estop/gantry", payload=_ack("gantry"))
     marker = json.dumps({"service": "gantry", "kind": "marker"})
 
-    def put_until_seen(who, key: str, payload: str, n: int) -> int:
-        """Put until the viewer has seen `n` samples on `key` (a watch reaches the router a moment after it is
-        declared); how many it has seen."""
-        sent = 0.0
-
-        def seen() -> bool:
-            nonlocal sent
-            if len(b.viewer.ask("seen", key=key)["seen"]) >= n:
-                return True
-            if time.monotonic() - sent > 0.5:
-                who.ask("put", key=key, payload=payload)
-                sent = time.monotonic()
-            return False
-
-        wait_for(seen, 30, f"a put on {key} seen")
-        return len(b.viewer.ask("seen", key=key)["seen"])
-
-    put_until_seen(b.op, state, _state("gantry", True), 1)  # the watch works: the operator may put
-    marks = put_until_seen(b.gantry_thief, event, marker, 1)  # and the credential's link is up
+    put_until_seen(b.viewer, b.op, state, _state("gantry", True), 1)  # the watch works: the operator may put
+    marks = put_until_seen(b.viewer, b.gantry_thief, event, marker, 1)  # and the credential's link is up
     for _ in range(10):  # forged: this cell's gantry credential speaking as cell other's gantry
         b.gantry_thief.ask("put", key=state, payload=_state("gantry", False, forged=True))
     # then a put the credential may make, on the same link: once it has arrived, the ten sent before it would have
-    put_until_seen(b.gantry_thief, event, marker, marks + 1)
+    put_until_seen(b.viewer, b.gantry_thief, event, marker, marks + 1)
     seen = b.viewer.ask("seen", key=state)["seen"]
     assert seen and not any(s.get("data", {}).get("forged") for s in seen), seen  # only the operator's
     assert b.op.ask("raw_get", key="rainbot/other/estop/gantry")["ok_replies"] == 0

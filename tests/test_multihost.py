@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from .conftest import wait_for
-from .support.netns import connect, lan_for, operator_run, secured_bench
+from .support.netns import connect, lan_for, operator_run, put_until_seen, secured_bench
 from .test_secure import REFUSED, role_variant
 
 pytestmark = pytest.mark.slow
@@ -57,12 +57,12 @@ def test_across_hosts_the_router_refuses_what_a_role_may_not_do(lan):
     lan.op.ask("watch", key="rainbot/bench/gantry/state")
     forger = connect(lan.net, "pi", lan.sec / "as-pipette.toml", "forger")
     lan.op.ask("watch", key="rainbot/bench/pipette/event")
+    event, marker = "rainbot/bench/pipette/event", json.dumps({"service": "pipette", "kind": "marker"})
+    wait_for(lambda: lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"], 10, "the gantry's own states")
+    marks = put_until_seen(lan.op, forger, event, marker, 1)  # both watches live, the forger's link up
     forger.ask("put", key="rainbot/bench/gantry/state", payload=json.dumps({"service": "forged"}))
     # then what it may put, on the same link: once that has arrived, the forged state, sent first, would have too
-    forger.ask("put", key="rainbot/bench/pipette/event", payload=json.dumps({"service": "pipette", "kind": "marker"}))
-    wait_for(lambda: lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"], 5, "the gantry's own states")
-    wait_for(lambda: any(e.get("kind") == "marker" for e in lan.op.ask("seen", key="rainbot/bench/pipette/event")
-                         ["seen"]), 10, "the forger's own event")
+    put_until_seen(lan.op, forger, event, marker, marks + 1)
     seen = {s.get("service") for s in lan.op.ask("seen", key="rainbot/bench/gantry/state")["seen"]}
     assert seen == {"gantry"}, seen
 

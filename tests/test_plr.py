@@ -138,7 +138,7 @@ def test_an_estop_mid_protocol_stops_the_bench_and_the_script_catches_it(procs, 
     stopper.start()
     _run(guarded())
     stopper.join(10)
-    assert caught and "e-stop" in str(caught[0]).lower(), caught
+    assert len(caught) == 1 and isinstance(caught[0], EStopped), caught  # whichever service the stop met first
     assert set(lab.latched()) >= {"gantry", "pipette"}  # made safe, and it stays so until a reset
     state = lab.call("bench", "truth")
     assert "plate:C2" not in state["volumes"] and "plate:C3" not in state["volumes"]  # nothing after the stop

@@ -235,3 +235,22 @@ class Client:
         self.proc.stdin.write((json.dumps({"action": action, **args}) + "\n").encode())
         self.proc.stdin.flush()
         return self._read(timeout)
+
+
+def put_until_seen(watcher: Any, who: Any, key: str, payload: str, n: int) -> int:
+    """`who` puts `payload` on `key` until `watcher` (watching `key`) has seen `n` samples there: a watch reaches
+    the router a moment after it is declared, so a first put can find no one. How many it has seen."""
+    sent = 0.0
+
+    def seen() -> bool:
+        nonlocal sent
+        if len(watcher.ask("seen", key=key)["seen"]) >= n:
+            return True
+        if time.monotonic() - sent > 0.5:
+            who.ask("put", key=key, payload=payload)
+            sent = time.monotonic()
+        return False
+
+    wait_for(seen, 30, f"a put on {key} seen")
+    return len(watcher.ask("seen", key=key)["seen"])
+
