@@ -15,7 +15,6 @@ a tip returned to its rack (tips go to the waste).
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from ..services.gantry.config import bench_deck
 from ..services.pipette.config import PipetteConfig
 from ..shared.config import BenchConfig, load_config
 from ..shared.errors import Refused
+from ..shared.jsonlog import file_stamp
 from .deck import PlrView
 from .live import LiveRun
 
@@ -51,7 +51,7 @@ class RainbotBackend(LiquidHandlerBackend):
     def __init__(self, config: str | Path | BenchConfig, log: str | Path | None = None) -> None:
         super().__init__()
         self.config = config if isinstance(config, BenchConfig) else load_config(config)
-        self.log_path = Path(log) if log else self.config.path("runs") / f"plr-{time.strftime('%Y%m%d-%H%M%S')}.jsonl"
+        self.log_path = Path(log) if log else self.config.path("runs") / f"plr-{file_stamp()}.jsonl"
         self.lab: Lab | None = None
         self.run: LiveRun | None = None
         self.view: PlrView | None = None
@@ -132,8 +132,7 @@ class RainbotBackend(LiquidHandlerBackend):
     async def pick_up_tips(self, ops: list[Pickup], use_channels: list[int]) -> None:
         lab = self._lab()
         op = self._one(ops, use_channels)
-        if op.offset != Coordinate.zero():
-            raise _only("an offset", "positions come from the rainbot deck's wells")
+        self._plain(op)
         tip = self._well(op.resource)
         if (st := lab.state("pipette")) is not None and st.data.get("tip"):
             raise HasTipError("rainbot: the cone already holds a tip")
