@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
+from datetime import UTC, datetime
 
 import pytest
 
@@ -15,7 +17,7 @@ pytest.importorskip("pylabrobot", reason="the plr extra: pip install 'rainbot[pl
 from pylabrobot.liquid_handling import LiquidHandler
 from pylabrobot.resources.errors import NoTipError, TooLittleLiquidError
 from rainbot.shared.deck import load_deck
-from rainbot.shared.errors import EStopped
+from rainbot.shared.errors import EStopped, Refused
 
 from rainbot.plr import PlrView, RainbotBackend
 
@@ -127,8 +129,6 @@ def test_an_estop_mid_protocol_stops_the_bench_and_the_script_catches_it(procs, 
         finally:
             await lh.stop()
 
-    import threading
-
     def stop_when_moving() -> None:
         wait_for(lambda: (st := lab.state("gantry")) is not None and st.data["moving"]
                  and lab.call("bench", "truth")["tip"] is not None, 120, "the first transfer under way")
@@ -142,3 +142,55 @@ def test_an_estop_mid_protocol_stops_the_bench_and_the_script_catches_it(procs, 
     assert set(lab.latched()) >= {"gantry", "pipette"}  # made safe, and it stays so until a reset
     state = lab.call("bench", "truth")
     assert "plate:C2" not in state["volumes"] and "plate:C3" not in state["volumes"]  # nothing after the stop
+
+
+@pytest.mark.slow  # a bench, a gantry and a pipette, and run-ctl on a PyLabRobot script's run
+def test_run_ctl_holds_a_plr_script_between_operations_and_an_abort_ends_it_with_an_error_it_can_catch(
+        procs, router, lab, tmp_path):
+    path, _cfg = router
+    start_bench(procs, path, lab)
+    log = tmp_path / "plr.jsonl"
+    lh = LiquidHandler(backend=RainbotBackend(path, log=log), deck=RainbotBackend.deck_for(path))
+    resumed_at: list[datetime] = []
+    caught: list[BaseException] = []
+
+    def records() -> list[dict]:
+        return [json.loads(x) for x in log.read_text().splitlines()]
+
+    def resume_once_paused() -> None:
+        wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "paused", 60, "paused")
+        resumed_at.append(datetime.now(UTC))
+        lab.call("run", "resume")
+
+    async def protocol() -> None:
+        await lh.setup()
+        tips, plate, red = lh.deck.get_resource("tips"), lh.deck.get_resource("plate"), lh.deck.get_resource("red")
+        await lh.pick_up_tips(tips["A1"])
+        lab.call("run", "pause")  # as `rainbot-svc run-ctl pause` does, from another process or here
+        resumer = threading.Thread(target=resume_once_paused, daemon=True)
+        resumer.start()
+        await lh.aspirate([red], vols=[300])  # held at the boundary until the resume
+        resumer.join(60)
+        await lh.dispense(plate["A1"], vols=[300])
+        lab.call("run", "abort")
+        try:
+            await lh.discard_tips()
+        except Refused as exc:  # what a script catches: the run has ended
+            caught.append(exc)
+
+    async def guarded() -> None:
+        try:
+            await protocol()
+        finally:
+            await lh.stop()
+
+    _run(guarded())
+    assert resumed_at, "the run never paused"
+    recs = records()
+    aspirated = [datetime.fromisoformat(r["ts"]) for r in recs if r.get("unit") == "op 2"]
+    assert aspirated and min(aspirated) > resumed_at[0], (aspirated, resumed_at)  # nothing done while paused
+    assert len(caught) == 1 and "aborted" in str(caught[0]), caught
+    assert recs[-1]["kind"] == "finished" and recs[-1]["state"] == "aborted"
+    assert [r["unit"] for r in recs if r["kind"] == "done"] == ["op 1", "op 2", "op 3"]  # the discard never ran
+    truth = lab.call("bench", "truth")
+    assert truth["volumes"]["plate:A1"] == {"red": pytest.approx(300, rel=VOL_REL)} and truth["tip"] is not None

@@ -13,8 +13,9 @@ PHONE_AGENT = ("Mozilla/5.0 (Linux; Android 14; Pixel 8) AppleWebKit/537.36 (KHT
                "Chrome/131.0.0.0 Mobile Safari/537.36")
 
 
-def chromium(width: int, height: int, webgl: bool = False) -> Any:
-    """A headless Chromium window; `webgl`: software WebGL, which Rerun's web viewer needs to render."""
+def chromium(width: int, height: int, webgl: bool = False, args: tuple[str, ...] = ()) -> Any:
+    """A headless Chromium window; `webgl`: software WebGL, which Rerun's web viewer needs to render; `args`:
+    Chromium's own switches besides."""
     browser, driver = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("chromedriver")
     if not (browser and driver):
         if os.environ.get("CI"):
@@ -25,7 +26,8 @@ def chromium(width: int, height: int, webgl: bool = False) -> Any:
     opts = webdriver.ChromeOptions()
     opts.binary_location = browser
     gl = ("--enable-unsafe-swiftshader", "--use-angle=swiftshader") if webgl else ("--disable-gpu",)
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={width},{height}", *gl):
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={width},{height}", *gl,
+                *args):
         opts.add_argument(arg)
     drv = webdriver.Chrome(service=webdriver.ChromeService(driver), options=opts)
     drv.set_page_load_timeout(60)
