@@ -30,12 +30,30 @@ TRACK_REL = 0.015
 
 
 # ----------------------------------------------------------------- the suite's order, and tests that run alone
+# The modules that take minutes, longest first (each the sum of its tests' times in a whole-suite run on the
+# 2-core machine): a module's tests run on one worker, so the longest start first and the short ones fill in.
+LONGEST_FIRST = ("test_docs", "test_fleet_campaign", "test_demo", "test_demo_fleet", "test_campaign", "test_runner",
+                 "test_stop_never_lies", "test_python_protocols", "test_calibration", "test_console",
+                 "test_fleet_sites", "test_commands", "test_attacks", "test_camera")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Tests marked `alone` first, then the modules that hold slow tests, then the rest (stable within each):
-    with three workers (pyproject's addopts), the longest modules start early and short ones fill the end."""
+    """The longest modules first, then the other modules that hold slow tests, then the rest, and the modules
+    with a test marked `alone` last, when the other workers are finishing anyway (stable within each; xdist
+    hands out modules in this order: pyproject's addopts give --no-loadscope-reorder)."""
+    alone_modules = {item.module.__name__ for item in items if item.get_closest_marker("alone")}
     slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: 0 if item.get_closest_marker("alone") else
-               1 if item.module.__name__ in slow_modules else 2)
+
+    def rank(item: pytest.Item) -> tuple[int, int]:
+        module = item.module.__name__
+        short = module.rsplit(".", 1)[-1]
+        if module in alone_modules:
+            return (3, 0)
+        if short in LONGEST_FIRST:
+            return (0, LONGEST_FIRST.index(short))
+        return (1 if module in slow_modules else 2, 0)
+
+    items.sort(key=rank)
 
 
 @pytest.fixture(autouse=True)
