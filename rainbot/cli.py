@@ -16,7 +16,7 @@ import sys
 
 from .shared.errors import RainbotError
 
-TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo", "rainbot.secure",
+TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo", "rainbot.secure", "rainbot.doctor.cli",
          "rainbot.lab.plans.protocol.cli", "rainbot.lab.plans.campaign.cli"]  # the plans' commands
 
 

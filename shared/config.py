@@ -10,6 +10,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from .errors import BadInput, from_validation
+from .jsonlog import write_text_atomic
 from .keys import check_name
 from .model import Model, read_toml, validate
 from .registry import section_model
@@ -170,8 +171,7 @@ class BenchConfig(Model):
         data = self.model_dump(mode="json", exclude={"base_dir", "devices"}, exclude_none=True)
         # Each device's section as its own [<name>] table, as the user wrote it.
         data.update({name: s.model_dump(mode="json", exclude_none=True) for name, s in self.devices.items()})
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(tomli_w.dumps(data))
+        write_text_atomic(path, tomli_w.dumps(data))  # a crash mid-save leaves the old file whole
         self.base_dir = str(Path(path).resolve().parent)
 
 

@@ -45,6 +45,11 @@ def file_stamp() -> str:
 
 
 def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:
+    """JSON, replaced whole (write_text_atomic)."""
+    write_text_atomic(path, json.dumps(data, indent=indent))
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
     """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half.
     Each write has its own temporary file, so writers racing on one path (an e-stop and a reset in two
     threads) each replace it whole; the last rename wins."""
@@ -54,7 +59,7 @@ def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) ->
     try:
         os.chmod(tmp, 0o644)  # as open() would make it (mkstemp's is owner-only)
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=indent)
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, p)

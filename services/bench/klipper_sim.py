@@ -170,6 +170,9 @@ class KlipperSim:
         self.received: Counter[str] = Counter()  # the lines the host was given, by command (a test's witness)
         self.max_queued_s = 0.0  # the most motion ever queued by G1 moves (homing is one move by nature)
         self.homing_log: list[tuple[str, bool]] = []  # (axis, towards +) in the order homed, for tests
+        # Injected: axes whose motor turns the other way (its wires swapped). Homing one stalls at the far end
+        # of its travel, and klippy takes that for the endstop: it believes the carriage is where it is not.
+        self.reversed_axes: set[str] = set()
         self._worker = threading.Thread(target=self._work, name="klippy", daemon=True)
         self._worker.start()
 
@@ -556,17 +559,19 @@ class KlipperSim:
         if not self._wait(self.toolhead.idle_at()):
             raise GcodeError(self.state_message)
         p = list(self.toolhead.position())
-        p[i] = rail.position_endstop  # the endstop's place in the physical frame
+        towards_max = rail.homing_positive_dir != (ax in self.reversed_axes)
+        p[i] = end = (rail.position_endstop if ax not in self.reversed_axes else  # the endstop's place, physically
+                      rail.position_max if towards_max else rail.position_min)  # or where a reversed motor stalls
         self.toolhead.move(tuple(p), rail.homing_speed)  # type: ignore[arg-type]
         r = rail.homing_retract_dist
         if r > 0:  # retract, then a second, slower approach
             q = list(p)
-            q[i] += -r if rail.homing_positive_dir else r
+            q[i] += -r if towards_max else r
             self.toolhead.move(tuple(q), rail.homing_speed)  # type: ignore[arg-type]
             self.toolhead.move(tuple(p), rail.second_homing_speed)  # type: ignore[arg-type]
         if not self._wait(self.toolhead.idle_at()):
             raise GcodeError(self.state_message)
-        self.offset[i] = 0.0
+        self.offset[i] = end - rail.position_endstop
         self.commanded[i] = rail.position_endstop
         self.homed.add(ax)
 

@@ -111,8 +111,11 @@ class As7341BridgeSim:
         self.pty.close()
 
 
-def vessel_transmission(world: World, optics: Optics) -> np.ndarray:
-    """The transmission spectrum of the sensor's vessel as its light path sees it now (mid-mixing too)."""
+def vessel_transmission(world: World, optics: Optics) -> np.ndarray | None:
+    """The transmission spectrum of the sensor's vessel as its light path sees it now (mid-mixing too); None:
+    no light (the LED dead)."""
+    if world.led_dead:
+        return None
     x, y, _ = world.position()
     vessel = world.deck.sensor_vessel((x, y))
     contents = world.seen_contents(vessel) if vessel is not None else {}

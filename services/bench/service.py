@@ -43,6 +43,13 @@ class Inject(m.Args):
     belt_slip_mm: list[float] | None = Field(None, min_length=2, max_length=2,
                                              description="the carriage's true X/Y offset from where the printer "
                                              "thinks it is (a slipped belt); [0, 0] mends it")
+    # Wrong wiring and setup, as a new owner's bench may have it (rainbot-svc doctor finds each):
+    wiring: dict[str, int] | None = Field(None, description="the relay board's true wiring, role -> channel (two "
+                                          "swapped, a plunger's leads reversed); {} wires it as the config says")
+    led_dead: bool | None = Field(None, description="the sensor's LED does not light")
+    z_reversed: bool | None = Field(None, description="the Z motor turns the other way: homing stalls at the bottom")
+    labware_offset_mm: dict[str, list[float]] | None = Field(None, description="labware standing this far (X, Y mm) "
+                                                             "from where the deck file puts it")
 
 
 class BenchService(Service):
@@ -65,6 +72,10 @@ class BenchService(Service):
         self._ticker_stop = threading.Event()
         self.sensors: dict[str, Any] = {}
         self.slip = (0.0, 0.0)
+        self.wiring = dict(self.pipette.channels)  # the board's true wiring: as the config says, unless injected
+        self.offsets: dict[str, tuple[float, float]] = {}
+        self.switched_on: dict[str, int] = {}  # per role, as truly wired: how often its relay closed (heard, seen)
+        self._was_on: set[str] = set()
 
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -126,8 +137,12 @@ class BenchService(Service):
             self.ports[name] = str(dev.pty.path)
 
     def _on_relays(self, state: dict[int, bool], at: float) -> None:
-        ch = self.pipette.channels
+        ch = self.wiring
         on = lambda role: state.get(ch.get(role, -1), False)  # noqa: E731
+        now_on = {role for role in ch if on(role)}
+        for role in now_on - self._was_on:
+            self.switched_on[role] = self.switched_on.get(role, 0) + 1
+        self._was_on = now_on
         self.world.set_plunger(on("plunger"), on("plunger_up"), at)
         self.world.set_ejector(on("eject"), on("eject_up"), at)
         if "stirrer" in ch:
@@ -154,8 +169,37 @@ class BenchService(Service):
         return {**self.world.truth(), "printer_state": self.printer.state,
                 "printer_shutdown_at": self.printer.shutdown_at, "printer_queued_s": th.queued_s(),
                 "printer_max_queued_s": self.printer.max_queued_s, "printer_received": dict(self.printer.received),
-                "printer_late_pieces": th.late_pieces,
+                "printer_late_pieces": th.late_pieces, "under_cone": self._under_cone(),
+                "relays_switched_on": dict(self.switched_on),
                 "relay_frames_lost": self.relay.dropped, "relays_undriven": getattr(self.relay, "undriven", [])}
+
+    def _under_cone(self) -> dict[str, Any] | None:
+        """What a person looking down the cone sees: the nearest well's centre within 15 mm, from the cone."""
+        x, y, _ = self.world.position()
+        with self.world.lock:
+            wells = [w for ws in self.world.deck.wells.values() for w in ws.values()]
+        near = min(wells, key=lambda w: (w.x - x) ** 2 + (w.y - y) ** 2, default=None)
+        if near is None or (near.x - x) ** 2 + (near.y - y) ** 2 > 15.0 ** 2:
+            return None
+        return {"well": near.ref, "dx": round(near.x - x, 3), "dy": round(near.y - y, 3)}
+
+    def _check_inject(self, args: Inject) -> None:
+        """What names this bench's parts must name one (checked before anything changes)."""
+        unknown = set(args.wiring or {}) - set(self.pipette.channels)
+        if unknown:
+            raise BadInput(f"args.wiring: no channel role {', '.join(sorted(unknown))} in the config",
+                           field="args.wiring")
+        for name, off in (args.labware_offset_mm or {}).items():
+            if name not in self.world.deck.wells or len(off) != 2:
+                raise BadInput(f"args.labware_offset_mm.{name}: a labware on this deck, and its X and Y offset",
+                               field=f"args.labware_offset_mm.{name}")
+
+    def _shift(self, labware: str, dx: float, dy: float) -> None:
+        old = self.offsets.get(labware, (0.0, 0.0))
+        with self.world.lock:
+            for w in self.world.deck.wells[labware].values():
+                w.x, w.y = w.x + dx - old[0], w.y + dy - old[1]
+        self.offsets[labware] = (dx, dy)
 
     def _liquid_mg(self, vessel: str) -> float:
         """The true mass of the liquid in one vessel (nothing: no such labware on this deck)."""
@@ -167,6 +211,7 @@ class BenchService(Service):
     @command("inject", Inject, motion=False)
     def inject(self, args: Inject, ctx: Context) -> dict[str, Any]:
         """Fault injection for tests and demos (a partly blocked tip, a saturating or silent sensor)."""
+        self._check_inject(args)
         if args.tip_blockage is not None:
             self.world.tip_blockage = args.tip_blockage
         for dev in self.sensors.values():
@@ -192,8 +237,18 @@ class BenchService(Service):
             self.camera.board_pose = tuple(args.camera_board) if args.camera_board else None  # type: ignore[assignment]
         if args.belt_slip_mm is not None:
             self.slip = (float(args.belt_slip_mm[0]), float(args.belt_slip_mm[1]))
+        if args.wiring is not None:
+            self.wiring = {**self.pipette.channels, **args.wiring}
+        if args.led_dead is not None:
+            self.world.led_dead = args.led_dead
+        if args.z_reversed is not None:
+            self.printer.reversed_axes = {"z"} if args.z_reversed else set()
+        for name, off in (args.labware_offset_mm or {}).items():
+            self._shift(name, off[0], off[1])
         if args.tips_put_back:
             with self.world.lock:
                 self.world.deck.refill_tips()
-        return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip),
+        return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip), "wiring": self.wiring,
+                "led_dead": self.world.led_dead, "z_reversed": "z" in self.printer.reversed_axes,
+                "labware_offset_mm": {k: list(v) for k, v in self.offsets.items()},
                 "sensors": {n: {"silent": d.silent, "corrupt": d.corrupt} for n, d in self.sensors.items()}}

@@ -89,6 +89,7 @@ class World:
         self.tip: Tip | None = None
         self.stirring = False
         self.tip_blockage = 0.0  # mean fraction of each aspiration lost (a partly blocked tip, erratic)
+        self.led_dead = False  # injected: the sensor's LED does not light (a broken wire, a dead LED)
         self.mixing: dict[str, Mixing] = {}
         self._drain = self._rinse = False
         self._pump_t = 0.0

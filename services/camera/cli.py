@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -72,17 +74,29 @@ def calibrate_lens(args: argparse.Namespace) -> int:
 
 def calibrate(args: argparse.Namespace) -> int:
     from ...lab import Lab
-    from ...shared.config import load_config
-    from .config import Calibration, CameraConfig
 
     with Lab.connect(args.config) as lab:
-        cal = Calibration.model_validate(lab.call("camera", "calibrate", timeout=120, frames=args.frames))
+        cal = fit_deck(lab, args.frames)
     x, y, z = cal.camera_mm
     print(f"camera: calibrated on {cal.markers} deck markers, residual {cal.residual_mm:.3f} mm RMS; "
           f"the camera is at X {x:.1f}, Y {y:.1f}, {z:.1f} mm above the deck")
     if not args.dry_run:
-        cfg = load_config(args.config)
-        CameraConfig.of(cfg).calibration = cal
-        cfg.save(args.config)
+        save_calibration(args.config, cal)
         print(f"camera: calibration saved in {args.config} ([camera.calibration])")
     return 0
+
+
+def fit_deck(lab: Any, frames: int = 10) -> Any:
+    """The camera service's fit of its pose to the deck markers, validated as the config stores it."""
+    from .config import Calibration
+
+    return Calibration.model_validate(lab.call("camera", "calibrate", timeout=120, frames=frames))
+
+
+def save_calibration(config: str | Path, cal: Any) -> None:
+    from ...shared.config import load_config
+    from .config import CameraConfig
+
+    cfg = load_config(config)
+    CameraConfig.of(cfg).calibration = cal
+    cfg.save(config)

@@ -34,3 +34,7 @@ class PipetteClient:
 
     def stir(self, mode: str = "on", seconds: float = 0.0) -> dict[str, Any]:
         return self.switch("stirrer", mode, seconds)
+
+    def jog(self, channel: int, seconds: float = 0.3) -> dict[str, Any]:
+        """One board channel on for `seconds`, by its number (bring-up)."""
+        return self._call("jog", channel=channel, seconds=float(seconds))

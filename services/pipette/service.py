@@ -53,6 +53,11 @@ class Switch(m.Args):
         return v
 
 
+class Jog(m.Args):
+    channel: int = Field(ge=1, le=16, description="a board channel by its number, whatever role the config gives it")
+    seconds: float = Field(0.3, ge=MIN_ON_S, le=5.0, description="how long it is on (a full ejector stroke at most)")
+
+
 class PipetteService(Service):
     name = "pipette"
 
@@ -100,6 +105,7 @@ class PipetteService(Service):
             "last_actuation": self.last_actuation,
             "actuations": self.actuations,
             "all_off": self.all_off,
+            "channels": dict(self.cfg.channels),  # the map this process drives (the config as it was at start)
         }
 
     # ----------------------------------------------------------------- timed actuation
@@ -113,7 +119,9 @@ class PipetteService(Service):
         """Energise one channel for `seconds` (device time) on the pulse timer's thread; returns the measured
         on-time (each switching moment the middle of its write, so a process descheduled on either side of
         a write does not bias it)."""
-        ch = self._channel(role)
+        return self._pulse(self._channel(role), role, seconds, ctx)
+
+    def _pulse(self, ch: int, role: str, seconds: float, ctx: Context) -> float:
         try:
             actual = self.timer.pulse(self.board, ch, seconds, self._abort).on_s
         except DeviceError as exc:
@@ -242,6 +250,19 @@ class PipetteService(Service):
             self.board.set(ch, args.mode == "on")
         ctx.emit("switch", role=args.role, mode=args.mode, seconds=args.seconds)
         return self.state_data()
+
+    @command("jog", Jog)
+    def jog(self, args: Jog, ctx: Context) -> dict[str, Any]:
+        """One board channel on for `seconds`, by number (bring-up: which channel drives what). Refused with a
+        tip on the cone: a pulse may press the plunger or push the ejector."""
+        if args.channel > self.cfg.board_channels:
+            raise BadInput(f"args.channel: {args.channel} is not on a {self.cfg.board_channels}-channel board",
+                           field="args.channel")
+        if self.tip:
+            raise Refused("a tip is on the cone: eject it before pulsing channels by number", code="tip_present")
+        role = next((r for r, c in self.cfg.channels.items() if c == args.channel), "")
+        actual = self._pulse(args.channel, role, args.seconds, ctx)
+        return {**self.state_data(), "on_s": actual}
 
     def halt(self) -> None:
         """Every channel off, on a thread of its own: the ack does not wait for the spaced frames and the

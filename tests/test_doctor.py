@@ -1,0 +1,179 @@
+"""`rainbot-svc doctor` on the simulated bench, miswired as a new owner's bench may be: two relay channels swapped,
+the plunger's leads reversed, the sensor's LED dead, the Z motor reversed (homing down), a tip rack 5 mm off.
+The person's answers are what the simulated world shows (tests/support/person.py). Each mistake is caught at its
+step with how to fix it, what the doctor learns is written where the services read it, a second sitting goes on
+from the log, an e-stop stops it, and the bench is ready only once everything safety-related has passed."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import sys
+from datetime import datetime
+
+import pytest
+from rainbot.services.pipette.config import PipetteConfig
+from rainbot.shared.config import load_config
+from rainbot.shared.deck import load_deck
+from rainbot.shared.errors import BadInput
+
+from rainbot.doctor import steps
+from rainbot.doctor.core import Bench, run
+from rainbot.doctor.person import NoAnswer, Scripted, Terminal
+
+from .conftest import DRAWN_DECK, REPO
+from .support.person import SimPerson, said
+from .test_pipette_bench import start_bench
+
+SERVICES = ("gantry", "pipette", "sensor")
+MISWIRED = {"plunger": 2, "plunger_up": 1, "stirrer": 6, "drain": 5}  # leads reversed; two channels swapped
+
+
+def test_the_steps_go_in_the_order_a_person_brings_a_bench_up_and_each_says_what_it_moves():
+    names = [s.name for s in steps()]
+    assert names == ["printer.link", "printer.home", "printer.limits", "relays.board", "relays.map", "pipette.stroke",
+                     "pipette.gravimetric", "sensor.light", "camera.pose", "deck.references", "deck.tip"]
+    for s in steps():
+        assert s.moves and s.title
+        assert all(names.index(n) < names.index(s.name) for n in s.needs), s.name  # what it needs comes first
+    assert {s.name for s in steps() if s.safety} >= {"printer.home", "relays.map", "pipette.stroke", "deck.tip"}
+
+
+def test_answers_are_checked_against_the_question_and_a_bad_file_is_refused_naming_the_field(tmp_path):
+    out = io.StringIO()
+    t = Terminal(out=out, inp=io.StringIO("maybe\nYES\n"))
+    assert t.ask("printer.home.z_top", "Top?", ["yes", "no"]) == "yes"  # asked again, case as the choice is
+    assert "'maybe' is not one of yes, no" in out.getvalue()
+    assert Terminal(out=out, inp=io.StringIO("")).ask("x.go", "Go?", ["go", "skip"], default="go") == "go"
+    with pytest.raises(NoAnswer, match=r"x\.top: no answer"):  # nobody there, and no default: stop, never guess
+        Terminal(out=out, inp=io.StringIO("")).ask("x.top", "Top?", ["yes", "no"])
+    s = Scripted({"a.b": "sideways"}, out=out)
+    with pytest.raises(NoAnswer, match=r"a\.b: 'sideways' is not one of yes, no"):
+        s.ask("a.b", "?", ["yes", "no"])
+    with pytest.raises(NoAnswer, match=r"c\.d: the answers file does not answer"):
+        s.ask("c.d", "Is it?", ["yes", "no"])
+    bad = tmp_path / "answers.toml"
+    bad.write_text('[answers]\n"printer.home.z_top" = true\n')
+    with pytest.raises(BadInput, match=r"\[answers\] table of strings \(not: printer.home.z_top\)"):
+        Scripted.load(bad)
+    bad.write_text("[answers\n")
+    with pytest.raises(BadInput, match="--answers"):
+        Scripted.load(bad)
+
+
+def _restart(procs, path, lab, name: str) -> None:
+    old = next(p for p in procs.procs if p.poll() is None and f" {name} " in f" {' '.join(p.args)} ")
+    old.terminate()
+    old.wait(20)
+    procs.rainbot(name, "--config", str(path), name=f"{name}-again")
+    from .conftest import wait_for
+
+    wait_for(lambda: name in lab.alive() and lab.state(name) is not None, 30, f"{name} restarted")
+
+
+def _outcomes(rows) -> dict[str, str]:
+    return {r["step"]: r["outcome"] for r in rows}
+
+
+@pytest.mark.slow  # a bench miswired five ways, brought up over four sittings
+def test_each_wiring_and_setup_mistake_is_caught_at_its_step_and_the_bench_is_ready_only_once_mended(
+        procs, router, tmp_path):
+    from rainbot.lab import Lab
+
+    path, cfg = router
+    deck = tmp_path / "deck.toml"
+    shutil.copy(DRAWN_DECK, deck)  # the doctor writes the deck file: the bench's own copy
+    cfg.deck = str(deck)
+    cfg.save(path)
+    with Lab.connect(path) as lab:
+        _sittings(procs, path, cfg, lab, deck, tmp_path)
+
+
+def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
+    start_bench(procs, path, lab, services=SERVICES)
+    lab.pipette.switch("rinse", "seconds", 8.0)  # the sensor's vessel filled with clear water, for the blank
+    lab.call("bench", "inject", wiring=MISWIRED, led_dead=True, z_reversed=True,
+             labware_offset_mm={"tips": [5.0, 0.0]})
+    z_max = cfg.section("gantry").limits.z.max
+    bench = Bench(load_config(path), path, lab, SimPerson(lab, z_max))
+
+    # Sitting 1: Z homes down, the relays are miswired, the LED is dead; nothing that needs a good home moves.
+    ready, rows = run(bench)
+    got = _outcomes(rows)
+    assert not ready
+    assert got["printer.link"] == "passed" and got["printer.limits"] == "passed" and got["relays.board"] == "passed"
+    by = {r["step"]: r for r in rows}
+    assert got["printer.home"] == "failed" and "invert [stepper_z] dir_pin" in by["printer.home"]["said"]
+    assert got["relays.map"] == "failed"
+    assert "the plunger runs the other way round (plunger is channel 2, plunger_up is 1)" in by["relays.map"]["said"]
+    assert "drain and stirrer are swapped (channels 5 and 6)" in by["relays.map"]["said"]
+    assert "restart the pipette service" in by["relays.map"]["said"]
+    written = PipetteConfig.of(load_config(path)).channels
+    assert {r: written[r] for r in MISWIRED} == MISWIRED  # the map as wired, into [pipette.channels]
+    assert written["eject"] == 3 and written["eject_up"] == 4 and written["rinse"] == 7
+    assert list(tmp_path.glob("bench.toml.*.bak"))  # the config as it was, kept
+    assert got["sensor.light"] == "failed" and "the LED does not light" in by["sensor.light"]["said"]
+    assert got["pipette.stroke"] == "skipped" and "needs relays.map" in by["pipette.stroke"]["said"]
+    assert got["deck.references"] == "skipped" and "needs printer.home" in by["deck.references"]["said"]
+    assert got["deck.tip"] == "skipped" and "needs deck.references" in by["deck.tip"]["said"]
+    truth = lab.call("bench", "truth")
+    assert truth["plunger_mm"] < 0.5 and truth["ejector_mm"] < 0.5  # the actuators left at rest
+    assert truth["position"][:2] == pytest.approx(lab.state("gantry").data["position"][:2], abs=0.5)  # no X/Y move
+
+    # Mended: the Z motor's direction, the LED; the pipette restarted on the map the doctor wrote.
+    lab.call("bench", "inject", z_reversed=False, led_dead=False)
+    _restart(procs, path, lab, "pipette")
+
+    # Sitting 2: what passed stays passed; the rest is done again. The person presses the e-stop mid-stroke.
+    def press_estop() -> None:
+        assert lab.estop().ok
+
+    bench.person = SimPerson(lab, z_max, then={"pipette.stroke.plunger": press_estop})
+    ready, rows = run(bench)
+    got = _outcomes(rows)
+    assert not ready and got["printer.home"] == "passed" and got["relays.map"] == "passed"
+    assert said(bench.person, r"== printer.link: passed on \d{4}-\d\d-\d\d")  # kept from the first sitting
+    assert "relays.channel1" in bench.person.asked  # the map confirmed again, against the new config
+    assert said(bench.person, r"STOPPED: .*e-stop")
+    assert got["pipette.stroke"] == "skipped" and got["sensor.light"] == "failed"  # as the first sitting left them
+    assert "sensor.blank_ready" not in bench.person.asked  # nothing after the stop
+    assert {"gantry", "pipette"} <= set(lab.latched())
+
+    # Sitting 3: reset, home again (--repeat), on from the stroke; the tip rack found 5 mm off and saved.
+    from .test_runner import _svc
+
+    assert _svc("reset", "all", "-c", str(path)).returncode == 0
+    bench.person = SimPerson(lab, z_max)
+    ready, rows = run(bench, repeat={"printer.home"})
+    got, by = _outcomes(rows), {r["step"]: r for r in rows}
+    assert not ready
+    assert got["printer.home"] == "passed" and got["pipette.stroke"] == "passed" and got["sensor.light"] == "passed"
+    assert got["deck.references"] == "failed"
+    assert "tips stood +5.0, +0.0 mm from where the deck file put it" in by["deck.references"]["said"]
+    assert got["deck.tip"] == "skipped"
+    moved = load_deck(deck)
+    assert moved.well("tips:A1").x == pytest.approx(load_deck(DRAWN_DECK).well("tips:A1").x + 5.0)
+    assert moved.well("plate:A1").x == pytest.approx(load_deck(DRAWN_DECK).well("plate:A1").x)  # only the rack
+    assert list(tmp_path.glob("deck.toml.*.bak"))
+
+    # Sitting 4, on the command line with its answers from a file: the services read the saved deck; the rack
+    # confirmed, a tip picked and ejected; ready.
+    for name in ("gantry", "pipette"):
+        _restart(procs, path, lab, name)
+    answers = tmp_path / "answers.toml"
+    yes = [f"deck.{n}" for n in load_deck(deck).wells] + ["deck.tip.on", "printer.home.ready", "printer.home.z_top",
+                                                          "printer.home.xy"]
+    answers.write_text("[answers]\n" + "".join(f'"{k}" = "yes"\n' for k in yes))
+    r = subprocess.run([sys.executable, "-m", "rainbot", "doctor", "-c", str(path), "--answers", str(answers),
+                        "--repeat", "printer.home"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "READY: every safety step passed" in r.stdout and "still unverified: pipette.gravimetric, camera.pose" \
+        in r.stdout, r.stdout[-2000:]
+    truth = lab.call("bench", "truth")
+    assert truth["tip"] is None and len(truth["used_tips"]) == 1  # the tip was truly taken, and ejected
+    log = [json.loads(x) for x in (tmp_path / "bring-up.jsonl").read_text().splitlines()]
+    assert [x["ready"] for x in log if x["kind"] == "report"] == [False, False, False, True]
+    assert all(datetime.fromisoformat(x["ts"]).year >= 2024 for x in log)  # every line dated
