@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from rainbot.doctor import steps
 from rainbot.doctor.core import Bench, run
 from rainbot.doctor.person import NoAnswer, Scripted, Terminal
 
-from .conftest import DRAWN_DECK, REPO
+from .conftest import DRAWN_DECK, REPO, wait_for
 from .support.person import SimPerson, said
 from .test_pipette_bench import start_bench
 
@@ -34,7 +35,7 @@ MISWIRED = {"plunger": 2, "plunger_up": 1, "stirrer": 6, "drain": 5}  # leads re
 def test_the_steps_go_in_the_order_a_person_brings_a_bench_up_and_each_says_what_it_moves():
     names = [s.name for s in steps()]
     assert names == ["printer.link", "printer.home", "printer.limits", "relays.board", "relays.map", "pipette.stroke",
-                     "pipette.gravimetric", "sensor.light", "camera.pose", "deck.references", "deck.tip"]
+                     "pipette.gravimetric", "sensor.light", "camera.pose", "deck.references", "deck.tip", "estop"]
     for s in steps():
         assert s.moves and s.title
         assert all(names.index(n) < names.index(s.name) for n in s.needs), s.name  # what it needs comes first
@@ -68,8 +69,6 @@ def _restart(procs, path, lab, name: str) -> None:
     old.terminate()
     old.wait(20)
     procs.rainbot(name, "--config", str(path), name=f"{name}-again")
-    from .conftest import wait_for
-
     wait_for(lambda: name in lab.alive() and lab.state(name) is not None, 30, f"{name} restarted")
 
 
@@ -118,6 +117,8 @@ def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
     assert got["pipette.stroke"] == "skipped" and "needs relays.map" in by["pipette.stroke"]["said"]
     assert got["deck.references"] == "skipped" and "needs printer.home" in by["deck.references"]["said"]
     assert got["deck.tip"] == "skipped" and "needs deck.references" in by["deck.tip"]["said"]
+    assert got["estop"] == "passed" and "all-off confirmed by the board's read-back" in by["estop"]["said"]
+    assert not lab.latched() and lab.call("gantry", "position")["homed_axes"] == ""  # reset: homing needed again
     truth = lab.call("bench", "truth")
     assert truth["plunger_mm"] < 0.5 and truth["ejector_mm"] < 0.5  # the actuators left at rest
     assert truth["position"][:2] == pytest.approx(lab.state("gantry").data["position"][:2], abs=0.5)  # no X/Y move
@@ -174,6 +175,7 @@ def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
         in r.stdout, r.stdout[-2000:]
     truth = lab.call("bench", "truth")
     assert truth["tip"] is None and len(truth["used_tips"]) == 1  # the tip was truly taken, and ejected
+    assert re.search(r"estop +passed .*all-off confirmed by the board's read-back", r.stdout), r.stdout[-2000:]
     log = [json.loads(x) for x in (tmp_path / "bring-up.jsonl").read_text().splitlines()]
     assert [x["ready"] for x in log if x["kind"] == "report"] == [False, False, False, True]
     assert all(datetime.fromisoformat(x["ts"]).year >= 2024 for x in log)  # every line dated

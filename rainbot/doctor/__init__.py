@@ -14,7 +14,7 @@ import importlib
 
 from .core import STEPS, Step
 
-ORDER = ("printer", "relays", "pipette", "sensor", "camera", "deck")  # as a person brings a bench up
+ORDER = ("printer", "relays", "pipette", "sensor", "camera", "deck", "estop")  # as a person brings a bench up
 
 
 def steps() -> list[Step]:
