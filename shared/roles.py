@@ -13,7 +13,8 @@ PEOPLE = ("operator", "viewer")
 # send every command; the gate sends, for a logged-in operator, the verbs the console offers one.
 STOP = (("run", "pause"),)
 OPERATOR_VERBS = (("*", "reset"), ("run", "resume"), ("run", "abort"), ("run", "pause"), ("ceid", "approve"),
-                  ("ceid", "reject"), ("ceid", "edit"), ("gantry", "home"), ("gantry", "to_well"))
+                  ("ceid", "reject"), ("ceid", "edit"), ("gantry", "home"), ("gantry", "to_well"),
+                  ("doctor", "answer"))
 
 
 @functools.cache

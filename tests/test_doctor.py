@@ -179,3 +179,56 @@ def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
     log = [json.loads(x) for x in (tmp_path / "bring-up.jsonl").read_text().splitlines()]
     assert [x["ready"] for x in log if x["kind"] == "report"] == [False, False, False, True]
     assert all(datetime.fromisoformat(x["ts"]).year >= 2024 for x in log)  # every line dated
+
+
+def _question(drv) -> str:
+    return drv.execute_script("const d = snap.services.doctor; return d && d.alive && d.data && d.data.question ? "
+                              "d.data.question.key : '';") or ""
+
+
+def _click(drv, key: str, answer: str) -> None:
+    """Answer the question `key` on the page, by its button, once the page shows it."""
+    wait_for(lambda: _question(drv) == key, 60, f"the page asking {key}")
+    js = ("const b = document.querySelector(`#doctor-choices button[data-answer=\"${arguments[0]}\"]`); "
+          "if (!b || b.disabled) return false; b.click(); return true;")
+    assert drv.execute_script(js, answer), (key, answer)
+    wait_for(lambda: _question(drv) != key, 30, f"{key} taken")
+
+
+@pytest.mark.slow  # a bench, the gate and the console, the doctor on the bus, and a browser
+def test_the_bring_up_is_answered_from_the_console_page_by_an_operator(procs, router, tmp_path):
+    from rainbot.lab import Lab
+
+    from .support.browser import chromium
+    from .test_console import login, message, open_page, start_console, ws_send
+
+    path, _cfg = router
+    with Lab.connect(path) as lab:
+        start_bench(procs, path, lab, services=SERVICES)
+        url = start_console(procs, router)
+        doctor = procs.rainbot("doctor", "-c", str(path), "--console", "--only", "printer.link", "--only",
+                               "printer.home", name="doctor")
+        drv = chromium(900, 1400)
+        try:
+            open_page(drv, url)
+            wait_for(lambda: _question(drv) == "printer.link.go", 60, "the first question on the page")
+            assert "== printer.link" in drv.find_element("id", "doctor-said").text
+            assert not drv.execute_script("return document.querySelector('#doctor-choices button').disabled === false")
+            ws_send(drv, {"type": "doctor", "key": "printer.link.go", "answer": "go"})  # a viewer may not answer
+            wait_for(lambda: "needs an operator login" in message(drv), 10, "the viewer refused")
+            login(drv, url)
+            ws_send(drv, {"type": "doctor", "key": "printer.home.go", "answer": "go"})  # not the question waiting
+            wait_for(lambda: "the question waiting is 'printer.link.go'" in message(drv), 10, "a stale answer refused")
+            _click(drv, "printer.link.go", "go")
+            for key in ("printer.home.go", "printer.home.ready", "printer.home.z_top", "printer.home.xy"):
+                _click(drv, key, "go" if key.endswith(".go") else "yes")
+            assert doctor.wait(60) == 1  # two steps done: the bench is not yet ready
+            said = "snap.services.doctor.data.said.join('\\n')"  # the page keeps the doctor's last state
+            wait_for(lambda: "NOT READY: printer.limits, relays.board" in drv.execute_script(f"return {said}"), 10,
+                     "the report on the page")
+        finally:
+            drv.quit()
+        log = [json.loads(x) for x in (tmp_path / "bring-up.jsonl").read_text().splitlines()]
+        assert {x["step"]: x["outcome"] for x in log if x["kind"] == "step"} == {"printer.link": "passed",
+                                                                                 "printer.home": "passed"}
+        assert lab.call("gantry", "position")["homed_axes"] == "xyz"  # homed, as answered from the page

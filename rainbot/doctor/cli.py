@@ -17,6 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     p.add_argument("--answers", help="the person's answers from a TOML file ([answers], keyed as the questions "
                    "print them) instead of the terminal")
+    p.add_argument("--console", action="store_true",
+                   help="answer at the console page (the doctor on the bus as the 'doctor' service)")
     p.add_argument("--only", action="append", default=[], metavar="STEP", help="only this step (repeatable)")
     p.add_argument("--repeat", action="append", default=[], metavar="STEP",
                    help="do this step again though it passed before (repeatable)")
@@ -32,7 +34,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     from ..shared.errors import BadInput
     from . import steps
     from .core import Bench, bring_up_log, report, run
-    from .person import Scripted, Terminal
+    from .person import Person, Scripted, Terminal
 
     if args.list:
         for st in steps():
@@ -41,10 +43,24 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     if not args.config:
         raise BadInput("--config: the bench config to bring up (its channel map and deck file are written to)",
                        field="config")
+    if args.console and args.answers:
+        raise BadInput("--console, --answers: the answers come from one place", field="answers")
     cfg = load_config(args.config)
-    person = Scripted.load(args.answers) if args.answers else Terminal()
-    with Lab.connect(cfg) as lab:
-        bench = Bench(cfg, Path(args.config), lab, person)
-        ready, rows = run(bench, only=set(args.only) or None, repeat=set(args.repeat))
-    print(report(rows, ready, bring_up_log(cfg)))
+    desk = None
+    if args.console:
+        from .desk import AtConsole, Desk
+
+        desk = Desk(cfg)
+        desk.start()
+        person: Person = AtConsole(desk)
+    else:
+        person = Scripted.load(args.answers) if args.answers else Terminal()
+    try:
+        with Lab.connect(cfg) as lab:
+            bench = Bench(cfg, Path(args.config), lab, person)
+            ready, rows = run(bench, only=set(args.only) or None, repeat=set(args.repeat))
+            person.say(report(rows, ready, bring_up_log(cfg)))  # the page shows it too
+    finally:
+        if desk is not None:
+            desk.stop()
     return 0 if ready else 1

@@ -26,7 +26,7 @@ class Person(Protocol):
         ...
 
 
-def _take(key: str, answer: str, choices: Sequence[str] | None) -> str:
+def take(key: str, answer: str, choices: Sequence[str] | None) -> str:
     answer = answer.strip()
     if choices is None:
         if not answer:
@@ -60,7 +60,7 @@ class Terminal:
             if not line.strip() and default is not None:
                 return default
             try:
-                return _take(key, line, choices)
+                return take(key, line, choices)
             except NoAnswer as exc:
                 self.say(f"  {exc.message}")
         raise NoAnswer(f"{key}: no answer it can take in {ASKS} tries", field=key)
@@ -91,7 +91,7 @@ class Scripted:
 
     def ask(self, key: str, question: str, choices: Sequence[str] | None = None, default: str | None = None) -> str:
         if key in self.answers:
-            answer = _take(key, self.answers[key], choices)
+            answer = take(key, self.answers[key], choices)
         elif default is not None:
             answer = default
         else:

@@ -67,6 +67,11 @@ class ToWell(m.Args):
     well: str = Field("A1", min_length=2, max_length=3)
 
 
+class DoctorAnswer(m.Args):
+    key: str = Field(min_length=1, max_length=80)  # the bring-up's question (rainbot/doctor/desk.py)
+    answer: str = Field(min_length=1, max_length=64)
+
+
 class NoArgs(m.Args):
     pass
 
@@ -76,6 +81,7 @@ ACTIONS: dict[str, tuple[str, type[m.Args]]] = {
     "estop": ("viewer", NoArgs), "reset": ("operator", Reset), "run": ("operator", RunVerb),
     "pause": ("viewer", OnCell), "approve": ("operator", Decide), "reject": ("operator", Decide),
     "edit": ("operator", EditCandidate), "home": ("operator", NoArgs), "to_well": ("operator", ToWell),
+    "doctor": ("operator", DoctorAnswer),
 }
 
 
@@ -264,6 +270,8 @@ class ConsoleService(Service):
         if kind == "edit":
             return self._operator(session, "ceid", "edit", version=args.version, index=args.index,
                                   candidate=parse_candidate(args.candidate))
+        if kind == "doctor":  # the bring-up's question answered (what it moves, it has said before it asks)
+            return self._operator(session, "doctor", "answer", key=args.key, answer=args.answer)
         self._idle()
         if kind == "home":
             return self._operator(session, "gantry", "home", timeout=120)

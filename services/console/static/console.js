@@ -48,6 +48,7 @@ function onMessage(msg) {
     case "hb": rb.lastHb = Date.now(); break;
     case "service":
       snap.services[msg.value.name] = msg.value; renderServices(); renderRun(); renderProposal(); renderTwin();
+      renderDoctor();
       if (msg.value.name === "gantry" && msg.because === "state") rb.domMs.push(Date.now() - Date.parse(msg.value.ts));
       break;
     case "observation": snap.observations.push(msg.value); renderPlot(); break;
@@ -96,7 +97,7 @@ function renderAll() {
   for (const b of document.querySelectorAll("[data-operator]")) {
     b.disabled = role !== "operator"; if (role !== "operator") b.title = "needs an operator login";
   }
-  renderServices(); renderRun(); renderProposal(); renderPlot(); renderTwin(); renderFleet();
+  renderServices(); renderRun(); renderProposal(); renderPlot(); renderTwin(); renderFleet(); renderDoctor();
   if (snap.estop) renderEstop();
 }
 
@@ -255,3 +256,27 @@ const loginSaid = { failed: "login refused: wrong name or password", throttled: 
   gate: "login impossible: the operators' gate (rainbot-svc gate) does not answer" }[new URLSearchParams(location.search).get("login")];
 if (loginSaid) say(loginSaid, true);
 if (document.body.dataset.mode !== "login") connect();  // the login view has no socket: its E-STOP is a POST
+
+// ----------------------------------------------------------------- the bring-up (rainbot-svc doctor --console)
+function renderDoctor() {
+  const d = snap.services.doctor, box = $("doctor"); if (!box) return;
+  const on = !!(d && d.alive && d.data); show(box, on); if (!on) return;
+  text($("doctor-said"), (d.data.said || []).slice(-12).join("\n"));
+  const q = d.data.question, choices = $("doctor-choices");
+  choices.replaceChildren();
+  text($("doctor-question"), q ? q.text : "working…");
+  if (!q) return;
+  const answer = (a) => send({ type: "doctor", key: q.key, answer: a });
+  const operator = role === "operator";
+  if (q.choices) {
+    for (const c of q.choices) {
+      const b = el("button", c, { answer: c }); b.type = "button"; b.disabled = !operator;
+      b.addEventListener("click", () => answer(c)); choices.append(b);
+    }
+  } else {
+    const i = document.createElement("input"); i.id = "doctor-text"; i.size = 16;
+    const b = el("button", "answer", { answer: "" }); b.type = "button"; b.disabled = !operator;
+    b.addEventListener("click", () => answer(i.value)); choices.append(i, b);
+  }
+  if (!operator) choices.title = "needs an operator login";
+}
