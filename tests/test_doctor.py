@@ -28,14 +28,14 @@ from .conftest import DRAWN_DECK, REPO, wait_for
 from .support.person import SimPerson, said
 from .test_pipette_bench import start_bench
 
-SERVICES = ("gantry", "pipette", "sensor")
+SERVICES = ("gantry", "pipette", "sensor", "balance")
 MISWIRED = {"plunger": 2, "plunger_up": 1, "stirrer": 6, "drain": 5}  # leads reversed; two channels swapped
 
 
 def test_the_steps_go_in_the_order_a_person_brings_a_bench_up_and_each_says_what_it_moves():
     names = [s.name for s in steps()]
     assert names == ["printer.link", "printer.home", "printer.limits", "relays.board", "relays.map", "pipette.stroke",
-                     "pipette.gravimetric", "sensor.light", "camera.pose", "deck.references", "deck.tip", "estop"]
+                     "sensor.light", "camera.pose", "deck.references", "deck.tip", "pipette.gravimetric", "estop"]
     for s in steps():
         assert s.moves and s.title
         assert all(names.index(n) < names.index(s.name) for n in s.needs), s.name  # what it needs comes first
@@ -85,6 +85,7 @@ def test_each_wiring_and_setup_mistake_is_caught_at_its_step_and_the_bench_is_re
     deck = tmp_path / "deck.toml"
     shutil.copy(DRAWN_DECK, deck)  # the doctor writes the deck file: the bench's own copy
     cfg.deck = str(deck)
+    cfg.services = list(SERVICES)  # with its balance: the press's time weighed
     cfg.save(path)
     with Lab.connect(path) as lab:
         _sittings(procs, path, cfg, lab, deck, tmp_path)
@@ -165,16 +166,19 @@ def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
         _restart(procs, path, lab, name)
     answers = tmp_path / "answers.toml"
     yes = [f"deck.{n}" for n in load_deck(deck).wells] + ["deck.tip.on", "printer.home.ready", "printer.home.z_top",
-                                                          "printer.home.xy"]
+                                                          "printer.home.xy", "pipette.gravimetric.write"]
     answers.write_text("[answers]\n" + "".join(f'"{k}" = "yes"\n' for k in yes))
     r = subprocess.run([sys.executable, "-m", "rainbot", "doctor", "-c", str(path), "--answers", str(answers),
                         "--repeat", "printer.home"],
                        capture_output=True, text=True, timeout=300, cwd=REPO)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
-    assert "READY: every safety step passed" in r.stdout and "still unverified: pipette.gravimetric, camera.pose" \
-        in r.stdout, r.stdout[-2000:]
+    assert "READY: every safety step passed" in r.stdout, r.stdout[-2000:]
+    assert "still unverified: camera.pose" in r.stdout, r.stdout[-2000:]
+    assert re.search(r"pipette.gravimetric +passed +time correction 500 uL x\d\.\d{4}, written", r.stdout)
+    assert PipetteConfig.of(load_config(path)).calibration  # the weighed correction, in the config
     truth = lab.call("bench", "truth")
-    assert truth["tip"] is None and len(truth["used_tips"]) == 1  # the tip was truly taken, and ejected
+    assert truth["tip"] is None and len(truth["used_tips"]) == 1 + 3  # the tip truly taken and ejected; 3 weighed
+    assert truth["volumes"]["balance"]["water"] == pytest.approx(1500, rel=0.03)
     assert re.search(r"estop +passed .*all-off confirmed by the board's read-back", r.stdout), r.stdout[-2000:]
     log = [json.loads(x) for x in (tmp_path / "bring-up.jsonl").read_text().splitlines()]
     assert [x["ready"] for x in log if x["kind"] == "report"] == [False, False, False, True]
@@ -204,7 +208,7 @@ def test_the_bring_up_is_answered_from_the_console_page_by_an_operator(procs, ro
 
     path, _cfg = router
     with Lab.connect(path) as lab:
-        start_bench(procs, path, lab, services=SERVICES)
+        start_bench(procs, path, lab, services=("gantry", "pipette"))
         url = start_console(procs, router)
         doctor = procs.rainbot("doctor", "-c", str(path), "--console", "--only", "printer.link", "--only",
                                "printer.home", name="doctor")
@@ -232,3 +236,33 @@ def test_the_bring_up_is_answered_from_the_console_page_by_an_operator(procs, ro
         assert {x["step"]: x["outcome"] for x in log if x["kind"] == "step"} == {"printer.link": "passed",
                                                                                  "printer.home": "passed"}
         assert lab.call("gantry", "position")["homed_axes"] == "xyz"  # homed, as answered from the page
+
+
+@pytest.mark.slow  # a bench with its webcam, and the camera service
+def test_the_camera_step_asks_for_the_lens_first_then_fits_the_pose_to_the_deck_markers(procs, tmp_path):
+    pytest.importorskip("cv2", reason="the camera needs the [camera] extra (opencv-python-headless)")
+    from rainbot.services.camera.config import CameraConfig
+
+    from .test_camera import camera_bench
+
+    with camera_bench(procs, tmp_path) as (path, lab):
+        lens = CameraConfig.of(load_config(path)).lens
+        cfg = load_config(path)
+        CameraConfig.of(cfg).lens = None  # the file as a new owner's is: no lens measured yet
+        cfg.save(path)
+        bench = Bench(load_config(path), path, lab, SimPerson(lab, cfg.section("gantry").limits.z.max))
+        _ready, rows = run(bench, only={"printer.link", "printer.home", "camera.pose"})
+        by = {r["step"]: r for r in rows}
+        assert by["printer.home"]["outcome"] == "passed"
+        assert by["camera.pose"]["outcome"] == "failed"
+        assert "rainbot-svc camera calibrate-lens" in by["camera.pose"]["said"]
+        cfg = load_config(path)
+        CameraConfig.of(cfg).lens = lens  # measured (calibrate-lens saves it so)
+        cfg.save(path)
+        bench.config = load_config(path)
+        _ready, rows = run(bench, only={"camera.pose"})
+        pose = {r["step"]: r for r in rows}["camera.pose"]
+        assert pose["outcome"] == "passed", pose
+        saved = CameraConfig.of(load_config(path)).calibration
+        assert saved is not None and saved.residual_mm == pytest.approx(pose["learned"]["residual_mm"])
+        assert saved.residual_mm < 1.0

@@ -14,7 +14,8 @@ import importlib
 
 from .core import STEPS, Step
 
-ORDER = ("printer", "relays", "pipette", "sensor", "camera", "deck", "estop")  # as a person brings a bench up
+# As a person brings a bench up; the weighing after the deck (it takes tips), the e-stop last (it unhomes).
+ORDER = ("printer", "relays", "pipette", "sensor", "camera", "deck", "gravimetric", "estop")
 
 
 def steps() -> list[Step]:

@@ -1,5 +1,4 @@
-"""The pipette: the plunger's full stroke each way in the time its config gives it, and the press's time per
-microlitre from a gravimetric run where the bench has a balance."""
+"""The pipette: the plunger's full stroke each way in the time its config gives it."""
 
 from __future__ import annotations
 
@@ -33,27 +32,3 @@ def stroke(bench: Bench) -> Result:
         times[role] = t
     return Result(Outcome.PASSED, f"full stroke in {t:.2f} s each way ({pc.stroke_mm:g} mm at {pc.speed_mm_s:g} mm/s)",
                   {"stroke_s": times})
-
-
-@step("pipette.gravimetric", "The press's time per microlitre, weighed", safety=False, needs=("pipette.stroke",),
-      moves="transfers of water into the balance's vessel (a fresh tip each)")
-def gravimetric(bench: Bench) -> Result:
-    if "balance" not in bench.config.services:
-        return Result(Outcome.UNVERIFIED, "no balance on this bench: weigh some dispenses by hand and run "
-                      "`rainbot-svc calibrate gravimetric readings.csv --write-config` (docs/bring-up.md)")
-    from ..services.pipette import gravimetric as g
-    from ..services.pipette.calibrate import weigh_dispenses
-
-    pairs = weigh_dispenses(bench.lab, [500.0], 3)
-    stats = g.summarise(pairs, g.water_density(21.0))
-    points = g.fit_calibration(stats)
-    said = ", ".join(f"{p.nominal_ul:g} uL x{p.factor:.4f}" for p in points)
-    if not bench.yes("pipette.gravimetric.write", f"Weighed: time correction {said}. Write it to the config?"):
-        return Result(Outcome.UNVERIFIED, f"weighed ({said}), not written", {"calibration": said})
-    from ..shared.config import load_config
-
-    cfg = load_config(bench.config_path)
-    PipetteConfig.of(cfg).calibration = points
-    cfg.save(bench.config_path)
-    return Result(Outcome.PASSED, f"time correction {said}, written to {bench.config_path} [pipette].calibration",
-                  {"calibration": said})
