@@ -266,3 +266,28 @@ def test_the_camera_step_asks_for_the_lens_first_then_fits_the_pose_to_the_deck_
         saved = CameraConfig.of(load_config(path)).calibration
         assert saved is not None and saved.residual_mm == pytest.approx(pose["learned"]["residual_mm"])
         assert saved.residual_mm < 1.0
+
+
+@pytest.mark.slow  # a bench whose plunger is a quarter slower than its config says
+def test_a_slow_plunger_is_timed_to_its_ends_and_its_speed_written(procs, router, tmp_path):
+    from rainbot.lab import Lab
+    from rainbot.services.bench.config import SimConfig
+
+    path, cfg = router
+    SimConfig.of(cfg).plunger_speed_error = -0.25  # the actuator as bought: 11.25 mm/s, not the 15 configured
+    cfg.save(path)
+    with Lab.connect(path) as lab:
+        start_bench(procs, path, lab)
+        bench = Bench(load_config(path), path, lab, SimPerson(lab, cfg.section("gantry").limits.z.max))
+        _ready, rows = run(bench, only={"relays.board", "relays.map", "pipette.stroke"})
+        by = {r["step"]: r for r in rows}
+        assert by["relays.map"]["outcome"] == "passed"  # wired as configured
+        stroke = by["pipette.stroke"]
+        assert stroke["outcome"] == "failed" and "it is slower than speed_mm_s = 15 says" in stroke["said"], stroke
+        speed = PipetteConfig.of(load_config(path)).speed_mm_s
+        assert speed == pytest.approx(15 * 0.75, rel=0.05) and speed <= 15 * 0.75  # timed to within a look
+        assert lab.call("bench", "truth")["plunger_mm"] < 0.2  # back at rest
+        _restart(procs, path, lab, "pipette")
+        bench.config = load_config(path)
+        _ready, rows = run(bench, only={"pipette.stroke"})
+        assert {r["step"]: r for r in rows}["pipette.stroke"]["outcome"] == "passed"

@@ -12,7 +12,7 @@ from rainbot.services.bench.simconfig import example_deck, sim_config
 from rainbot.shared.deck import load_deck
 from rainbot.shared.errors import BadInput
 
-from .conftest import VOL_REL, wait_for
+from .conftest import VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 from .test_runner import _records, _run, _start_run, _svc, _toml
 
@@ -113,6 +113,9 @@ def test_a_python_protocol_runs_waits_for_its_operator_and_resumes_only_the_step
     run.send_signal(signal.SIGKILL)
     run.wait(timeout=10)
     wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
+    # its lease goes silent and the dead-man latches the actuators; reset only after that, or the trip lands
+    # after the reset and the resumed run finds them latched (seen on a busy machine)
+    dead_man_tripped(lab, ("gantry", "pipette"))
     assert _svc("reset", "all", "-c", str(path)).returncode == 0
     py.write_text(first.replace("'yellow', 'plate:C2', 400", "'yellow', 'plate:C3', 400"))  # other steps now
     refused = _run(str(py), "-c", str(path), "--resume", str(log), timeout=120)

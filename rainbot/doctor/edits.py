@@ -23,14 +23,16 @@ def _keep(path: Path) -> Path:
     return kept
 
 
-def write_channels(bench: Bench, channels: dict[str, int]) -> str:
-    """The relay map into the bench config's [pipette.channels]."""
+def write_pipette(bench: Bench, **fields: object) -> str:
+    """Fields of the bench config's [pipette] (the relay map, the plunger's speed), the file kept aside first."""
     cfg = load_config(bench.config_path)  # as the file says now, not as this process found it
-    PipetteConfig.of(cfg).channels = dict(sorted(channels.items(), key=lambda kv: kv[1]))
+    pc = PipetteConfig.of(cfg)
+    for name, value in fields.items():
+        setattr(pc, name, value)
     kept = _keep(bench.config_path)
     cfg.save(bench.config_path)
     bench.config = cfg
-    return f"written to {bench.config_path} [pipette.channels] (the old file kept as {kept.name})"
+    return f"written to {bench.config_path} [pipette] {', '.join(fields)} (the old file kept as {kept.name})"
 
 
 def shift_labware(bench: Bench, name: str, dx: float, dy: float) -> str:

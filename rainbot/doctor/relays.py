@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from ..services.pipette.config import PipetteConfig
 from .core import Bench, Failed, Outcome, Result, step
-from .edits import write_channels
+from .edits import write_pipette
 
 JOG_S = 0.3  # a brief pulse: a few mm of an actuator's travel, a moment of a pump
 END_S = 0.15  # past full travel, so an actuator sits on its end stop (as the pipette drives them)
@@ -79,7 +79,9 @@ def channel_map(bench: Bench) -> Result:
         return Result(Outcome.PASSED, "each channel drives what the config says: "
                       + ", ".join(f"{r} {c}" for r, c in sorted(found.items(), key=lambda kv: kv[1])), learned)
     raise Failed(_why(wrong, found, configured) + ". The map as wired is "
-                 + write_channels(bench, {**{r: c for r, c in pc.channels.items() if c not in found.values()}, **found})
+                 + write_pipette(bench, channels=dict(sorted({**{r: c for r, c in pc.channels.items()
+                                                                  if c not in found.values()}, **found}.items(),
+                                                                key=lambda kv: kv[1])))
                  + ": restart the pipette service so it drives it (or rewire the board as the old map said), then "
                  "repeat this step to confirm", learned)
 

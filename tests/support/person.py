@@ -53,10 +53,10 @@ class SimPerson:
             believed = self.lab.state("gantry").data["position"]
             return "yes" if all(abs(a - b) < 1.0 for a, b in zip(now["position"][:2], believed[:2], strict=True)) \
                 else "no"
-        if key == "pipette.stroke.plunger":
-            return "yes" if now["plunger_mm"] >= self.lab.config.section("pipette").stroke_mm - 0.5 else "no"
-        if key == "pipette.stroke.plunger_up":
-            return "yes" if now["plunger_mm"] <= 0.5 else "no"
+        if key.startswith("pipette.stroke.plunger_up"):
+            return "yes" if now["plunger_mm"] <= 0.2 else "no"
+        if key.startswith("pipette.stroke.plunger"):
+            return "yes" if now["plunger_mm"] >= self.lab.config.section("pipette").stroke_mm - 0.2 else "no"
         if key == "sensor.blank_ready":
             mix = now["volumes"].get("mix", {})
             return "yes" if set(mix) == {"water"} and mix["water"] > 1000 else "no"
