@@ -152,6 +152,7 @@ def _sittings(procs, path, cfg, lab, deck, tmp_path) -> None:
     got, by = _outcomes(rows), {r["step"]: r for r in rows}
     assert not ready
     assert got["printer.home"] == "passed" and got["pipette.stroke"] == "passed" and got["sensor.light"] == "passed"
+    assert "[AS7341 behind its bridge" in by["sensor.light"]["said"] and "[GY-33 module" in by["sensor.light"]["said"]
     assert got["deck.references"] == "failed"
     assert "tips stood +5.0, +0.0 mm from where the deck file put it" in by["deck.references"]["said"]
     assert got["deck.tip"] == "skipped"

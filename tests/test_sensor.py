@@ -193,8 +193,11 @@ def test_tcs34725_driver_against_the_register_level_chip():
         assert max(drv.read().counts) == 0  # LED off (interrupt enabled), no dark counts in this model
     finally:
         drv.close()
+    assert drv.identity == "TCS34725 family, ID register 0x44"  # as read at open (the bring-up shows it)
     bus.chips[0x29] = Tcs34725Chip(lambda lit: green, sensor, Clock(200), chip_id=0x10)
-    Tcs34725(bus).open()  # the 0x10 variant (Adafruit's driver accepts it too)
+    variant = Tcs34725(bus)
+    variant.open()  # the 0x10 variant (Adafruit's driver accepts it too)
+    assert variant.identity == "TCS34725 family, ID register 0x10"
     bus.chips[0x29] = Tcs34725Chip(lambda lit: green, sensor, Clock(200), chip_id=0x12)
     with pytest.raises(DeviceError, match="expected one of 0x44, 0x4D, 0x10"):
         Tcs34725(bus).open()
@@ -217,6 +220,7 @@ def test_as7341_driver_two_smux_passes_against_the_register_level_chip():
     drv = As7341I2c(bus, atime=50, astep=999, gain_index=7)
     drv.open()
     try:
+        assert drv.identity.startswith("AS7341, WHOAMI 0x2")  # bits 7:2 = 0b001001
         assert chip.led_on() and chip.regs[0x70] & 0x08 and chip.atime == 50 and chip.astep == 999
         r = drv.read()
         assert chip.smux_writes == 2 and chip.smux_block_writes == 0  # the RAM one register at a time

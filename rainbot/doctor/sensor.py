@@ -48,12 +48,11 @@ def _check(bench: Bench, name: str) -> str:
 @step("sensor.light", "The colour sensor: dark, LED, blank, saturation and noise", safety=False,
       moves="the sensor's LED off, then on")
 def light(bench: Bench) -> Result:
-    names = bench.state_of("sensor", "a chip that does not answer as itself (refused there, with what it read)"
-                           )["sensors"]
+    data = bench.state_of("sensor", "a chip that does not answer as itself (refused there, with what it read)")
+    names = data["sensors"]
     if not names:
         raise Failed("the sensor service has no sensor open: check [sensor] in the bench config")
     if not bench.yes("sensor.blank_ready", "Is the sensor's vessel filled with clear water (the blank)?"):
         raise Failed("fill the sensor's vessel with clear water, then repeat")
-    said = [_check(bench, name) for name in names]
-    return Result(Outcome.PASSED, "; ".join(said) + " (each chip answered as itself at start)",
-                  {"sensors": names})
+    said = [f"{_check(bench, name)} [{data['identity'][name]}]" for name in names]
+    return Result(Outcome.PASSED, "; ".join(said), {"sensors": names, "identity": data["identity"]})

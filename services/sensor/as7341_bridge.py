@@ -18,6 +18,7 @@ class As7341Bridge(SensorDriver):
 
     def __init__(self, port: str, baudrate: int = 115200, open_timeout: float = 10.0) -> None:
         super().__init__()
+        self.identity = "AS7341 behind its bridge (the bridge reads the chip, not this host)"
         self.port = port
         self.baudrate = baudrate
         self.open_timeout = open_timeout

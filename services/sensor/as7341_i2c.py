@@ -84,6 +84,7 @@ class As7341I2c(PolledSensor):
             raise DeviceError(f"AS7341: no answer at 0x{self.address:02X} ({exc})") from exc
         if who >> 2 != WHOAMI_ID:
             raise DeviceError(f"AS7341: WHOAMI reads 0x{who:02X}, expected bits 7:2 = 0b001001")
+        self.identity = f"AS7341, WHOAMI 0x{who:02X}"
         self._w(ENABLE, PON)
         self._w(ATIME, self.atime)
         self.bus.write_i2c_block_data(self.address, ASTEP, [self.astep & 0xFF, self.astep >> 8])

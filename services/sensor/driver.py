@@ -23,6 +23,8 @@ class SensorDriver(ABC):
         self.bad_frames = 0
         self.last_error: str | None = None
         self.seen_integration_ms: float | None = None  # what the last reading says the device did
+        # What the chip said it is at open (its identity register), or why nothing can be read: the bring-up shows it
+        self.identity = "no identity register"
 
     @property
     def reading_s(self) -> float:

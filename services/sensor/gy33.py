@@ -23,6 +23,7 @@ class Gy33(SensorDriver):
     def __init__(self, port: str, baudrate: int = 9600, integration_ms: float = 100.0,
                  open_timeout: float = 10.0) -> None:
         super().__init__()
+        self.identity = "GY-33 module (its MCU keeps the TCS34725's ID register to itself)"
         if integration_ms not in p.INTEGRATION:
             raise BadInput(f"sensor.gy33_integration_ms: {integration_ms:g} is not one of the module's "
                            f"{', '.join(f'{k:g}' for k in p.INTEGRATION)} ms", field="sensor.gy33_integration_ms")

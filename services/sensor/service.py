@@ -142,6 +142,7 @@ class SensorService(Service):
             "readings": {n: len(q) for n, q in self.readings.items()},
             "bad_frames": {n: d.bad_frames for n, d in self.drivers.items()},
             "last_error": {n: d.last_error for n, d in self.drivers.items()},
+            "identity": {n: d.identity for n, d in self.drivers.items()},
             "references": {n: sorted(r) for n, r in self.refs.items()},
             "normalisation": self.cfg.normalisation,
             "last": self.last,

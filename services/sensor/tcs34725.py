@@ -61,6 +61,7 @@ class Tcs34725(PolledSensor):
         if chip not in IDS:
             raise DeviceError(f"TCS34725: ID register reads 0x{chip:02X}, expected one of "
                               + ", ".join(f"0x{i:02X}" for i in IDS))
+        self.identity = f"TCS34725 family, ID register 0x{chip:02X}"
         self._w(ATIME, self.atime)
         self._w(CONTROL, self.gain_index)
         self._w(ENABLE, PON)
