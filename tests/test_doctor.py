@@ -64,6 +64,17 @@ def test_answers_are_checked_against_the_question_and_a_bad_file_is_refused_nami
         Scripted.load(bad)
 
 
+def test_the_command_refuses_an_unknown_step_and_two_sources_of_answers_before_it_connects(tmp_path):
+    answers = tmp_path / "a.toml"
+    answers.write_text("[answers]\n")
+    config = str(REPO / "deploy" / "bench.example.toml")
+    for extra, why in ((["--only", "printer.hoem"], "no bring-up step printer.hoem"),
+                       (["--console", "--answers", str(answers)], "the answers come from one place")):
+        r = subprocess.run([sys.executable, "-m", "rainbot", "doctor", "-c", config, *extra], capture_output=True,
+                           text=True, timeout=60, cwd=REPO, stdin=subprocess.DEVNULL)
+        assert r.returncode == 2 and why in r.stderr, (r.returncode, r.stderr[-500:])
+
+
 def _restart(procs, path, lab, name: str) -> None:
     old = next(p for p in procs.procs if p.poll() is None and f" {name} " in f" {' '.join(p.args)} ")
     old.terminate()

@@ -43,6 +43,11 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     if not args.config:
         raise BadInput("--config: the bench config to bring up (its channel map and deck file are written to)",
                        field="config")
+    names = {st.name for st in steps()}
+    unknown = sorted({*args.only, *args.repeat} - names)
+    if unknown:  # before anything connects or moves
+        raise BadInput(f"--only/--repeat: no bring-up step {', '.join(unknown)} (`rainbot-svc doctor --list`)",
+                       field="only")
     if args.console and args.answers:
         raise BadInput("--console, --answers: the answers come from one place", field="answers")
     cfg = load_config(args.config)
