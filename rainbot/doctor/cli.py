@@ -33,7 +33,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     from ..shared.config import load_config
     from ..shared.errors import BadInput
     from . import steps
-    from .core import Bench, bring_up_log, report, run
+    from .core import Bench, bring_up_log, check_names, report, run
     from .person import Person, Scripted, Terminal
 
     if args.list:
@@ -43,11 +43,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     if not args.config:
         raise BadInput("--config: the bench config to bring up (its channel map and deck file are written to)",
                        field="config")
-    names = {st.name for st in steps()}
-    unknown = sorted({*args.only, *args.repeat} - names)
-    if unknown:  # before anything connects or moves
-        raise BadInput(f"--only/--repeat: no bring-up step {', '.join(unknown)} (`rainbot-svc doctor --list`)",
-                       field="only")
+    check_names({*args.only, *args.repeat})  # before anything connects or moves
     if args.console and args.answers:
         raise BadInput("--console, --answers: the answers come from one place", field="answers")
     cfg = load_config(args.config)

@@ -15,7 +15,7 @@ from typing import Any
 
 from ..shared import messages as m
 from ..shared.config import BenchConfig
-from ..shared.errors import EStopped, RainbotError
+from ..shared.errors import BadInput, EStopped, RainbotError
 from ..shared.jsonlog import JsonLog
 from .person import NoAnswer, Person
 
@@ -181,16 +181,23 @@ def _do(bench: Bench, st: Step) -> Result:
     return result
 
 
+def check_names(names: set[str]) -> list[Step]:
+    """Every step, once `names` are all steps' names (refused, naming them, before anything connects or moves)."""
+    from . import steps
+
+    todo = steps()
+    unknown = sorted(names - {s.name for s in todo})
+    if unknown:
+        raise BadInput(f"--only/--repeat: no bring-up step {', '.join(unknown)} (`rainbot-svc doctor --list`)",
+                       field="only")
+    return todo
+
+
 def run(bench: Bench, only: set[str] | None = None, repeat: set[str] | None = None,
         log: Path | None = None) -> tuple[bool, list[dict[str, Any]]]:
     """Every step in order, or `only` those; a step that passed at an earlier sitting is kept unless `repeat`
     names it. Returns whether the bench is ready, and each step's latest record."""
-    from . import steps
-
-    todo = steps()
-    unknown = ({*(only or ()), *(repeat or ())}) - {s.name for s in todo}
-    if unknown:
-        raise Failed(f"no bring-up step {', '.join(sorted(unknown))} (the steps: {', '.join(s.name for s in todo)})")
+    todo = check_names({*(only or ()), *(repeat or ())})
     record = Record(log or bring_up_log(bench.config))
     latest = record.latest()
     stopped: str | None = None

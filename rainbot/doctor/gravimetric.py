@@ -3,9 +3,8 @@ steps: it takes tips and goes to the water and the balance's vessel)."""
 
 from __future__ import annotations
 
-from ..services.pipette.config import PipetteConfig
-from ..shared.config import load_config
 from .core import Bench, Failed, Outcome, Result, step
+from .edits import write_pipette
 
 
 @step("pipette.gravimetric", "The press's time per microlitre, weighed", safety=False, needs=("deck.tip",),
@@ -31,8 +30,5 @@ def gravimetric(bench: Bench) -> Result:
     said = ", ".join(f"{p.nominal_ul:g} uL x{p.factor:.4f}" for p in points)
     if not bench.yes("pipette.gravimetric.write", f"Weighed: time correction {said}. Write it to the config?"):
         return Result(Outcome.UNVERIFIED, f"weighed ({said}), not written", {"calibration": said})
-    cfg = load_config(bench.config_path)
-    PipetteConfig.of(cfg).calibration = points
-    cfg.save(bench.config_path)
-    return Result(Outcome.PASSED, f"time correction {said}, written to {bench.config_path} [pipette].calibration",
+    return Result(Outcome.PASSED, f"time correction {said}, {write_pipette(bench, calibration=points)}",
                   {"calibration": said})
