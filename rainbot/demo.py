@@ -18,8 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stop-noise", type=float, default=0.002,
                    help="stop early once no candidate left may beat the best by more than this (0: spend the budget)")
     p.add_argument("--speed", type=float, default=None,
-                   help="the simulated bench runs this many times real time (default 40; 20 for several cells, "
-                        "whose pipettes' timing 2 cores cannot keep at 40)")
+                   help="the simulated benches run this many times real time (default: the simulator's own, x80)")
     p.add_argument("--cells", type=int, default=1, metavar="N",
                    help="run the campaign across N simulated benches (1-16), each its own optics and pipette")
     p.add_argument("--out", default="out/demo", help="output folder")
@@ -28,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .services.bench.harness import simulated_bench
-    from .services.bench.simconfig import sim_config
+    from .services.bench.simconfig import SIM_SPEED, sim_config
     from .shared.ports import free_port
     from .up import start_console, start_twin
 
@@ -36,8 +35,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from .shared.errors import BadInput
 
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
-    if args.speed is None:
-        args.speed = 40.0 if args.cells == 1 else 20.0
+    args.speed = args.speed or SIM_SPEED
     if args.cells > 1:
         return _fleet_demo(args)
     t0 = time.monotonic()

@@ -114,11 +114,11 @@ def test_bad_arguments_are_refused(tmp_path):
 def test_simulated_procedure_reports_its_figures_and_fits_a_slow_plunger(tmp_path):
     bench = tmp_path / "bench.toml"
     sim_config(tmp_path / "run", deck=DRAWN_DECK).save(bench)
-    # x5: a press lasts as long as the pipette's process is scheduled, and a busy VM can deschedule it for
-    # tens of ms; the balance weighs what was delivered, so the time scale sets how much that shows.
+    # At the simulator's own speed (x40): a press is exact however late its timer is scheduled, as the
+    # simulated time stands still for it (shared/clock.py), so the balance weighs the plunger's error alone.
     tmp = tmp_path / "tmp"  # the temporary folder the simulated bench uses, removed at the end
     tmp.mkdir()
-    out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3", "--speed", "5",
+    out = _calibrate("--simulate", "--volumes", "500,1000", "--replicates", "3",
                      "--speed-error", "-0.05", "--out", str(tmp_path / "stats.csv"), "--config", str(bench),
                      "--write-config", env=dict(os.environ, TMPDIR=str(tmp)))
     assert out.returncode == 0, out.stdout + out.stderr

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from rainbot.services.bench.simconfig import SIM_SPEED
 
 from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
@@ -31,7 +32,7 @@ def _ceid(path, *args) -> subprocess.CompletedProcess:
 
 def _fast(router):
     path, cfg = router
-    cfg.clock.scale = 40.0
+    cfg.clock.scale = SIM_SPEED  # the router fixture's x20 is for its tests that race a move
     cfg.save(path)
     return path
 
@@ -134,7 +135,7 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
     deck["carriage_sensor"] = {"dx": 30.0, "dy": 0.0}
     (tmp_path / "deck.toml").write_bytes(tomli_w.dumps(deck).encode())
     cfg.deck = str(tmp_path / "deck.toml")
-    cfg.clock.scale = 40.0
+    cfg.clock.scale = SIM_SPEED
     cfg.save(path)
     start_bench(procs, path, lab, services=ALL)
     out = tmp_path / "out"

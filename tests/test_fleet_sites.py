@@ -33,7 +33,7 @@ def _configs(net: Lan) -> None:
     """Each cell's config twice: as its site runs it (its site's router) and as the lab's host sees it."""
     from rainbot.services.bench.simconfig import fleet_configs
 
-    for cfg in fleet_configs(net.tmp / "run", 4, PORT, speed=15.0, deck=DRAWN_DECK):
+    for cfg in fleet_configs(net.tmp / "run", 4, PORT, deck=DRAWN_DECK):
         site = SITE_OF[cfg.cell]
         for host, folder in ((site, net.tmp / site / cfg.cell), ("hq", net.tmp / "hq" / cfg.cell)):
             cfg.zenoh.connect = [_endpoint(net, host)]

@@ -13,7 +13,7 @@ from datetime import UTC, datetime
 
 import pytest
 from rainbot.services.bench.config import SimConfig
-from rainbot.services.bench.simconfig import sim_config
+from rainbot.services.bench.simconfig import SIM_SPEED, sim_config
 from rainbot.shared.model import read_toml
 
 from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
@@ -99,9 +99,10 @@ def test_dry_run_reports_each_problem_with_its_step_and_nothing_runs(tmp_path):
     assert "step 10 (transfer)" not in text  # the fourth and last tip
     assert "step 11 (transfer): [out_of_tips] out of tips" in text
     assert "nothing runs" in text
-    bench_min, wall_min = re.search(r"estimated duration ([\d.]+) min of bench time .*this bench runs at x20: "
-                                    r"([\d.]+) min of wall time", text).groups()
-    assert float(wall_min) == pytest.approx(float(bench_min) / 20, abs=0.06)
+    bench_min, scale, wall_min = re.search(r"estimated duration ([\d.]+) min of bench time .*this bench runs at "
+                                           r"x([\d.]+): ([\d.]+) min of wall time", text).groups()
+    assert float(scale) == SIM_SPEED
+    assert float(wall_min) == pytest.approx(float(bench_min) / SIM_SPEED, abs=0.06)
     assert "plate:A1" in text  # volumes per vessel after the steps
 
     ok = tmp_path / "ok.toml"
@@ -207,7 +208,7 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.4, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router
-    cfg.clock.scale = 40.0
+    cfg.clock.scale = SIM_SPEED
     SimConfig.of(cfg).tip_blockage = blockage
     cfg.save(path)
     start_bench(procs, path, lab, services=ALL)

@@ -82,15 +82,21 @@ def test_the_latch_survives_a_kill_and_an_unclean_end_starts_latched(procs, rout
     assert not lab.state("pipette").estopped
 
 
-@pytest.fixture
-def supervised(tmp_path):
-    """A whole simulated bench under the `up` supervisor (the same code), stopped by PID at the end."""
+def _supervised(tmp_path: Path, speed: float | None = None):
+    """A whole simulated bench under the `up` supervisor (the same code), stopped by PID at the end; at the
+    simulator's own speed unless given."""
     from rainbot.services.bench.harness import simulated_bench
-    from rainbot.services.bench.simconfig import sim_config
+    from rainbot.services.bench.simconfig import SIM_SPEED, sim_config
     from rainbot.shared.ports import free_port
 
-    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0, deck=DRAWN_DECK)
-    with simulated_bench(cfg, tmp_path, watch=True) as bench:
+    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=speed or SIM_SPEED, deck=DRAWN_DECK)
+    return simulated_bench(cfg, tmp_path, watch=True)
+
+
+@pytest.fixture
+def supervised(tmp_path):
+    """x20: a long move at 5-20 mm/s outlasts what these tests do to the bench while it runs."""
+    with _supervised(tmp_path, 20.0) as bench:
         yield bench
 
 
@@ -250,51 +256,52 @@ def test_a_protocol_run_survives_each_service_killed_mid_run_and_the_deck_stays_
 
 
 @pytest.mark.slow
-def test_a_campaign_pauses_survives_a_killed_pipette_aborts_and_resumes_from_its_log(supervised, tmp_path):
+def test_a_campaign_pauses_survives_a_killed_pipette_aborts_and_resumes_from_its_log(tmp_path):
     """The same engine as a protocol run: run-ctl pause and resume, a failure that waits for the operator,
     abort, and --resume LOG, with no experiment lost or repeated and the deck's tracking true."""
     import json
 
-    sup, lab, path = supervised
-    camp = tmp_path / "campaign.toml"
-    spec = {"target_formulation": [4, 3, 4, 2], "budget": 5, "batch": 2, "n_init": 2, "seed": 3, "readings": 3,
-            "stir_s": 5.0, "rinse_ul": 1000.0}
-    camp.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + "\n")
-    out = tmp_path / "out"
-    log = out / "campaign.jsonl"
-    obs = lambda: [json.loads(x) for x in log.read_text().splitlines() if '"observation"' in x] \
-        if log.exists() else []  # noqa: E731
-    args = [sys.executable, "-m", "rainbot", "ceid", "campaign", str(camp), "-c", str(path), "--out", str(out)]
-    run = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                           stdin=subprocess.DEVNULL)
-    try:
-        wait_for(lambda: len(obs()) >= 1, 240, "one observation")
-        assert _cli(path, "run-ctl", "pause").returncode == 0
-        wait_for(lambda: _run_state(lab).get("state") == "paused", 120, "paused at the next experiment")
-        cell_log = Path(next(r["log"] for r in JsonLog(log).read() if r["kind"] == "cell_run"))
-        logged, resumed_at = len(JsonLog(cell_log).read()), datetime.now(UTC)  # its engine logs each stage it runs
-        resumed = _cli(path, "run-ctl", "resume")
-        assert resumed.returncode == 0 and re.search(r"state=(resuming|running)", resumed.stdout), resumed.stdout
-        wait_for(lambda: lab.call("bench", "truth")["tip"] is not None, 60, "a transfer under way")
-        wait_for(lambda: len(JsonLog(cell_log).read()) > logged, 60, "the transfer in the cell's log")
-        after = [datetime.fromisoformat(r["ts"]) for r in JsonLog(cell_log).read()[logged:]]
-        assert min(after) > resumed_at, after  # nothing was done while it was paused
-        _kill_and_recover(sup, lab, path, "pipette", latched=True)  # it waits for the operator, as a run does
-        assert _cli(path, "run-ctl", "abort").returncode == 0
-        output = run.communicate(timeout=240)[0]
-    finally:
-        run.kill()
-    assert run.returncode == 3 and "--resume" in output, output  # aborted, and says how to go on
-    before = [tuple(o["candidate"]) for o in obs()]
-    assert len(before) < 5
-    res = subprocess.run([*args, "--resume", str(log)], capture_output=True, text=True, timeout=400,
-                         stdin=subprocess.DEVNULL)
-    assert res.returncode == 0, res.stdout + res.stderr
-    after = obs()
-    assert [tuple(o["candidate"]) for o in after][:len(before)] == before
-    assert [o["trial"] for o in after] == [1, 2, 3, 4, 5] and len({tuple(o["candidate"]) for o in after}) == 5
-    truth = lab.call("bench", "truth")["volumes"]
-    tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
-    for well, contents in truth.items():  # the liquid the stop left in the tip was booked to the waste
-        for liquid, ul in contents.items():
-            assert tracked.get(well, {}).get(liquid, 0.0) == pytest.approx(ul, rel=TRACK_REL, abs=2.0), (well, liquid)
+    with _supervised(tmp_path) as (sup, lab, path):
+        camp = tmp_path / "campaign.toml"
+        spec = {"target_formulation": [4, 3, 4, 2], "budget": 5, "batch": 2, "n_init": 2, "seed": 3, "readings": 3,
+                "stir_s": 5.0, "rinse_ul": 1000.0}
+        camp.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + "\n")
+        out = tmp_path / "out"
+        log = out / "campaign.jsonl"
+        obs = lambda: [json.loads(x) for x in log.read_text().splitlines() if '"observation"' in x] \
+            if log.exists() else []  # noqa: E731
+        args = [sys.executable, "-m", "rainbot", "ceid", "campaign", str(camp), "-c", str(path), "--out", str(out)]
+        run = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               stdin=subprocess.DEVNULL)
+        try:
+            wait_for(lambda: len(obs()) >= 1, 240, "one observation")
+            assert _cli(path, "run-ctl", "pause").returncode == 0
+            wait_for(lambda: _run_state(lab).get("state") == "paused", 120, "paused at the next experiment")
+            cell_log = Path(next(r["log"] for r in JsonLog(log).read() if r["kind"] == "cell_run"))
+            logged, resumed_at = len(JsonLog(cell_log).read()), datetime.now(UTC)  # its engine logs each stage it runs
+            resumed = _cli(path, "run-ctl", "resume")
+            assert resumed.returncode == 0 and re.search(r"state=(resuming|running)", resumed.stdout), resumed.stdout
+            wait_for(lambda: lab.call("bench", "truth")["tip"] is not None, 60, "a transfer under way")
+            wait_for(lambda: len(JsonLog(cell_log).read()) > logged, 60, "the transfer in the cell's log")
+            after = [datetime.fromisoformat(r["ts"]) for r in JsonLog(cell_log).read()[logged:]]
+            assert min(after) > resumed_at, after  # nothing was done while it was paused
+            _kill_and_recover(sup, lab, path, "pipette", latched=True)  # it waits for the operator, as a run does
+            assert _cli(path, "run-ctl", "abort").returncode == 0
+            output = run.communicate(timeout=240)[0]
+        finally:
+            run.kill()
+        assert run.returncode == 3 and "--resume" in output, output  # aborted, and says how to go on
+        before = [tuple(o["candidate"]) for o in obs()]
+        assert len(before) < 5
+        res = subprocess.run([*args, "--resume", str(log)], capture_output=True, text=True, timeout=400,
+                             stdin=subprocess.DEVNULL)
+        assert res.returncode == 0, res.stdout + res.stderr
+        after = obs()
+        assert [tuple(o["candidate"]) for o in after][:len(before)] == before
+        assert [o["trial"] for o in after] == [1, 2, 3, 4, 5] and len({tuple(o["candidate"]) for o in after}) == 5
+        truth = lab.call("bench", "truth")["volumes"]
+        tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
+        for well, contents in truth.items():  # the liquid the stop left in the tip was booked to the waste
+            for liquid, ul in contents.items():
+                assert tracked.get(well, {}).get(liquid, 0.0) == pytest.approx(ul, rel=TRACK_REL, abs=2.0), \
+                    (well, liquid)

@@ -10,12 +10,17 @@ from ..balance.config import BalanceConfig
 from ..sensor.config import SensorConfig
 from .config import SIM_LENS, SimConfig
 
+# Simulated seconds per wall second, for one bench and for each cell of a fleet. What a job measures does
+# not depend on it: a relay pulse's timer holds the shared time while it is late (shared/clock.py), and the
+# demo gives the same trials with both cores busy as idle, one bench or two (tests/test_demo*.py).
+SIM_SPEED = 80.0
+
 
 def example_deck() -> Path:
     return Path(str(resources.files("rainbot.deploy") / "deck.example.toml"))
 
 
-def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = 20.0, seed: int = 0,
+def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = SIM_SPEED, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
                services: list[str] | None = None, relay_port: int | None = None,
                camera: bool = False, relay_board: str = "ft245r") -> BenchConfig:
@@ -82,7 +87,7 @@ def sim_ports(cfg: BenchConfig) -> list[str]:
 
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
-                  speed: float = 20.0, deck: Path | None = None) -> list[BenchConfig]:
+                  speed: float = SIM_SPEED, deck: Path | None = None) -> list[BenchConfig]:
     """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
     error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
     cells that are not identical, as real ones are not."""

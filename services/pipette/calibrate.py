@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replicates", type=int, default=10, help="with --bench/--simulate: dispenses per volume")
     p.add_argument("--source", default="water", help="with --bench: the labware the water is taken from")
     p.add_argument("--vessel", default="balance", help="with --bench: the labware on the balance's pan")
-    p.add_argument("--speed", type=float, default=10.0, help="with --simulate: the bench runs this fast (x real time)")
+    p.add_argument("--speed", type=float, default=None,
+                   help="with --simulate: the bench runs this fast (x real time; default: the simulator's own, x80)")
     p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
     p.add_argument("--keep", metavar="DIR", help="with --simulate: keep the simulated bench's files (readings.csv, "
                    "config, logs) in DIR; by default they go in a temporary folder removed at the end")
@@ -134,15 +135,16 @@ def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "w
     return readings
 
 
-def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float, seed: int,
+def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float | None, seed: int,
              speed_error: float = 0.0, calibration=None) -> list[tuple[float, float]]:
-    """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance."""
+    """Bring up a simulated bench (router, bench, gantry, pipette) and weigh every dispense on its balance
+    (`speed` None: the simulator's own)."""
     from ...shared.ports import free_port
     from ..bench.config import SimConfig
     from ..bench.harness import simulated_bench
-    from ..bench.simconfig import sim_config
+    from ..bench.simconfig import SIM_SPEED, sim_config
 
-    cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
+    cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed or SIM_SPEED, seed=seed,
                      services=["gantry", "pipette", "balance"])
     SimConfig.of(cfg).plunger_speed_error = speed_error
     if calibration:
