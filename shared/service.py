@@ -9,11 +9,12 @@ hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data`. The
 * a latched service refuses every motion command until `cmd/reset`;
 * an actuator halts and latches when a run's driver or its router is lost (the dead-man, shared/deadman.py);
 * state is published on change and at least at `min_state_hz`;
-* SIGTERM/SIGINT: abort, safe again, undeclare, exit 0.
+* SIGTERM/SIGINT: abort, safe again, undeclare, exit 0; SIGUSR1: every thread's stack to stderr.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import gc
 import logging
 import queue
@@ -299,6 +300,9 @@ class Service:
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        # A process that does not stop, or stops answering, says where each thread is: kill -USR1 PID
+        # writes every thread's stack to stderr (its log), on a Pi with no debugger.
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
         # A thread waiting for the GIL waits up to the switch interval (5 ms by default): too coarse for
         # timed relays and the e-stop path, and x40 simulated time multiplies it.
         sys.setswitchinterval(SWITCH_INTERVAL_S)

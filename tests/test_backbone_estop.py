@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 from rainbot.shared.errors import BadInput, EStopped
@@ -105,8 +106,17 @@ def test_sigterm_drives_safe_and_exits_zero(procs, bare_router, lab):
     p = start_actuators(procs, path, ["act1"])
     wait_for(lambda: "act1" in lab.alive(), 15, "act1 alive")
     assert lab.state("act1").data["safe_calls"] == 1  # driven safe on start
+    p["act1"].send_signal(signal.SIGUSR1)  # where every thread stands, in its log, and it runs on
+    wait_for(lambda: "in _state_loop" in procs.log("act1") and "in _motion_worker" in procs.log("act1"), 10, "stacks")
+    assert lab.call("act1", "ping") == {"pong": True}
     p["act1"].send_signal(signal.SIGTERM)
-    assert p["act1"].wait(timeout=10) == 0
+    try:
+        code = p["act1"].wait(timeout=10)
+    except subprocess.TimeoutExpired:  # seen once under the whole suite's load: say where it stood
+        p["act1"].send_signal(signal.SIGUSR1)
+        time.sleep(1)
+        pytest.fail("act1 still running 10 s after SIGTERM; its threads:\n" + procs.log("act1")[-8000:])
+    assert code == 0
     wait_for(lambda: "act1" not in lab.alive(), 3, "act1 undeclared")
 
 
