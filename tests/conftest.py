@@ -205,6 +205,17 @@ def router(procs: Procs, tmp_path: Path):
     return path, cfg
 
 
+def at_sim_speed(router) -> Path:
+    """The router fixture's bench at the simulator's own speed (SIM_SPEED), for a test whose time is the
+    bench's: the fixture's x20 is for the tests that race a slow move. Set before the bench starts."""
+    from rainbot.services.bench.simconfig import SIM_SPEED
+
+    path, cfg = router
+    cfg.clock.scale = SIM_SPEED
+    cfg.save(path)
+    return path
+
+
 @pytest.fixture
 def bare_router(router):
     """The router, with a bench config that declares no service (tests that run their own actuators)."""

@@ -9,9 +9,8 @@ import subprocess
 import sys
 
 import pytest
-from rainbot.services.bench.simconfig import SIM_SPEED
 
-from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, at_sim_speed, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -30,13 +29,6 @@ def _ceid(path, *args) -> subprocess.CompletedProcess:
                           text=True, timeout=30, stdin=subprocess.DEVNULL)
 
 
-def _fast(router):
-    path, cfg = router
-    cfg.clock.scale = SIM_SPEED  # the router fixture's x20 is for its tests that race a move
-    cfg.save(path)
-    return path
-
-
 def _pending(lab):
     st = lab.state("ceid")
     return None if st is None else st.data["pending"]
@@ -44,7 +36,7 @@ def _pending(lab):
 
 @pytest.mark.slow
 def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, tmp_path):
-    path = _fast(router)
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     proposals = []
     lab.subscribe(lab.keys.proposal(), lambda k, d: proposals.append(d))
@@ -85,7 +77,7 @@ def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, 
 
 @pytest.mark.slow
 def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, lab, tmp_path):
-    path = _fast(router)
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     out = tmp_path / "out"
     camp = _campaign_file(tmp_path, budget=6)
@@ -135,8 +127,7 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
     deck["carriage_sensor"] = {"dx": 30.0, "dy": 0.0}
     (tmp_path / "deck.toml").write_bytes(tomli_w.dumps(deck).encode())
     cfg.deck = str(tmp_path / "deck.toml")
-    cfg.clock.scale = SIM_SPEED
-    cfg.save(path)
+    at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     out = tmp_path / "out"
     res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign",
@@ -163,7 +154,7 @@ def test_wells_mode_prepares_each_formulation_in_a_fresh_well_read_by_a_carriage
 
 @pytest.mark.slow
 def test_a_campaign_stops_early_at_a_good_enough_distance_and_says_why(procs, router, lab, tmp_path):
-    path = _fast(router)
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     out = tmp_path / "out"
     res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign",
@@ -178,7 +169,7 @@ def test_a_campaign_stops_early_at_a_good_enough_distance_and_says_why(procs, ro
 
 @pytest.mark.slow
 def test_an_abort_while_a_batch_waits_for_approval_ends_the_campaign_resumably(procs, router, lab, tmp_path):
-    path = _fast(router)
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     out = tmp_path / "out"
     run = procs.rainbot("ceid", "campaign", _campaign_file(tmp_path, mode="approve"), "-c", str(path),

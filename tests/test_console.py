@@ -15,7 +15,7 @@ from rainbot.services.gate.passwords import hash_password
 from rainbot.shared.errors import EStopped, Refused
 from rainbot.shared.ports import free_port, port_open
 
-from .conftest import start_long_move, wait_for
+from .conftest import at_sim_speed, start_long_move, wait_for
 from .support.browser import chromium
 from .test_campaign import _campaign_file
 from .test_pipette_bench import start_bench
@@ -173,7 +173,7 @@ def test_bad_input_gets_a_clear_error_and_the_connection_stays(procs, router, la
 
 @pytest.mark.slow
 def test_an_approve_mode_campaign_is_decided_from_the_page(procs, router, lab, browser, tmp_path):
-    path, _ = router
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     url = start_console(procs, router)
     camp = _campaign_file(tmp_path, budget=8, batch=4, n_init=4, mode="approve")

@@ -12,7 +12,7 @@ from rainbot.services.bench.simconfig import example_deck, sim_config
 from rainbot.shared.deck import load_deck
 from rainbot.shared.errors import BadInput
 
-from .conftest import VOL_REL, dead_man_tripped, wait_for
+from .conftest import VOL_REL, at_sim_speed, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 from .test_runner import _records, _run, _start_run, _svc, _toml
 
@@ -99,7 +99,7 @@ def test_its_lab_reads_the_deck_as_it_is_and_books_nothing_on_it(tmp_path):
 @pytest.mark.slow
 def test_a_python_protocol_runs_waits_for_its_operator_and_resumes_only_the_steps_it_lists_again(procs, router, lab,
                                                                                                  tmp_path):
-    path, _ = router
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=("gantry", "pipette"))
     py = tmp_path / "two.py"
     first = ("def run(lab):\n    lab.transfer('blue', 'plate:C1', 300)\n    lab.pause('look at C1')\n"

@@ -16,7 +16,7 @@ from rainbot.services.bench.config import SimConfig
 from rainbot.services.bench.simconfig import SIM_SPEED, sim_config
 from rainbot.shared.model import read_toml
 
-from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, dead_man_tripped, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, at_sim_speed, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
 ALL = ("gantry", "pipette", "sensor")
@@ -123,7 +123,7 @@ def _ctl(path, verb) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow
 def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_path):
-    path, _ = router
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     proto = tmp_path / "p.toml"
     steps = [{"kind": "transfer", "source": "red", "destination": f"plate:A{k}", "volume_ul": 300} for k in (1, 2, 3)]
@@ -172,7 +172,7 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
 
 @pytest.mark.slow
 def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, tmp_path):
-    path, _ = router
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=("gantry", "pipette"))
     proto = tmp_path / "p.toml"
     proto.write_text(_toml([{"kind": "transfer", "source": "blue", "destination": f"plate:B{k}", "volume_ul": 1200}
@@ -208,9 +208,8 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
 @pytest.mark.parametrize("blockage, ok", [(0.0, True), (0.4, False)])
 def test_ryb_proof_of_concept(procs, router, lab, tmp_path, blockage, ok):
     path, cfg = router
-    cfg.clock.scale = SIM_SPEED
     SimConfig.of(cfg).tip_blockage = blockage
-    cfg.save(path)
+    at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
     log = tmp_path / "ryb.jsonl"
     out = _run("ryb-poc", "-c", str(path), "--log", str(log), timeout=600)
@@ -290,7 +289,7 @@ def test_the_run_owns_its_deck_tips_put_back_while_it_waits_or_while_it_is_down_
     from rainbot.services.gantry.config import bench_deck
     from rainbot.shared.config import load_config
 
-    path, _ = router
+    path = at_sim_speed(router)
     start_bench(procs, path, lab, services=("gantry", "pipette"))
     deck = bench_deck(load_config(path), state=False)
     tips = [w.ref for r in deck.of_kind("tiprack") for w in deck.wells[r.name].values()]
