@@ -41,11 +41,11 @@ def test_approve_mode_two_batches_with_an_edit_and_a_reject(procs, router, lab, 
     proposals = []
     lab.subscribe(lab.keys.proposal(), lambda k, d: proposals.append(d))
     out = tmp_path / "out"
-    run = procs.rainbot("ceid", "campaign", _campaign_file(tmp_path, mode="approve"), "-c", str(path),
-                        "--out", str(out), name="campaign")
+    spec = _campaign_file(tmp_path, mode="approve", budget=4, batch=2, n_init=2)  # two batches of two
+    run = procs.rainbot("ceid", "campaign", spec, "-c", str(path), "--out", str(out), name="campaign")
     wait_for(lambda: "ceid" in lab.alive() and _pending(lab), 120, "the first batch pending")
     first = [tuple(c) for c in _pending(lab)]
-    assert len(first) == 4
+    assert len(first) == 2
     edit = next(c for c in [(2, 2, 2, 2), (1, 2, 3, 4), (5, 1, 1, 1)] if c not in first)
     bad = _ceid(path, "edit", "--index", "0", "--candidate", "5,5,5,5")
     assert bad.returncode == 2 and "violates constraints[0]" in bad.stderr

@@ -55,7 +55,7 @@ def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(proc
     ghost = load_config(config).model_copy(update={"cell": "ghost"})  # named, configured, never started
     ghost.save(tmp_path / "fleet" / "ghost" / "bench.toml")
     log = tmp_path / "out" / "campaign.jsonl"
-    camp = _campaign(procs, tmp_path, config, "bench1,bench2,bench3,ghost", 12)
+    camp = _campaign(procs, tmp_path, config, "bench1,bench2,bench3,ghost", 8)
     wait_for(lambda: any(r["kind"] == "dispatch" and r["cell"] == "bench3" and r["trial"] > 4
                          for r in _records(log)), 240, "bench3 working on a trial of the second batch")
     stop = _svc("estop", "--cell", "bench3", "-c", str(config))
@@ -72,14 +72,14 @@ def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(proc
     assert re.search(r"e-?stop", lost[0]["why"], re.IGNORECASE), lost
     rerun = lost[0]["requeued"]
     assert rerun is not None
-    assert _observed(log) == Counter(range(1, 13))  # every trial once: none lost, none twice
+    assert _observed(log) == Counter(range(1, 9))  # every trial once: none lost, none twice
     obs = {r["trial"]: r for r in records if r["kind"] == "observation"}
     assert obs[rerun]["cell"] in ("bench1", "bench2")
     after = records.index(lost[0])
     assert not [r for r in records[after:] if r["kind"] == "dispatch" and r["cell"] == "bench3"]
     assert {r["cell"] for r in records if r["kind"] == "reference"} == {"bench1", "bench2", "bench3"}
     rows = list(csv.DictReader((tmp_path / "out" / "trajectory.csv").open()))
-    assert [int(r["trial"]) for r in rows] == list(range(1, 13))
+    assert [int(r["trial"]) for r in rows] == list(range(1, 9))
     assert {r["cell"] for r in rows} <= {"bench1", "bench2", "bench3"} and rows[rerun - 1]["cell"] != "bench3"
     assert "bench3 gets no more work" in procs.log("campaign")
 
