@@ -45,7 +45,7 @@ def pulses(n: int, tmp: Path, priority: int = 50) -> dict[str, list[float]]:
     edges: list[tuple[bool, float]] = []
     sim = LcusSim(8, lambda state, at: edges.append((state[STIRRER], at)), Clock(1.0))
     port = free_port()
-    cfg = sim_config(tmp / "run", router_port=port, services=["pipette"])
+    cfg = sim_config(tmp / "run", router_port=port, services=["pipette"], relay_board="lcus")  # LcusSim's board
     cfg.clock = ClockConfig()  # real time, no shared simulated time: the pulse is as precise as the host
     cfg.section("pipette").port = sim.endpoint
     cfg.section("pipette").realtime_priority = priority

@@ -32,9 +32,9 @@ TRACK_REL = 0.015
 # ----------------------------------------------------------------- the suite's order, and tests that run alone
 # The modules that take minutes, longest first (each the sum of its tests' times in a whole-suite run on the
 # 2-core machine): a module's tests run on one worker, so the longest start first and the short ones fill in.
-LONGEST_FIRST = ("test_docs", "test_fleet_campaign", "test_demo", "test_demo_fleet", "test_campaign", "test_runner",
-                 "test_stop_never_lies", "test_python_protocols", "test_calibration", "test_console",
-                 "test_fleet_sites", "test_commands", "test_attacks", "test_camera")
+LONGEST_FIRST = ("test_docs", "test_demo", "test_fleet_campaign", "test_campaign", "test_runner",
+                 "test_stop_never_lies", "test_real_hosts", "test_console", "test_commands", "test_demo_fleet",
+                 "test_camera", "test_doctor", "test_fleet_sites", "test_attacks", "test_calibration")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
