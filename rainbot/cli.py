@@ -37,6 +37,19 @@ def add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def sim_speed(text: str) -> float:
+    """`--speed X` for a simulated bench: [clock] scale's own rule (ClockConfig), as argparse's error."""
+    from pydantic import ValidationError
+
+    from .shared.config import ClockConfig
+
+    try:
+        return ClockConfig(scale=text).scale
+    except ValidationError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc.errors()[0]['msg'].lower()} (the simulated "
+                                         "bench's [clock] scale)") from None
+
+
 def cell_names(text: str) -> list[str]:
     """`--cells a,b,c` as a list of distinct, valid cell names."""
     from .shared.errors import BadInput

@@ -10,6 +10,8 @@ from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from .cli import sim_speed
+
     p = sub.add_parser("demo", help="simulated bench + the published closed-loop CEID campaign (target 4/3/4/2)")
     p.add_argument("--budget", type=int, default=24, help="experiments (default 24)")
     p.add_argument("--batch", type=int, default=4)
@@ -17,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--strategy", default="ceid", choices=["ceid", "random", "grid"])
     p.add_argument("--stop-noise", type=float, default=0.002,
                    help="stop early once no candidate left may beat the best by more than this (0: spend the budget)")
-    p.add_argument("--speed", type=float, default=None,
+    p.add_argument("--speed", type=sim_speed, default=None,
                    help="the simulated benches run this many times real time (default: the simulator's own, x80)")
     p.add_argument("--cells", type=int, default=1, metavar="N",
                    help="run the campaign across N simulated benches (1-16), each its own optics and pipette")
@@ -35,7 +37,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from .shared.errors import BadInput
 
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
-    args.speed = args.speed or SIM_SPEED
+    args.speed = SIM_SPEED if args.speed is None else args.speed
     if args.cells > 1:
         return _fleet_demo(args)
     t0 = time.monotonic()

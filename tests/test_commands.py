@@ -93,3 +93,12 @@ def test_any_stop_signal_to_the_demo_stops_every_process_it_started(procs, tmp_p
     demo.send_signal(sig)
     assert demo.wait(30) == 130  # interrupted, as Ctrl-C is
     assert [n for n, pid in pids.items() if _alive(pid)] == []
+
+
+def test_a_simulated_benchs_speed_is_refused_by_its_clocks_rule_before_anything_starts(tmp_path):
+    for argv, bad in ((["demo", "--out", str(tmp_path / "demo")], "0"),
+                      (["calibrate", "gravimetric", "--simulate", "--keep", str(tmp_path / "cal")], "5000")):
+        out = _svc(*argv, "--speed", bad)
+        assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+        assert f"argument --speed: '{bad}': input should be" in out.stderr and "[clock] scale" in out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing made, nothing started

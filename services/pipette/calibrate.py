@@ -15,7 +15,7 @@ from .config import PipetteConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ...cli import add_config
+    from ...cli import add_config, sim_speed
 
     cal = sub.add_parser("calibrate", help="pipette calibration")
     kinds = cal.add_subparsers(dest="kind", metavar="KIND", required=True)
@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replicates", type=int, default=10, help="with --bench/--simulate: dispenses per volume")
     p.add_argument("--source", default="water", help="with --bench: the labware the water is taken from")
     p.add_argument("--vessel", default="balance", help="with --bench: the labware on the balance's pan")
-    p.add_argument("--speed", type=float, default=None,
+    p.add_argument("--speed", type=sim_speed, default=None,
                    help="with --simulate: the bench runs this fast (x real time; default: the simulator's own, x80)")
     p.add_argument("--seed", type=int, default=0, help="with --simulate: the simulated world's seed")
     p.add_argument("--keep", metavar="DIR", help="with --simulate: keep the simulated bench's files (readings.csv, "
@@ -144,7 +144,8 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float 
     from ..bench.harness import simulated_bench
     from ..bench.simconfig import SIM_SPEED, sim_config
 
-    cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed or SIM_SPEED, seed=seed,
+    speed = SIM_SPEED if speed is None else speed
+    cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
                      services=["gantry", "pipette", "balance"])
     SimConfig.of(cfg).plunger_speed_error = speed_error
     if calibration:
