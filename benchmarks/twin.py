@@ -200,9 +200,11 @@ def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: f
 
     env = dict(os.environ, RERUN_ANALYTICS="0")
     port = free_port()
+    # x20: the speed this benchmark's figures in docs/benchmarks.md were measured at (at the simulator's own x80
+    # the run is over before a viewer opened 10 s in has caught up, and there is nothing left to follow)
     up = subprocess.Popen([sys.executable, "-m", "rainbot", "up", "--sim", "--no-console", "--port", str(port),
-                           "--run-dir", str(tmp / "sim")], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                          text=True, env=env)
+                           "--run-dir", str(tmp / "sim"), "--speed", "20"], stdout=subprocess.PIPE,
+                          stderr=subprocess.DEVNULL, text=True, env=env)
     procs, drv = [up], None
     try:
         for line in up.stdout:  # type: ignore[union-attr]

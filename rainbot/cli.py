@@ -38,13 +38,16 @@ def add_config(p: argparse.ArgumentParser) -> None:
 
 
 def sim_speed(text: str) -> float:
-    """`--speed X` for a simulated bench: [clock] scale's own rule (ClockConfig), as argparse's error."""
-    from pydantic import ValidationError
+    """`--speed X` for a simulated bench: the rule of ClockConfig's `scale` field, as argparse's error."""
+    from typing import Annotated
+
+    from pydantic import TypeAdapter, ValidationError
 
     from .shared.config import ClockConfig
 
+    field = ClockConfig.model_fields["scale"]
     try:
-        return ClockConfig(scale=text).scale
+        return TypeAdapter(Annotated[float, *field.metadata]).validate_python(text)
     except ValidationError as exc:
         raise argparse.ArgumentTypeError(f"{text!r}: {exc.errors()[0]['msg'].lower()} (the simulated "
                                          "bench's [clock] scale)") from None

@@ -282,7 +282,7 @@ def stop_on_signals(done: threading.Event) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from .cli import add_config
+    from .cli import add_config, sim_speed
 
     p = sub.add_parser("up", help="start a whole bench (router + services) as supervised child processes; "
                        "Ctrl-C stops all")
@@ -304,6 +304,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", default=None,
                    help="with --sim and no --config: the simulated bench's folder (its bench.toml, ptys, deck state "
                         "and logs); default $TMPDIR/rainbot-sim, i.e. /tmp/rainbot-sim")
+    p.add_argument("--speed", type=sim_speed, default=None,
+                   help="with --sim and no --config: the simulated benches run this many times real time (default: "
+                        "the simulator's own, x80; slower to watch the twin at a gentler pace)")
     p.set_defaults(func=cmd_up)
 
 
@@ -314,6 +317,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise BadInput("--cells: with --sim only (a real fleet is one `up --config` per bench)", field="cells")
     if args.deck and (args.config or not args.sim):
         raise BadInput("--deck: with --sim only (a bench config names its own deck)", field="deck")
+    if args.speed is not None and (args.config or not args.sim):
+        raise BadInput("--speed: with --sim only (a bench config's [clock] scale says its own)", field="speed")
     if args.config:
         config_path = Path(args.config)
         cfgs = [load_config(config_path)]
@@ -321,10 +326,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     elif args.sim:
         run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
         run_dir.mkdir(parents=True, exist_ok=True)
-        from .services.bench.simconfig import fleet_configs
+        from .services.bench.simconfig import SIM_SPEED, fleet_configs
 
         deck = Path(args.deck).resolve() if args.deck else None
-        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera, deck=deck)
+        speed = SIM_SPEED if args.speed is None else args.speed
+        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera, speed=speed, deck=deck)
         if deck is not None:  # refused here, naming the labware, before anything starts
             from .services.gantry.config import bench_deck
 

@@ -101,4 +101,21 @@ def test_a_simulated_benchs_speed_is_refused_by_its_clocks_rule_before_anything_
         out = _svc(*argv, "--speed", bad)
         assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
         assert f"argument --speed: '{bad}': input should be" in out.stderr and "[clock] scale" in out.stderr
+    real = _svc("up", "--speed", "20", "--run-dir", str(tmp_path / "up"))  # a real bench's config says its own
+    assert real.returncode == 2 and "--speed: with --sim only" in real.stderr, real.stderr
     assert list(tmp_path.iterdir()) == []  # nothing made, nothing started
+
+
+@pytest.mark.slow
+def test_up_sim_runs_its_bench_at_the_speed_asked(procs, tmp_path):
+    from rainbot.services.bench.simconfig import SIM_SPEED
+    from rainbot.shared.config import load_config
+
+    for speed, asked in ((SIM_SPEED, ()), (20.0, ("--speed", "20"))):
+        run = tmp_path / f"x{speed:g}"
+        up = procs.rainbot("up", "--sim", "--no-twin", "--no-console", "--port", str(free_port()), "--run-dir",
+                           str(run), *asked, name=f"up-x{speed:g}")
+        wait_for(lambda run=run: (run / "bench.toml").exists(), 60, "the bench config written")
+        assert load_config(run / "bench.toml").clock.scale == speed
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=60) == 0, procs.log(f"up-x{speed:g}")
