@@ -30,7 +30,8 @@ def camera_bench(procs, tmp_path, mount: str = "frame", lens: bool = True):
     from rainbot.services.camera.config import CameraConfig
 
     port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True)
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True,
+                     speed=20.0)  # the webcam's frames are wall time: x20, as its moves were measured
     SimConfig.of(cfg).camera_mount = CameraConfig.of(cfg).mount = mount
     if not lens:
         CameraConfig.of(cfg).lens = None
@@ -175,7 +176,7 @@ def test_no_camera_and_a_required_camera(procs, tmp_path):
     from rainbot.shared.errors import DeviceError
 
     port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, services=["camera"], camera=True)
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["camera"], camera=True, speed=20.0)
     cfg.section("camera").source = f"http://127.0.0.1:{free_port()}/stream.mjpg"  # nobody serves it
     cfg.section("camera").required = True
     path = tmp_path / "bench.toml"

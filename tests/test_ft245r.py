@@ -102,7 +102,7 @@ def test_closing_leaves_the_pins_driven_low_not_floating(board, tmp_path):
     from rainbot.services.bench.simconfig import sim_config
     from rainbot.services.pipette.halt import halt
 
-    cfg = sim_config(tmp_path / "run", relay_port=sim.port)
+    cfg = sim_config(tmp_path / "run", relay_port=sim.port, speed=20.0)
     b.open()
     b.set(4, True)
     b.close()

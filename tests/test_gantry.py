@@ -286,7 +286,7 @@ def test_gantry_refuses_a_printer_not_set_up_for_it(procs, tmp_path, link):
     from rainbot.services.bench.simconfig import sim_config
     from rainbot.shared.ports import free_port, port_open
 
-    cfg = sim_config(tmp_path / "run", router_port=free_port(),
+    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=20.0,
                      moonraker_port=free_port() if link == "moonraker" else None)
     SimConfig.of(cfg).printer_cfg = str(stock_printer())
     path = tmp_path / "bench.toml"

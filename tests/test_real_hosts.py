@@ -272,7 +272,7 @@ class Bench:
         from rainbot.shared.ports import free_port
 
         port = free_port()
-        cfg = sim_config(tmp / "run", router_port=port, services=["gantry"],
+        cfg = sim_config(tmp / "run", router_port=port, services=["gantry"], speed=20.0,
                          moonraker_port=moonraker.port if moonraker else None)
         cfg.clock = ClockConfig()  # a real printer's time
         gantry = GantryConfig.of(cfg)

@@ -91,7 +91,7 @@ def test_the_router_gives_each_role_what_it_may_do_and_nothing_more(procs, tmp_p
     from rainbot.shared.errors import Refused
 
     bench = tmp_path / "bench.toml"
-    sim_config(tmp_path / "run", router_port=free_port(), services=["gantry", "pipette"]).save(bench)
+    sim_config(tmp_path / "run", router_port=free_port(), services=["gantry", "pipette"], speed=20.0).save(bench)
     port = free_port()
     assert _svc("secure", "init", str(tmp_path / "sec"), "-c", str(bench), "--listen",
                 f"tls/127.0.0.1:{port}").returncode == 0
