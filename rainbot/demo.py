@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .services.bench.harness import simulated_bench
-    from .services.bench.simconfig import SIM_SPEED, sim_config
+    from .services.bench.simconfig import sim_config
     from .shared.ports import free_port
     from .up import start_console, start_twin
 
@@ -37,14 +37,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from .shared.errors import BadInput
 
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
-    args.speed = SIM_SPEED if args.speed is None else args.speed
     if args.cells > 1:
         return _fleet_demo(args)
     t0 = time.monotonic()
     out, log = _fresh(args)
     cfg = sim_config(out / "run", router_port=free_port(), speed=args.speed, seed=args.seed)
     shutil.rmtree(cfg.path(cfg.state_dir), ignore_errors=True)  # a fresh simulated bench: no e-stop latches kept
-    print(f"rainbot demo: simulated bench at x{args.speed:g} time, logs in {out / 'logs'}", flush=True)
+    print(f"rainbot demo: simulated bench at x{cfg.clock.scale:g} time, logs in {out / 'logs'}", flush=True)
     with simulated_bench(cfg, out) as (sup, lab, _path):
         url = start_twin(sup, lab, out / "twin")
         if url:
@@ -125,7 +124,7 @@ def _fleet_demo(args: argparse.Namespace) -> int:
     shutil.rmtree(out / "run", ignore_errors=True)  # fresh simulated benches: no latches or deck state kept
     cfgs = fleet_configs(out / "run", args.cells, free_port(), speed=args.speed)
     cells = [c.cell for c in cfgs]
-    print(f"rainbot demo: {args.cells} simulated benches at x{args.speed:g} time, logs in {out}/<cell>/logs",
+    print(f"rainbot demo: {args.cells} simulated benches at x{cfgs[0].clock.scale:g} time, logs in {out}/<cell>/logs",
           flush=True)
     with simulated_fleet(cfgs, out) as benches:
         sup, lab, _path = benches[0]

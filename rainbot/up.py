@@ -326,11 +326,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     elif args.sim:
         run_dir = Path(args.run_dir or Path(tempfile.gettempdir()) / "rainbot-sim")
         run_dir.mkdir(parents=True, exist_ok=True)
-        from .services.bench.simconfig import SIM_SPEED, fleet_configs
+        from .services.bench.simconfig import fleet_configs
 
         deck = Path(args.deck).resolve() if args.deck else None
-        speed = SIM_SPEED if args.speed is None else args.speed
-        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera, speed=speed, deck=deck)
+        cfgs = fleet_configs(run_dir, args.cells, args.port, args.camera, speed=args.speed, deck=deck)
         if deck is not None:  # refused here, naming the labware, before anything starts
             from .services.gantry.config import bench_deck
 

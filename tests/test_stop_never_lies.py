@@ -86,10 +86,10 @@ def _supervised(tmp_path: Path, speed: float | None = None):
     """A whole simulated bench under the `up` supervisor (the same code), stopped by PID at the end; at the
     simulator's own speed unless given."""
     from rainbot.services.bench.harness import simulated_bench
-    from rainbot.services.bench.simconfig import SIM_SPEED, sim_config
+    from rainbot.services.bench.simconfig import sim_config
     from rainbot.shared.ports import free_port
 
-    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=speed or SIM_SPEED, deck=DRAWN_DECK)
+    cfg = sim_config(tmp_path / "run", router_port=free_port(), speed=speed, deck=DRAWN_DECK)
     return simulated_bench(cfg, tmp_path, watch=True)
 
 

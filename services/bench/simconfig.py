@@ -20,12 +20,12 @@ def example_deck() -> Path:
     return Path(str(resources.files("rainbot.deploy") / "deck.example.toml"))
 
 
-def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = SIM_SPEED, seed: int = 0,
+def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float | None = None, seed: int = 0,
                cell: str = "bench", deck: str | Path | None = None, moonraker_port: int | None = None,
                services: list[str] | None = None, relay_port: int | None = None,
                camera: bool = False, relay_board: str = "ft245r") -> BenchConfig:
-    """`camera`: the bench also serves a simulated webcam over the deck (and `[camera]` points at it; add
-    "camera" to `services` to run the camera service)."""
+    """`speed`: simulated seconds per wall second (None: SIM_SPEED). `camera`: the bench also serves a simulated
+    webcam over the deck (and `[camera]` points at it; add "camera" to `services` to run the camera service)."""
     from ...shared.ports import free_port
 
     run = Path(run_dir).resolve()
@@ -50,7 +50,7 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float = S
                    "references": str(run / "sensor-refs.json")},
         "balance": {"port": str(run / "balance")},  # under the deck's "balance" vessel (add "balance" to services)
         # Simulated seconds per wall second, one time for every process of this bench (shared/clock.py).
-        "clock": {"scale": speed, "shared": str(run / "clock")},
+        "clock": {"scale": SIM_SPEED if speed is None else speed, "shared": str(run / "clock")},
         "bench": {"run_dir": str(run), "seed": seed, "moonraker_port": moonraker_port,
                   "relay_port": relay_port, "relay_board": relay_board, "camera_port": camera_port},
         "base_dir": str(run),
@@ -87,7 +87,7 @@ def sim_ports(cfg: BenchConfig) -> list[str]:
 
 
 def fleet_configs(run_dir: Path, cells: int, router_port: int, camera: bool = False,
-                  speed: float = SIM_SPEED, deck: Path | None = None) -> list[BenchConfig]:
+                  speed: float | None = None, deck: Path | None = None) -> list[BenchConfig]:
     """N simulated benches on one router: cells bench1..benchN, each its own folder, seed, plunger speed
     error (+-2 % steps), LED shift (+-3 nm steps) and dye bottles (red and blue +-3 % steps, opposite ways):
     cells that are not identical, as real ones are not."""

@@ -142,9 +142,8 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float 
     from ...shared.ports import free_port
     from ..bench.config import SimConfig
     from ..bench.harness import simulated_bench
-    from ..bench.simconfig import SIM_SPEED, sim_config
+    from ..bench.simconfig import sim_config
 
-    speed = SIM_SPEED if speed is None else speed
     cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
                      services=["gantry", "pipette", "balance"])
     SimConfig.of(cfg).plunger_speed_error = speed_error
