@@ -506,8 +506,15 @@ class Deck:
                 floor = max(floor, lw.top)
         return floor
 
+    def highest_floor(self) -> float:
+        """The highest value floor_at can return: every travel at or above it is clear of the deck."""
+        bottoms = (w.z_bottom for wells in self.wells.values() for w in wells.values())
+        return max(self.highest_top(), max(bottoms, default=self.limits.z.min))
+
     def check_path(self, start: tuple[float, float, float], end: tuple[float, float, float]) -> None:
         """Refuse a straight move whose tip would pass below a floor (through labware or a well's bottom)."""
+        if min(start[2], end[2]) >= self.highest_floor() - 1e-6:
+            return  # Z is linear along the move, so no point of it is below the highest floor anywhere
         dist = math.dist(start[:2], end[:2])
         n = max(1, math.ceil(dist / 1.0))
         for i in range(n + 1):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from rainbot.shared.config import load_config
 from rainbot.shared.deck import load_deck
-from rainbot.shared.errors import BadInput
+from rainbot.shared.errors import BadInput, Refused
 
 from .conftest import DRAWN_DECK
 
@@ -45,6 +45,20 @@ def test_drawn_deck_queries():
     assert (w.x, w.y, w.z_top, w.z_bottom) == (176.0, 313.0, 29.0, 12.0)
     assert d.well("red").level_z() == pytest.approx(20 + 40000 / (3.14159265 * 13.5**2), rel=1e-6)
     assert d.sensor_vessel().ref == "mix" and d.tips_left() == 144
+
+
+def test_a_straight_move_below_a_labware_top_is_refused_and_one_at_or_above_every_floor_is_not():
+    d = load_deck(DRAWN_DECK)
+    assert d.highest_floor() == 100.0  # the 50 mL tubes' rims (bottom 20 + depth 80), above every well's bottom
+    # From inside the red tube, diagonally out through its rack corner (outside the round opening, inside the
+    # footprint): 0.1 mm below the rim is through labware, at the rim it is clear.
+    with pytest.raises(Refused, match=r"through labware at \(189\.8, 69\.8, z 99\.9 < 100\.0\)") as e:
+        d.check_path((180.0, 60.0, 99.9), (220.0, 100.0, 99.9))
+    assert e.value.code == "collision"
+    d.check_path((180.0, 60.0, 100.0), (220.0, 100.0, 100.0))
+    d.check_path((180.0, 60.0, d.safe_z), (300.0, 400.0, d.safe_z))  # travel at safe height, across the deck
+    with pytest.raises(Refused, match="the bottom of red"):  # down inside a tube, past its bottom
+        d.check_path((180.0, 60.0, 100.0), (181.0, 60.0, 19.0))
 
 
 @pytest.mark.parametrize("extra, match", [
