@@ -16,6 +16,11 @@ import pytest
 from rainbot.shared.ports import free_port, port_open
 
 os.environ["RERUN_ANALYTICS"] = "0"
+# The suite starts hundreds of Python processes (services, benches, commands, its workers): where the
+# environment sets PYTHONDONTWRITEBYTECODE (this machine's does), each compiled rainbot's sources again and
+# each worker rewrote every test module again (about 0.1 s of CPU a process, 3 s a worker). Caches as usual.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 REPO = Path(__file__).resolve().parents[1]
 # The published bench with every labware drawn by its geometry (the shipped deck takes its labware from the
 # Labware Library): for drawn labware's own tests, and the liquid physics' (its tubes are 10 mm below the rim).
