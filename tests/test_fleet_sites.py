@@ -63,6 +63,8 @@ def sites(tmp_path):
                     "--connect", _endpoint(net, "hq"), name="router-site2")
         net.rainbot("site1", "router", "-c", str(net.tmp / "site1" / "bench1" / "bench.toml"),
                     "--connect", _endpoint(net, "hq"), "--connect", _endpoint(net, "site2"), name="router-site1")
+        for host in HOSTS:  # a simulator started before its router listens exits at once (no_router)
+            wait_for(net.listening(host, PORT), 30, f"{host}'s router")
         for cell, site in SITE_OF.items():
             cfg = str(net.tmp / site / cell / "bench.toml")
             net.rainbot(site, "bench", "-c", cfg, name=f"{cell}-bench")

@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -93,6 +94,16 @@ class Lan:
 
     def mend(self, host: str) -> None:
         _ip("-n", self.ns[host], "link", "set", f"{self._veth[host]}x", "up")
+
+    def listening(self, host: str, port: int) -> Callable[[], bool]:
+        """Ready check: something on `host` listens on TCP `port` (asked inside its namespace: this one has no
+        route to it)."""
+        def check() -> bool:
+            res = subprocess.run(["ip", "netns", "exec", self.ns[host], "ss", "-Hltn", f"sport = :{port}"],
+                                 capture_output=True, text=True, timeout=10, stdin=subprocess.DEVNULL)
+            return res.returncode == 0 and bool(res.stdout.strip())
+
+        return check
 
     def start(self, host: str, argv: list[str], name: str, **kw: Any) -> subprocess.Popen:
         """A process on `host`, its output in tmp/<name>.log (unless piped)."""
