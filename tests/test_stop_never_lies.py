@@ -116,7 +116,9 @@ def test_a_killed_gantry_leaves_no_printer_moving_and_comes_back_latched(supervi
     assert stopped_after < 0.5, stopped_after  # the guardian's M112, not the look-ahead running out
     truth = lab.call("bench", "truth")  # stopped where it was, nothing left queued to move it
     assert truth["printer_queued_s"] == 0 and truth["position"][0] < 400, truth
-    assert _events(sup, "gantry", "halted") and "M112" in _events(sup, "gantry", "halted")[0].detail
+    # The supervisor notes the halt once the guardian's call returns, which can be after the printer stopped.
+    wait_for(lambda: _events(sup, "gantry", "halted"), 10, "the supervisor's note of the halt")
+    assert "M112" in _events(sup, "gantry", "halted")[0].detail
     wait_for(lambda: "gantry" in lab.alive() and lab.state("gantry") is not None, 20, "the gantry restarted")
     st = lab.state("gantry")
     assert st.estopped and "guardian" in st.latched_why
