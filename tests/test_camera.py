@@ -289,6 +289,8 @@ def test_the_lens_is_measured_from_a_charuco_board_before_anything_is_measured(p
             if not cli.is_alive():
                 break
             views = lab.state("camera").data["lens_views"]
+            if views is None:  # no longer collecting: it has its views (its exit says whether it fitted)
+                break
             lab.call("bench", "inject", camera_board=pose)
             with contextlib.suppress(TimeoutError, AssertionError):  # a view it did not keep: the next pose
                 wait_for(lambda n=views: (lab.state("camera").data["lens_views"] or 0) > n or not cli.is_alive(), 3,
