@@ -142,11 +142,11 @@ def discard_tip(lab: Any, held_ul: float = 0.0, pressed: bool = False, tip: bool
     g, p = lab.gantry, lab.pipette
     waste = lab.deck.waste()
     g.to_well(waste.labware, waste.name, "top", offset=-5.0)
+    if pressed:  # pressed before an aspiration that never came, or stopped mid-way: draw air here first
+        p.release()
     if held_ul > 0:
         p.dispense()
         p.release()
-    elif pressed:
-        p.release()  # pressed before an aspiration that never came: draw air here
     if tip:
         p.eject()
     g.to_well(waste.labware, waste.name, "above")

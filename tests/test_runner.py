@@ -122,6 +122,43 @@ def _ctl(path, verb) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+def test_an_estop_mid_dispense_books_what_reached_the_well_and_the_run_moves_only_the_rest(
+        procs, router, lab, tmp_path):
+    """An e-stop cuts a dispense short: the pipette books what its plunger pushed out before it stops, the
+    recovery discards only what the tip still held, and the resumed transfer moves only what is missing (it
+    moved the whole volume again: a well asked for 300 uL held 602)."""
+    path, cfg = router
+    cfg.section("pipette").speed_mm_s = 1.0  # a 30 s stroke of bench time: 1.5 s at x20, a dispense to stop in
+    cfg.save(path)
+    start_bench(procs, path, lab, services=ALL)
+    proto = tmp_path / "p.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "plate:A1", "volume_ul": 600}]))
+    log = tmp_path / "run.jsonl"
+    run = _start_run(procs, path, proto, log)
+    wait_for(lambda: any(r.get("stage") == "aspirated" for r in _records(log)), 120, "aspirated")
+    plunger = str(cfg.section("pipette").channels["plunger"])
+    wait_for(lambda: lab.state("pipette").data["relays"][plunger], 60, "the dispense pressing")
+    lab.estop()
+    wait_for(lambda: lab.state("run").data["state"] == "waiting", 20, "waiting after the e-stop")
+    held = lab.state("pipette").data["tip_volume_ul"]
+    assert 0 < held < 600, held  # part of it is in the well: the plunger stopped mid-stroke
+    in_well = lab.call("bench", "truth")["volumes"]["plate:A1"]["red"]
+    assert in_well + held == pytest.approx(600, rel=VOL_REL), (in_well, held)  # the pipette's books are the truth
+    assert _svc("reset", "all", "-c", str(path)).returncode == 0
+    assert _ctl(path, "resume").returncode == 0
+    assert run.wait(timeout=120) == 0
+    recs = _records(log)
+    recovered = next(r for r in recs if r["kind"] == "recovered")
+    assert recovered["discarded_ul"] == pytest.approx(held)  # only what the tip still held went to the waste
+    truth = lab.call("bench", "truth")["volumes"]
+    assert truth["plate:A1"]["red"] == pytest.approx(600, rel=VOL_REL), truth["plate:A1"]  # not more, not less
+    tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
+    for well in ("plate:A1", "waste", "red"):
+        for liquid, ul in truth[well].items():
+            assert tracked.get(well, {}).get(liquid, 0.0) == pytest.approx(ul, rel=TRACK_REL, abs=2.0), (well, liquid)
+
+
+@pytest.mark.slow
 def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_path):
     path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)

@@ -115,13 +115,14 @@ class PipetteService(Service):
                            f"{', '.join(sorted(self.cfg.channels))})", field="args.role")
         return self.cfg.channels[role]
 
-    def actuate(self, role: str, seconds: float, ctx: Context) -> float:
+    def actuate(self, role: str, seconds: float, ctx: Context, check: bool = True) -> float:
         """Energise one channel for `seconds` (device time) on the pulse timer's thread; returns the measured
         on-time (each switching moment the middle of its write, so a process descheduled on either side of
-        a write does not bias it)."""
-        return self._pulse(self._channel(role), role, seconds, ctx)
+        a write does not bias it). An e-stop cuts the pulse short and raises EStopped after it; `check=False`:
+        the caller books what the plunger travelled until then first, and calls check_abort itself."""
+        return self._pulse(self._channel(role), role, seconds, ctx, check)
 
-    def _pulse(self, ch: int, role: str, seconds: float, ctx: Context) -> float:
+    def _pulse(self, ch: int, role: str, seconds: float, ctx: Context, check: bool = True) -> float:
         try:
             actual = self.timer.pulse(self.board, ch, seconds, self._abort).on_s
         except DeviceError as exc:
@@ -131,7 +132,8 @@ class PipetteService(Service):
         self.last_actuation = {"role": role, "channel": ch, "requested_s": seconds, "actual_s": actual,
                                "error_ms": (actual - seconds) * 1000}
         ctx.emit("actuation", **self.last_actuation)
-        self.check_abort()
+        if check:
+            self.check_abort()
         return actual
 
     def _link_failed(self, exc: DeviceError) -> None:
@@ -168,36 +170,44 @@ class PipetteService(Service):
             raise Refused("the plunger is not released: release before pressing again", code="plunger_down")
         tol = self.cfg.press_tolerance_pct / 100 * args.volume_ul
         for attempt in range(1, self.cfg.press_attempts + 1):
-            actual = self.actuate("plunger", self.model.seconds_for(args.volume_ul), ctx)
+            actual = self.actuate("plunger", self.model.seconds_for(args.volume_ul), ctx, check=False)
             self.plunger_mm = min(self.cfg.stroke_mm,
                                   actual * self.cfg.speed_mm_s / self.model.factor(args.volume_ul))
             # What the tip will draw is what the plunger travelled (the measured on-time), not what was asked.
             self.pressed_ul = self.model.ul_for_mm(self.plunger_mm)
             ctx.emit("press", volume_ul=args.volume_ul, pressed_ul=self.pressed_ul, on_time_s=actual,
                      attempt=attempt)
+            self.check_abort()
             if abs(self.pressed_ul - args.volume_ul) <= tol:
                 return {**self.state_data(), "attempts": attempt}
             self._retract_plunger(ctx)  # still above the liquid: undo it and press again
+            self.check_abort()
         raise DeviceError(f"press: {self.cfg.press_attempts} presses of {args.volume_ul:g} uL each measured more "
                           f"than {self.cfg.press_tolerance_pct:g} % off (last {self.last_actuation['actual_s']:.3f} s "
                           f"for {self.model.seconds_for(args.volume_ul):.3f} s); the plunger is released",
                           code="press_timing")
 
-    def _retract_plunger(self, ctx: Context) -> None:
-        self.actuate("plunger_up", self.plunger_mm / self.cfg.speed_mm_s + END_STOP_MARGIN_S, ctx)
-        self.plunger_mm = 0.0
-        self.pressed_ul = 0.0
+    def _retract_plunger(self, ctx: Context) -> float:
+        """Back to rest; returns the part of the pressed volume the travel drew (all of it unless an e-stop cut
+        the pulse: then the plunger stays pressed by what is left, and the caller books before it raises)."""
+        pressed_mm, pressed_ul = self.plunger_mm, self.pressed_ul
+        actual = self.actuate("plunger_up", pressed_mm / self.cfg.speed_mm_s + END_STOP_MARGIN_S, ctx, check=False)
+        travelled = min(pressed_mm, actual * self.cfg.speed_mm_s)
+        self.plunger_mm = pressed_mm - travelled if pressed_mm - travelled > 0.01 else 0.0
+        drawn = pressed_ul if self.plunger_mm == 0.0 else pressed_ul * travelled / pressed_mm
+        self.pressed_ul = pressed_ul - drawn
+        return drawn
 
     @command("release", Release)
     def release(self, args: Release, ctx: Context) -> dict[str, Any]:
         """Retract the plunger fully: draws the pressed volume when the tip is submerged."""
         if self.plunger_mm <= 0.01:
             return self.state_data()
-        drawn = self.pressed_ul
-        self._retract_plunger(ctx)
+        drawn = self._retract_plunger(ctx)
         if drawn > 0 and args.source:
-            self.tip_ul, self.tip_liquid = drawn, args.source
+            self.tip_ul, self.tip_liquid = self.tip_ul + drawn, args.source
             ctx.emit("aspirate", volume_ul=drawn, source=args.source)
+        self.check_abort()
         return self.state_data()
 
     @command("dispense", OptVolume)
@@ -212,15 +222,18 @@ class PipetteService(Service):
                           code="tip_short")
         full = args.volume_ul is None
         secs = (self.cfg.full_stroke_s + END_STOP_MARGIN_S) if full else self.model.seconds_for(args.volume_ul)
-        actual = self.actuate("plunger", secs, ctx)
+        actual = self.actuate("plunger", secs, ctx, check=False)
         factor = 1.0 if full else self.model.factor(args.volume_ul)
         self.plunger_mm = min(self.cfg.stroke_mm, actual * self.cfg.speed_mm_s / factor)
-        vol = self.tip_ul if full else min(self.tip_ul, self.model.ul_for_mm(self.plunger_mm))  # as measured
+        # As measured; a full stroke empties the tip, one an e-stop cut short expels what its travel pushed out.
+        whole = full and self.plunger_mm >= self.cfg.stroke_mm - 1e-9
+        vol = self.tip_ul if whole else min(self.tip_ul, self.model.ul_for_mm(self.plunger_mm))
         self.tip_ul = max(0.0, self.tip_ul - vol)
         liquid = self.tip_liquid
         if self.tip_ul <= 1e-9:
             self.tip_ul, self.tip_liquid = 0.0, ""
         ctx.emit("dispense", volume_ul=vol, liquid=liquid, on_time_s=actual)
+        self.check_abort()
         return self.state_data()
 
     @command("eject", Eject)

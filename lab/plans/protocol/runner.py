@@ -122,16 +122,16 @@ class ProtocolPlan:
                 moved, open_ul = moved + r["ul"], 0.0
             elif r.get("kind") == "recovered":
                 # After a stop the tip went to the waste with what it held (drawn from this step's source,
-                # even when the stop came before the aspiration was logged). An aspiration logged but no
-                # liquid found means it reached the destination before the stop.
+                # even when the stop came before the aspiration was logged). What an aspiration logged held
+                # and the tip no longer did reached the destination before the stop (a dispense the stop cut
+                # short: the part the plunger pushed out, as the pipette measured its travel).
                 discarded = r.get("discarded_ul", 0)
-                if discarded > 0:
+                if discarded > 0 and book:
+                    book_part(deck.well(r.get("source") or src.ref), deck.waste(), discarded)
+                if open_ul - discarded > 1e-6:
                     if book:
-                        book_part(deck.well(r.get("source") or src.ref), deck.waste(), discarded)
-                elif open_ul:
-                    if book:
-                        book_part(src, dst, open_ul)
-                    moved += open_ul
+                        book_part(src, dst, open_ul - discarded)
+                    moved += open_ul - discarded
                 open_ul = 0.0
         return step.volume_ul - moved
 
