@@ -189,7 +189,8 @@ def browser(tmp: Path, seconds: float, size: tuple[int, int], phone: bool = Fals
         b.close()
 
 
-def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: float = 10.0) -> dict:
+def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: float = 10.0,
+                  deck: str | None = None) -> dict:
     """The issue's try: `up --sim`, `run ryb-poc`, the viewer opened `late` s into the run. Each motion's completion
     (the gantry's state saying it stopped, as this process receives it) against the first look of the viewer
     holding data from then on (looks every 0.1 s): how long a finished move takes to appear."""
@@ -203,8 +204,8 @@ def bench_browser(tmp: Path, size: tuple[int, int], phone: bool = False, late: f
     # x20: the speed this benchmark's figures in docs/benchmarks.md were measured at (at the simulator's own x80
     # the run is over before a viewer opened 10 s in has caught up, and there is nothing left to follow)
     up = subprocess.Popen([sys.executable, "-m", "rainbot", "up", "--sim", "--no-console", "--port", str(port),
-                           "--run-dir", str(tmp / "sim"), "--speed", "20"], stdout=subprocess.PIPE,
-                          stderr=subprocess.DEVNULL, text=True, env=env)
+                           "--run-dir", str(tmp / "sim"), "--speed", "20", *(["--deck", deck] if deck else [])],
+                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     procs, drv = [up], None
     try:
         for line in up.stdout:  # type: ignore[union-attr]
@@ -334,6 +335,7 @@ def main() -> int:
     ap.add_argument("--bench", action="store_true", help="with --browser: a whole simulated bench and a run")
     ap.add_argument("--late", type=float, help="with --browser: open the viewer this many seconds in (default: 5; "
                     "with --bench 10 s into the run)")
+    ap.add_argument("--deck", help="with --bench: the simulated bench's deck (default: the shipped example)")
     ap.add_argument("--memory-log", help="with --browser: append the tab's memory every 10 s to this file")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rainbot-twin-bench-") as d:
@@ -342,7 +344,7 @@ def main() -> int:
             w, h = (int(v) for v in a.size.split(","))
             layout = "phone layout" if a.phone else "desktop layout"
             if a.bench:
-                r = bench_browser(tmp / "bench", (w, h), a.phone, a.late or 10.0)
+                r = bench_browser(tmp / "bench", (w, h), a.phone, a.late or 10.0, a.deck)
                 live = "never" if r["to_live_s"] is None else f"{r['to_live_s']:.1f} s after opening"
                 print(f"up --sim + run ryb-poc, viewer in Chromium {w}x{h} ({layout}) opened {a.late or 10:.0f} s "
                       f"in: data shown {r['loaded_s']:.1f} s after opening, within 1 s of now {live}; "
