@@ -128,7 +128,10 @@ def test_an_estop_mid_dispense_books_what_reached_the_well_and_the_run_moves_onl
     recovery discards only what the tip still held, and the resumed transfer moves only what is missing (it
     moved the whole volume again: a well asked for 300 uL held 602)."""
     path, cfg = router
-    cfg.section("pipette").speed_mm_s = 1.0  # a 30 s stroke of bench time: 1.5 s at x20, a dispense to stop in
+    # A slow plunger (a 30 s stroke of bench time, 0.75 s of wall time at x40): a dispense long enough to see
+    # pressing and stop in, on a busy machine too.
+    cfg.section("pipette").speed_mm_s = 1.0
+    cfg.clock.scale = 40.0
     cfg.save(path)
     start_bench(procs, path, lab, services=ALL)
     proto = tmp_path / "p.toml"
