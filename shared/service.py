@@ -1,9 +1,11 @@
 """The service base: lifecycle, commands as queryables, the latched e-stop, state publication.
 
 A device service subclasses `Service`, declares its commands with `@command`, and implements the
-hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data`. The base guarantees:
+hooks `open`, `make_safe`, `halt`, `reset_device`, `close` and `state_data` (and `on_bus` for what else it
+declares on the bus). The base guarantees:
 
-* start: devices opened and driven safe, then the liveliness token, the queryables, the first state;
+* start: devices opened and driven safe, then the queryables, `on_bus`'s subscribers, the first state, and
+  the liveliness token last: a service seen alive answers and listens;
 * every command runs off the Zenoh callback thread and is answered when it has finished or failed;
 * the e-stop queryable is answered at once, even while a long command runs: halt, latch, ack;
 * a latched service refuses every motion command until `cmd/reset`;
@@ -246,10 +248,16 @@ class Service:
             t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
             t.start()
             self._threads.append(t)
+        self.on_bus(s)
         self.publish_state()
-        # Alive last: a peer that sees the token can immediately query state, commands and e-stop.
+        # Alive last: a peer that sees the token can immediately query state, commands and e-stop, and what it
+        # publishes to the service's subscribers is heard.
         self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
         log.info("%s: up on %s", self.name, self.keys.root)
+
+    def on_bus(self, session: zenoh.Session) -> None:
+        """What the service declares on the bus besides its commands (its subscribers, a Lab client): before
+        its liveliness token, so it listens by the time anyone sees it alive. Declared here go in _declared."""
 
     def stop(self) -> None:
         """Abort what runs, drive safe, undeclare, close. Idempotent."""

@@ -120,11 +120,8 @@ class ConsoleService(Service):
             raise RainbotError(f"the console could not listen on {self.cc.bind}:{self.cc.port}: "
                                f"{self._startup_error}", code="serve")
 
-    def start(self) -> None:
-        super().start()
-        assert self.session is not None
-        self.lab = Lab(self.config, self.session, own_session=False)
-        s = self.session
+    def on_bus(self, s: zenoh.Session) -> None:
+        self.lab = Lab(self.config, s, own_session=False)
         self._declared.append(s.declare_subscriber(self.keys.all_states, self._on_state))
         self._declared.append(s.declare_subscriber(self.keys.all_events, self._on_event))
         self._declared.append(s.declare_subscriber(self.keys.observation(), self._on_observation))
@@ -135,6 +132,9 @@ class ConsoleService(Service):
             self._set_service(name, alive=False)
         for name, st in self.lab.status().items():  # what is up already, before the first change
             self._set_service(name, alive=True, state=st)
+
+    def start(self) -> None:
+        super().start()
         print(f"console: open {self.url}", flush=True)
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import zenoh
 from pydantic import Field
 
 from ...lab import Lab
@@ -80,10 +81,8 @@ class GateService(Service):
         self._unknown = hash_password(secrets.token_urlsafe(16))  # what an unknown name is checked against
         self.lab: Lab | None = None
 
-    def start(self) -> None:
-        super().start()
-        assert self.session is not None
-        self.lab = Lab(self.config, self.session, own_session=False)
+    def on_bus(self, session: zenoh.Session) -> None:
+        self.lab = Lab(self.config, session, own_session=False)
 
     def state_data(self) -> dict[str, Any]:
         with self._lock:

@@ -152,11 +152,12 @@ class TwinService(Service):
                   phone=True).save("rainbot", str(path))
         self.phone_url = self.page.put("phone", path.read_bytes())
 
+    def on_bus(self, session: zenoh.Session) -> None:
+        watched = f"{PREFIX}/*/**" if self.fleet else self.keys.everything
+        self._declared.append(session.declare_subscriber(watched, self._on_sample))
+
     def start(self) -> None:
         super().start()
-        assert self.session is not None
-        watched = f"{PREFIX}/*/**" if self.fleet else self.keys.everything
-        self._declared.append(self.session.declare_subscriber(watched, self._on_sample))
         if self.server is not None:
             print(f"twin: open {self.page.url}\n      (on a phone: {self.phone_url})\n"
                   f"      (a native viewer: rerun {self.server.grpc_url})", flush=True)
