@@ -300,6 +300,7 @@ class Engine(Service):
             self.plan.recovered(self.log.read())
         else:
             self.lab.gantry.home()
+            self._clear_cone("start", only_if_held=True)  # what a crashed earlier run left on the cone
         units = self.plan.units()
         index = 0
         while True:
@@ -355,7 +356,15 @@ class Engine(Service):
         if stopped:
             raise EStopped(f"still e-stopped: {', '.join(stopped)} (rainbot-svc reset {' '.join(stopped)})")
         self.lab.gantry.home()
+        self._clear_cone(key)
+
+    def _clear_cone(self, key: str, only_if_held: bool = False) -> None:
+        """A tip (or a pressed plunger) left on the cone goes to the waste, what it held booked there, and the
+        log says so (`only_if_held`: only when there was something; a fresh run's start, where a campaign's
+        cell begins again after a crash with the tip it held)."""
         cleared = clear_cone(self.lab)  # books what the tip held into the waste
+        if cleared is None and only_if_held:
+            return
         if cleared is not None:
             self.say(f"  recovery: tip cleared into the waste ({cleared.ul:g} uL discarded)")
         self.record({"kind": "recovered", "unit": key, "discarded_ul": cleared.ul if cleared else 0.0,

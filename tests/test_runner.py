@@ -122,6 +122,28 @@ def _ctl(path, verb) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+def test_a_run_started_with_a_tip_left_on_the_cone_discards_it_first_and_runs(procs, router, lab, tmp_path):
+    """What a crashed earlier run left on the cone (a fleet campaign's cell begins each run afresh) goes to the
+    waste before the first step: the cell was given up at its first pick_tip ("already holding a tip")."""
+    path = at_sim_speed(router)
+    start_bench(procs, path, lab, services=ALL)
+    lab.gantry.home()
+    lab.gantry.to_well("tips", "H12", "bottom")  # the rack's last tip: the run's own first one stays fresh
+    lab.pipette.pick_tip("tips:H12")
+    lab.gantry.to_well("tips", "H12", "above")
+    assert lab.call("bench", "truth")["tip"] is not None
+    proto = tmp_path / "p.toml"
+    proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "plate:A1", "volume_ul": 200}]))
+    log = tmp_path / "run.jsonl"
+    run = _start_run(procs, path, proto, log)
+    assert run.wait(timeout=120) == 0
+    recs = _records(log)
+    assert [r["unit"] for r in recs if r["kind"] == "recovered"] == ["start"]
+    truth = lab.call("bench", "truth")
+    assert truth["tip"] is None and truth["volumes"]["plate:A1"]["red"] == pytest.approx(200, rel=VOL_REL)
+
+
+@pytest.mark.slow
 def test_an_estop_mid_dispense_books_what_reached_the_well_and_the_run_moves_only_the_rest(
         procs, router, lab, tmp_path):
     """An e-stop cuts a dispense short: the pipette books what its plunger pushed out before it stops, the
