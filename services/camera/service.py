@@ -83,8 +83,10 @@ class CameraService(Service):
         self._reader = threading.Thread(target=self._read_frames, name="camera-frames", daemon=True)
         self._reader.start()
 
-    def on_bus(self, session: zenoh.Session) -> None:
-        self._declared.append(session.declare_subscriber(self.keys.state("gantry"), self._on_gantry))
+    def start(self) -> None:
+        super().start()
+        assert self.session is not None
+        self._declared.append(self.session.declare_subscriber(self.keys.state("gantry"), self._on_gantry))
 
     def close(self) -> None:
         self._halt.set()
