@@ -158,7 +158,12 @@ class PulseTimer:
                 completed = clock.precise_until(end, job.abort)
                 if not completed:
                     clock.release()  # an e-stop's all-off waits out frame gaps: time must run for it
+                # An e-stop's all-off (its own thread) may have switched this channel off before this off-frame:
+                # the relay, and the plunger, stopped then, and the pulse is measured to that moment.
+                cut = board.first_off(job.channel, on_at) if not completed else None
                 off_at = board.set(job.channel, False)
+                if cut is not None and cut < off_at:
+                    off_at = cut
         finally:
             clock.release()
             board.pulsing = False

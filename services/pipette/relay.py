@@ -16,6 +16,7 @@ Facts, their sources and what is unverified on real boards: docs/devices.md.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -62,6 +63,11 @@ class RelayBoard(ABC):
         self.clock = clock or Clock()
         self.last_all_off_s: float | None = None  # how long the last all-off took, read-back included
         self.pulsing = False  # a timed pulse is under way: the idle link check leaves the board alone
+        # Each channel's last on-frame, and its first off-frame since (device time, the middle of its write): an
+        # e-stop's all-off switches a pulsing channel off before the pulse's own off-frame, and the pulse is as
+        # long as the first of them.
+        self.on_at: dict[int, float] = {}
+        self.off_at: dict[int, float] = {}
 
     def _check(self, channel: int) -> None:
         if channel not in self.state:
@@ -77,7 +83,21 @@ class RelayBoard(ABC):
             before = self.clock.freeze() if freeze else self.clock.now()
             self._write(channel, on)
             self.state[channel] = on
-            return (before + self.clock.now()) / 2
+            at = (before + self.clock.now()) / 2
+            self._switched(channel, on, at)
+            return at
+
+    def _switched(self, channel: int, on: bool, at: float) -> None:
+        """Keep when `channel` went on, and when it first went off after that."""
+        if on:
+            self.on_at[channel] = at
+        elif self.off_at.get(channel, -math.inf) < self.on_at.get(channel, -math.inf):
+            self.off_at[channel] = at
+
+    def first_off(self, channel: int, since: float) -> float | None:
+        """When `channel` was last switched off, if that was after `since` (an all-off cutting a pulse short)."""
+        at = self.off_at.get(channel)
+        return at if at is not None and at >= since else None
 
     def all_off(self) -> bool:
         """Every channel OFF, confirmed by the board's own read-back where it has one (returns whether it
@@ -89,19 +109,19 @@ class RelayBoard(ABC):
             believed_on = [ch for ch, on in self.state.items() if on]
             for ch in self.state:
                 self.state[ch] = False
-            self._all_off(believed_on)
+            self._off_stamped(believed_on)
             still: list[int] = []
             read: dict[int, bool] | None = None
             for attempt in range(3):
                 read = self.read_back()
                 if read is None:  # no read-back: every channel, whatever we believe, and trust the frames
                     if attempt == 0:
-                        self._all_off([ch for ch in self.state if ch not in believed_on])
+                        self._off_stamped([ch for ch in self.state if ch not in believed_on])
                     break
                 still = sorted(ch for ch in self.state if read.get(ch, True))  # unreported counts as on
                 if not still or attempt == 2:
                     break
-                self._all_off(still)
+                self._off_stamped(still)
         self.last_all_off_s = time.perf_counter() - t0
         if still:
             for ch in still:
@@ -122,6 +142,14 @@ class RelayBoard(ABC):
     def _all_off(self, order: list[int]) -> None:
         for ch in order:
             self._write(ch, False)
+
+    def _off_stamped(self, order: list[int]) -> None:
+        """The all-off's frames (`_all_off`: one byte, or a frame a channel), the moment kept for each channel."""
+        before = self.clock.now()
+        self._all_off(order)
+        at = (before + self.clock.now()) / 2
+        for ch in order:
+            self._switched(ch, False, at)
 
     def _ready(self) -> None:  # noqa: B027 (most boards take a command at once: nothing to wait for)
         """Wait until the board can take the next command (default: at once)."""
