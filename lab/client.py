@@ -5,7 +5,9 @@
         lab.transfer("red", "mix", 300)
         reading = lab.sensor.measure(n=5)
 
-Every non-device component (CLI, runner, campaigns, notebooks) commands the bench through it.
+Every non-device component (CLI, the run service, campaigns, notebooks) commands the bench through it. The deck
+is the run service's (services/run/): `lab.deck` is a view of it that refuses changes, and what changes the deck
+(`lab.transfer`) is run there, as an operation of a live run this client holds while it lives.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from ..shared.roles import may_call
 if TYPE_CHECKING:
     from ..services.gantry.client import GantryClient
     from ..services.pipette.client import PipetteClient
+    from ..services.run.client import RunClient
     from ..services.sensor.client import SensorClient
 
 
@@ -79,19 +82,24 @@ def confirmed(results: Mapping[str, EStopResult]) -> bool:
 
 class Lab:
     def __init__(self, config: BenchConfig, session: zenoh.Session, *, own_session: bool = True,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, deck_owner: Any = None) -> None:
+        """`deck_owner`: the run service's own lab, whose deck is the one it owns (services/run/deckowner.py)."""
         self.config = config
         self.clock = clock or Clock.of(config)  # a test's own clock, or the bench's [clock]
         self.keys = Keys(config.cell)
         self.session = session
         self._own = own_session
         self._subs: list[Any] = []
-        self._deck = None
+        self._owner = deck_owner
+        self._deck: Any = None
+        self._deck_sub: Any = None
+        self._live: Any = None  # the live run lab.transfer's operations go to (opened on the first)
 
     if TYPE_CHECKING:  # the frontends the shipped services declare, for type checkers only
         gantry: GantryClient
         pipette: PipetteClient
         sensor: SensorClient
+        run: RunClient
 
     def __getattr__(self, name: str) -> Any:
         """A device's frontend (PyLabRobot-style), `lab.gantry`: the one its package declares (registry)."""
@@ -109,7 +117,13 @@ class Lab:
         return cls(cfg, open_session(zc), clock=clock)
 
     def close(self) -> None:
-        for s in self._subs:
+        if self._live is not None:
+            try:
+                self._live.close()
+            except RainbotError:
+                pass  # the run service went first: its run ends with it
+            self._live = None
+        for s in [*self._subs, *([self._deck_sub] if self._deck_sub else [])]:
             try:
                 s.undeclare()
             except Exception:
@@ -127,20 +141,64 @@ class Lab:
     # ----------------------------------------------------------------- the deck (tracked liquids, tips)
     @property
     def deck(self):  # -> Deck
+        """The cell's tracked deck: the run service's own (in that service), or a view of it that refuses changes
+        (kept as the service publishes it); with no run service on the bus, the deck files as they are on disk."""
+        if self._owner is not None:
+            return self._owner.deck
         if self._deck is None:
-
-            self._deck = bench_deck(self.config)
-            self._deck.watchers.append(self._publish_deck)
+            self._deck = self._deck_view()
         return self._deck
 
-    def _publish_deck(self, deck: Any) -> None:
-        """This process owns the deck's truth: every change goes on the bus (the twin draws it)."""
-        snap = deck.snapshot()
-        self.put(self.keys.deck(), m.DeckSnapshot(used=snap["used"], contents=snap["contents"],
-                                                  spec=deck.spec.model_dump(mode="json")))
+    def _deck_view(self):  # -> Deck
+        from ..shared.deck import NOT_OWNER, Deck, DeckSpec
+
+        got = None
+        try:
+            for reply in self.session.get(self.keys.deck(), timeout=2.0):
+                if reply.ok is not None:
+                    got = received(reply.ok.key_expr, reply.ok.payload.to_bytes(), m.DeckSnapshot, reply.ok.encoding)
+                    if got is not None:
+                        break
+        except zenoh.ZError:
+            got = None
+        if got is None:  # no run service: read the files (never written from here)
+            return bench_deck(self.config)
+        snap = got[1]
+        spec = snap.spec
+        from ..services.gantry.config import GantryConfig
+
+        deck = Deck(DeckSpec.model_validate(snap.spec), GantryConfig.of(self.config).limits,
+                    source=f"the run service of cell {self.config.cell}")
+        deck.freeze(NOT_OWNER)
+        deck.restore({"used": snap.used, "contents": snap.contents})
+
+        def on_deck(sample: zenoh.Sample) -> None:
+            try:
+                new = received(sample.key_expr, sample.payload.to_bytes(), m.DeckSnapshot, str(sample.encoding))
+            except RainbotError:
+                return
+            if new is None or self._deck is not deck:
+                return
+            if new[1].spec != spec:  # the owner read its deck file again: a new view on next use
+                self._deck = None
+                return
+            deck.restore({"used": new[1].used, "contents": new[1].contents})
+
+        self._deck_sub = self.session.declare_subscriber(self.keys.deck(), on_deck)
+        return deck
+
+    def apply_deck(self, snap: dict[str, Any] | None) -> None:
+        """The deck as the run service answered an operation with it (this view is current at once)."""
+        if snap and self._owner is None and self._deck is not None:
+            self._deck.restore({"used": snap.get("used", []), "contents": snap.get("contents", {})})
 
     def reload_deck(self):  # -> Deck
-        """Forget the tracking: the deck as its file describes it (a run log then replays onto it)."""
+        """The deck as its owner has it now (its file read again: a labware moved in it)."""
+        if self._owner is not None:
+            return self._owner.reload()
+        if self._deck_sub is not None:
+            self._deck_sub.undeclare()
+            self._deck_sub = None
         self._deck = None
         return self.deck
 
@@ -301,7 +359,20 @@ class Lab:
 
     # ----------------------------------------------------------------- composite operations
     def transfer(self, source: str, destination: str, volume_ul: float, on_stage: Any = None) -> dict[str, Any]:
-        """Move `volume_ul` from one vessel/well to another with a fresh tip (see lab/transfer.py)."""
+        """Move `volume_ul` from one vessel/well to another with a fresh tip (see lab/transfer.py). In the run
+        service it runs here; anywhere else it is an operation of this client's live run there."""
+        if self._owner is None:
+            step = {"kind": "transfer", "source": source, "destination": destination, "volume_ul": float(volume_ul)}
+            return self.live().do({"kind": "step", "step": step})
         from .transfer import transfer
 
         return transfer(self, source, destination, volume_ul, on_stage)
+
+    def live(self) -> Any:
+        """This client's live run on the run service (opened on first use, closed with the lab): what it asks to
+        change on the deck runs there, and pauses if this process dies or goes silent."""
+        if self._live is None or self._live.ended:
+            import os
+
+            self._live = self.run.live(f"lab client (pid {os.getpid()})")
+        return self._live

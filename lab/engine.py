@@ -1,23 +1,26 @@
-"""One procedure engine: a protocol run and a CEID campaign run on it alike (as Bluesky's RunEngine runs
-any plan).
+"""One procedure engine: a protocol run, a live script's operations and a CEID campaign's cell work run on it
+alike (as Bluesky's RunEngine runs any plan). It lives in the run service (services/run/), which owns the runs
+and the deck of its cell; nothing else runs one.
 
-A plan is a source of units of bench work (a protocol step; a campaign's references, its target, one
-experiment), each named by a key in the run log. The engine, a bus service (`run`: pause, resume,
-abort), runs them one at a time:
+A plan is a source of units of bench work (a protocol step; a script's operation; a campaign's references or
+one experiment), each named by a key in the run log. The engine runs them one at a time, moving along the
+state table of lab/states.py:
 
-    starting -> running -> paused | waiting -> resuming -> running ... -> done | aborted
+    starting -> running -> paused | waiting -> resuming -> running ... -> done | aborted | failed
 
 - `pause` and `abort` take effect at the next unit boundary (`abort` at once while paused or waiting).
 - A unit that fails (an error reply, a timeout, a lost service, an e-stop) puts the run in `waiting`
   with the error. Only an operator's `resume` continues it, after recovery (nothing latched, the gantry
   homed, a tip left on the cone emptied into the waste and booked), and the unit runs again; what its
-  log records say it already did is not done twice. Unattended (`wait_on_failure=False`, the demo) the
-  run stops there instead, its log resumable.
+  log records say it already did is not done twice. Unattended (`wait_on_failure=False`: a fleet's cell)
+  the run ends `failed` there instead, its log resumable.
 - Every record is appended to the fsynced run log before the engine goes on; a run resumed from its log
   skips the units the log records as done.
+- The process stopping (SIGTERM) leaves the run as it is (Interrupted): no final record, so the run service
+  holds it again, waiting for the operator, when it next starts.
 - What is shown (the terminal's progress, a protocol's RYB verdict) subscribes to the documents the
-  engine emits (`subscribe`); none of it is engine code, and a subscriber that fails is logged and
-  counted (`subscriber_errors` in the state), never the run's end. The twin reads the bus, not these.
+  engine emits (`subscribe`; the run service puts them on the bus); a subscriber that fails is logged and
+  counted (`subscriber_errors` in the state), never the run's end.
 """
 
 from __future__ import annotations
@@ -37,16 +40,16 @@ from ..shared.deadman import LeaseHolder
 from ..shared.errors import BadInput, EStopped, RainbotError, Refused
 from ..shared.identity import received
 from ..shared.jsonlog import JsonLog, file_part, file_stamp
-from ..shared.service import Context, NoArgs, Service, command
+from ..shared.keys import Keys
+from .states import FINISHED, HELD, LIVE, RunState, check
 from .transfer import clear_cone
 
 log = logging.getLogger("rainbot.engine")
 
+__all__ = ["FINISHED", "HELD", "LIVE", "Aborted", "DeckChange", "Engine", "Interrupted", "Plan", "RunState", "Unit"]
+
 Document = dict[str, Any]
 Subscriber = Callable[[Document], None]
-LIVE = ("starting", "running", "paused", "waiting", "resuming")  # the run states of a run still going
-FINISHED = ("done", "aborted")
-HELD = ("paused", "waiting")  # the states a run waits in for a person
 
 
 class DeckChange(m.Args):
@@ -58,6 +61,10 @@ class DeckChange(m.Args):
 
 class Aborted(Exception):
     """The operator aborted while a unit was waiting (a wait or a pause step)."""
+
+
+class Interrupted(Exception):
+    """The process holding the run is stopping: the run stays as it is, its log open."""
 
 
 @dataclass(frozen=True)
@@ -92,17 +99,35 @@ class Plan(Protocol):
         """How many units the plan expects (for progress)."""
 
 
-class Engine(Service):
-    name = "run"
-    actuator = False
+class Host(Protocol):
+    """What the engine needs of the service it runs in: its bus session and keys, its clock, its state."""
 
-    def __init__(self, config: BenchConfig, lab: Any, plan: Plan, log_path: str | Path,
-                 wait_on_failure: bool = True) -> None:
-        super().__init__(config, getattr(lab, "clock", None))  # the run's time is its lab's
-        self.lab, self.plan = lab, plan
+    config: BenchConfig
+    keys: Keys
+    clock: Any
+    session: Any
+
+    def publish_state(self) -> None: ...
+
+    def ask_publish(self) -> None: ...
+
+    def stopping(self) -> bool: ...
+
+
+class Engine:
+    """One run: its plan, its log, its state (lab/states.py) and the dead-man lease while it runs."""
+
+    name = "run"
+
+    def __init__(self, host: Host, lab: Any, plan: Plan, log_path: str | Path, wait_on_failure: bool = True,
+                 run_id: str | None = None, preflight: Callable[[], str | None] | None = None) -> None:
+        self.host, self.lab, self.plan = host, lab, plan
+        self.config = host.config
+        self.clock = getattr(lab, "clock", None) or host.clock  # the run's time is its lab's
         self.log = JsonLog(Path(log_path))
         self.wait_on_failure = wait_on_failure
-        self.run_state = "starting"
+        self.preflight = preflight  # a check before the first unit (the tracked deck against the world)
+        self.state = RunState.STARTING
         self.index = 0  # 1-based position of the unit in hand
         self.kind: str | None = None
         self.message = ""
@@ -112,11 +137,12 @@ class Engine(Service):
         self._go = threading.Event()
         self._pause_req = threading.Event()
         self._abort_req = threading.Event()
-        self._pause_why = ""  # who asked for the pause, when a device's fault did
+        self._wake = threading.Event()  # ends a bench sleep: an abort, or the process stopping
+        self._pause_why = ""  # who asked for the pause, when a device's fault or a silent client did
         self._held = threading.Lock()  # a deck change and a resume: one, then the other
         self._t0 = time.monotonic()
         # Names this run's records everywhere (the twin's log files); a resumed run keeps its first id.
-        self.run_id = f"{file_part(plan.name, 40)}-{file_stamp()}"
+        self.run_id = run_id or f"{file_part(plan.name, 40)}-{file_stamp()}"
         plan.bind(self)
 
     # ----------------------------------------------------------------- documents
@@ -140,131 +166,160 @@ class Engine(Service):
     def say(self, text: str) -> None:
         self.emit_doc({"kind": "say", "text": text})
 
-    # ----------------------------------------------------------------- bus side
+    # ----------------------------------------------------------------- state
+    @property
+    def live(self) -> bool:
+        return self.state in LIVE
+
     def state_data(self) -> dict[str, Any]:
         n = max(1, self.plan.size())  # an adaptive plan's size is an estimate: progress stops at 1
-        done = min(n, self.index - 1 if self.run_state != "done" else n)
-        return {"plan": self.plan.name, "state": self.run_state, "step": self.index, "steps": self.plan.size(),
-                "kind": self.kind, "progress": round(done / n, 4),
-                "paused": self.run_state == "paused", "waiting_for_operator": self.run_state == "waiting",
+        done = min(n, self.index - 1 if self.state != RunState.DONE else n)
+        return {"plan": self.plan.name, "state": str(self.state), "step": self.index, "steps": self.plan.size(),
+                "kind": self.kind, "progress": round(max(0, done) / n, 4),
+                "paused": self.state == RunState.PAUSED, "waiting_for_operator": self.state == RunState.WAITING,
                 "pause_requested": self._pause_req.is_set(), "abort_requested": self._abort_req.is_set(),
                 "message": self.message, "error": self.error, "log": str(self.log.path),
                 "run_id": self.run_id, "subscriber_errors": self.subscriber_errors}
 
-    def halt(self) -> None:
-        """The devices stop themselves; the unit in hand fails and the run waits for an operator."""
+    def _set(self, state: RunState, message: str = "", error: str | None = None) -> None:
+        self.state = check(self.state, state)  # IllegalTransition (named, logged) leaves the state as it was
+        self.message, self.error = message, error
+        self.host.publish_state()
 
-    @command("pause", NoArgs, motion=False)
-    def pause(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
-        """Pause at the next unit boundary."""
-        if self.run_state in FINISHED:
-            raise Refused(f"the run is {self.run_state}", code="finished")
+    # ----------------------------------------------------------------- what an operator asks (the service's verbs)
+    def request_pause(self, why: str = "") -> None:
+        """Pause at the next unit boundary (`why`: who asked, when it was not an operator)."""
+        if self.state in FINISHED:
+            raise Refused(f"the run is {self.state}", code="finished")
+        if why and not self._pause_req.is_set():
+            self._pause_why = why
+            self.say(f"  pausing at the next step: {why}")
         self._pause_req.set()
-        ctx.emit("operator", action="pause")
-        return self.state_data()
+        self.host.ask_publish()
 
-    @command("resume", NoArgs, motion=False)
-    def resume(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+    def request_resume(self) -> dict[str, Any]:
         """Continue a paused run, or one waiting for the operator."""
-        if self.run_state not in HELD and not self._pause_req.is_set():
-            raise Refused(f"nothing to resume: the run is {self.run_state}", code="not_paused")
+        if self.state not in HELD and not self._pause_req.is_set():
+            raise Refused(f"nothing to resume: the run is {self.state}", code="not_paused")
         latched = self.lab.latched()
         if latched:
             raise Refused(f"{', '.join(latched)} still latched by the e-stop: reset first (rainbot-svc reset all), "
                           "then resume", code="latched")
-        ctx.emit("operator", action="resume")
         return self._release(self._pause_req.clear)
 
-    @command("abort", NoArgs, motion=False)
-    def abort(self, args: NoArgs, ctx: Context) -> dict[str, Any]:
+    def request_abort(self) -> dict[str, Any]:
         """Stop at the next unit boundary (at once, if paused or waiting); the log stays resumable."""
-        if self.run_state in FINISHED:
-            raise Refused(f"the run is {self.run_state}", code="finished")
-        ctx.emit("operator", action="abort")
-        return self._release(self._abort_req.set)
+        if self.state in FINISHED:
+            raise Refused(f"the run is {self.state}", code="finished")
 
-    @command("deck", DeckChange, motion=False)
-    def deck(self, args: DeckChange, ctx: Context) -> dict[str, Any]:
+        def abort() -> None:
+            self._abort_req.set()
+            self._wake.set()
+
+        return self._release(abort)
+
+    def interrupt(self) -> None:
+        """The process is stopping: whatever the run waits on ends (it raises Interrupted, its log left open)."""
+        self._wake.set()
+        self._go.set()
+
+    def change_deck(self, args: DeckChange) -> dict[str, Any]:
         """The run owns the deck it tracks: a change made while it is paused or waiting is applied to that deck
         (saved, and on the bus) and written to the run log with the deck as it now is, so a resumed run keeps it."""
         with self._held:
-            if self.run_state not in HELD:
-                raise Refused(f"the run is {self.run_state}: pause it first (rainbot-svc run-ctl pause), change the "
+            if self.state not in HELD:
+                raise Refused(f"the run is {self.state}: pause it first (rainbot-svc run-ctl pause), change the "
                               "deck, then resume", code="not_paused")
             deck = self.lab.deck
             freed = deck.refill_tips(args.rack)
             self.record({"kind": "deck", "action": args.action, "rack": args.rack, "freed": freed,
                          "deck": deck.snapshot()})
-        ctx.emit("deck", action=args.action, rack=args.rack, freed=freed)
         return {"freed": freed, "tips_left": deck.tips_left()}
 
     def _release(self, before_go: Callable[[], None]) -> dict[str, Any]:
         """Wake a waiting run; answer with the state it moved to (the run loop looks every 0.2 s)."""
-        held = self.run_state
+        held = self.state
         with self._held:
             before_go()
             self._go.set()
         deadline = time.monotonic() + 2.0
-        while self.run_state == held and held in HELD and time.monotonic() < deadline:
+        while self.state == held and held in HELD and time.monotonic() < deadline:
             time.sleep(0.02)
         return self.state_data()
 
-    def _set(self, state: str, message: str = "", error: str | None = None) -> None:
-        self.run_state, self.message, self.error = state, message, error
-        self.publish_state()
-
     # ----------------------------------------------------------------- what plans call
-    def wait_for_operator(self, state: str, message: str, error: str | None = None) -> bool:
-        """Block until resume (True) or abort (False)."""
+    def wait_for_operator(self, state: RunState, message: str, error: str | None = None) -> bool:
+        """Block until resume (True) or abort (False); Interrupted when the process stops meanwhile."""
         self._go.clear()
         self._set(state, message, error)
-        self.emit_doc({"kind": "operator", "state": state, "message": message, "error": error})
-        while not self._go.wait(0.2):
-            if self._stop.is_set():  # the process is stopping (SIGTERM): the log stays resumable
-                return False
+        self.emit_doc({"kind": "operator", "state": str(state), "message": message, "error": error})
+        while not self._go.wait(0.2) or self.host.stopping():
+            if self.host.stopping():  # the process is stopping (SIGTERM): the log stays open, resumable
+                raise Interrupted
         if self._abort_req.is_set():
             return False
-        self._set("resuming", f"resumed: {message}")
+        self._set(RunState.RESUMING, f"resumed: {message}")
         return True
 
     def pause_here(self, message: str) -> None:
         """A plan's own pause (a protocol's pause step): wait for the operator, or raise Aborted."""
-        if not self.wait_for_operator("waiting", message):
+        if not self.wait_for_operator(RunState.WAITING, message):
             raise Aborted
 
-    def request_abort(self) -> None:
-        """Stop at the next unit boundary (a coordinator's say: a fleet campaign giving up a cell)."""
-        self._abort_req.set()
-        self._go.set()
+    def pause_requested(self) -> bool:
+        return self._pause_req.is_set()
+
+    def hold_at_boundary(self, where: str) -> bool:
+        """For a plan that waits between units (a live run's next operation): a pause asked for takes effect
+        here, as it would before a unit; False when the operator aborted."""
+        if not self._pause_req.is_set():
+            return True
+        ok = self.wait_for_operator(RunState.PAUSED, f"paused {where}" + (f" ({self._pause_why})" if self._pause_why
+                                                                         else ""))
+        self._pause_why = ""
+        return ok
+
+    def note(self, message: str) -> None:
+        """What the run is doing now, in its state (no change of state)."""
+        if message != self.message:
+            self.message = message
+            self.host.ask_publish()
 
     def abort_requested(self) -> bool:
-        """For a plan that waits between units (an approval): has the operator aborted?"""
-        return self._abort_req.is_set() or self._stop.is_set()
+        """For a plan that waits between units (a live script's next operation): has the operator aborted?"""
+        if self.host.stopping():
+            raise Interrupted
+        return self._abort_req.is_set()
 
     def bench_sleep(self, seconds: float) -> None:
         """Wait `seconds` of bench time; an abort ends it (Aborted). (Service.sleep is another thing: wall
         seconds that an e-stop ends with EStopped.)"""
-        if not self.clock.sleep(seconds, self._abort_req):
+        if not self.clock.sleep(seconds, self._wake):
+            if self.host.stopping():
+                raise Interrupted
             raise Aborted
 
     def records(self) -> list[Document]:
         return self.log.read()
 
     # ----------------------------------------------------------------- the run
-    def execute(self, resume: bool) -> str:
-        """Run the plan to its end; returns the final state (done or aborted). While it runs, the engine holds
-        the dead-man lease: if this process dies or loses the router, every actuator halts and latches."""
-        assert self.session is not None, "start() the engine first"
+    def execute(self, resume: bool, hold: str | None = None) -> str:
+        """Run the plan to its end; returns the final state (done, aborted or failed), or raises Interrupted.
+        `hold`: a run restored after its service's restart waits for the operator first, saying this. While it
+        runs, the engine holds the dead-man lease: if this process dies or loses the router, every actuator
+        halts and latches."""
+        session = self.host.session
+        assert session is not None, "the run service is not on the bus"
         if resume:
             start = next((r for r in self.log.read() if r.get("kind") == "start"), None)
             if start is None:
                 raise BadInput(f"{self.log.path}: not a run log (no start record)", field="resume")
             self.plan.check_log(start)
             self.run_id = str(start.get("run_id") or self.log.path.stem)
-        lease = LeaseHolder(self.session, self.keys, self.name, self.run_id, self.config.zenoh.deadman_s)
-        faults = self.session.declare_subscriber(self.keys.all_events, self._on_event)
+        lease = LeaseHolder(session, self.host.keys, self.name, self.run_id, self.config.zenoh.deadman_s)
+        faults = session.declare_subscriber(self.host.keys.all_events, self._on_event)
         try:
-            return self._execute(resume)
+            return self._execute(resume, hold)
         finally:
             faults.undeclare()
             lease.release()
@@ -280,12 +335,9 @@ class Engine(Service):
             return
         who, ev = got
         if ev.kind == "fault" and ev.data.get("stops_run") is True and not self._pause_req.is_set():
-            self._pause_why = f"{who.service}: {ev.data.get('message', 'a fault')}"
-            self._pause_req.set()
-            self.emit_doc({"kind": "say", "text": f"  pausing at the next step: {self._pause_why}"})
-            self.ask_publish()
+            self.request_pause(f"{who.service}: {ev.data.get('message', 'a fault')}")
 
-    def _execute(self, resume: bool) -> str:
+    def _execute(self, resume: bool, hold: str | None) -> str:
         if not resume:
             self.record({"kind": "start", "plan": self.plan.name, "run_id": self.run_id, **self.plan.header()})
         records = self.log.read()
@@ -295,39 +347,82 @@ class Engine(Service):
         if resume:
             self.say(f"resuming {self.plan.name!r}: {len(done)} of {self.plan.size()} done"
                      + (f", {', '.join(sorted(open_units))} interrupted" if open_units else ""))
-        if resume:  # nothing latched, homed, and whatever the stop left on the cone goes to the waste first
-            self._recover(min(open_units, default="start"))
-            self.plan.recovered(self.log.read())
-        else:
-            self.lab.gantry.home()
-            self._clear_cone("start", only_if_held=True)  # what a crashed earlier run left on the cone
+        try:
+            if hold is not None and not self.wait_for_operator(RunState.WAITING, hold):
+                return self._finish(RunState.ABORTED)
+            if not self._until_ready(min(open_units, default="start") if resume else "start", fresh=not resume):
+                return self._finish(RunState.ABORTED)
+            if resume:
+                self.plan.recovered(self.log.read())
+            if not self._preflight():
+                return self._finish(RunState.ABORTED)
+        except RainbotError as exc:  # unattended, and it could not start
+            return self._finish(RunState.FAILED, str(exc))
+        self._set(RunState.RUNNING, "under way")
         units = self.plan.units()
         index = 0
         while True:
-            try:  # an adaptive plan decides its next unit here, and may wait (an operator's approval)
+            try:  # an adaptive plan decides its next unit here, and may wait (a script's next operation)
                 unit = next(units)
             except StopIteration:
-                return self._finish("done")
+                return self._finish(RunState.DONE)
             except Aborted:
-                return self._finish("aborted")
+                return self._finish(RunState.ABORTED)
+            except RainbotError as exc:  # a plan that could not go on (a live run's recovery failed)
+                return self._finish(RunState.FAILED, str(exc))
             index += 1
             self.index, self.kind = index, unit.kind
             if unit.key in done:
                 continue
             if self._abort_req.is_set():
-                return self._finish("aborted")
+                return self._finish(RunState.ABORTED)
             if self._pause_req.is_set() and not self.wait_for_operator(
-                    "paused", f"paused before {unit.key}" + (f" ({self._pause_why})" if self._pause_why else "")):
-                return self._finish("aborted")
+                    RunState.PAUSED, f"paused before {unit.key}" + (f" ({self._pause_why})" if self._pause_why
+                                                                    else "")):
+                return self._finish(RunState.ABORTED)
             self._pause_why = ""
-            if not self._run_unit(unit):
-                return self._finish("aborted")
+            try:
+                if not self._run_unit(unit):
+                    return self._finish(RunState.ABORTED)
+            except RainbotError as exc:  # unattended: the run ends here, its log resumable
+                return self._finish(RunState.FAILED, str(exc))
             self.record({"kind": "done", "unit": unit.key})
+
+    def _preflight(self) -> bool:
+        """The plan's check before the first unit (the tracked deck against what the bench can see): while it
+        finds a problem, the run waits for the operator; False when aborted."""
+        while self.preflight is not None and (problem := self.preflight()) is not None:
+            if not self.wait_on_failure:
+                raise RainbotError(problem, code="preflight")
+            if not self.wait_for_operator(RunState.WAITING, "before the first step", problem):
+                return False
+        return True
+
+    def _until_ready(self, key: str, fresh: bool) -> bool:
+        """Ready for the first unit: a fresh run homes and clears what an earlier one left on the cone; a resumed
+        one recovers (nothing latched, homed, the cone cleared and booked). While that fails the run waits for
+        the operator (unattended: raises); False when aborted."""
+        while True:
+            try:
+                if fresh:
+                    self.lab.gantry.home()
+                    self._clear_cone(key, only_if_held=True)  # what a crashed earlier run left on the cone
+                else:
+                    self.recover(key)
+                return True
+            except RainbotError as exc:
+                if self.host.stopping():
+                    raise Interrupted from exc
+                if not self.wait_on_failure:
+                    raise
+                if not self.wait_for_operator(RunState.WAITING, f"could not get ready for {key}", str(exc)):
+                    return False
+                fresh = False
 
     def _run_unit(self, unit: Unit) -> bool:
         """Run one unit until it completes (True) or the operator aborts (False)."""
         while True:
-            self._set("running", f"{unit.key}: {unit.kind}")
+            self._set(RunState.RUNNING, f"{unit.key}: {unit.kind}")
             self.emit_doc({"kind": "unit", "unit": unit.key, "unit_kind": unit.kind, "index": self.index,
                            "of": self.plan.size(), "elapsed_s": time.monotonic() - self._t0})
             try:
@@ -336,21 +431,25 @@ class Engine(Service):
             except Aborted:
                 return False
             except RainbotError as exc:
-                why = "e-stop" if isinstance(exc, EStopped) else "device error"
+                if self.host.stopping():  # the devices went away because everything is stopping
+                    raise Interrupted from exc
+                why = "e-stop" if isinstance(exc, EStopped) else "device error" if exc.kind != "refused" else \
+                    "a check"
                 self.record({"kind": "failed", "unit": unit.key, "error": str(exc)})
                 if not self.wait_on_failure:
                     raise
                 while True:
-                    if not self.wait_for_operator("waiting", f"{unit.key} ({unit.kind}) stopped by {why}", str(exc)):
+                    if not self.wait_for_operator(RunState.WAITING, f"{unit.key} ({unit.kind}) stopped by {why}",
+                                                  str(exc)):
                         return False
                     try:
-                        self._recover(unit.key)
+                        self.recover(unit.key)
                         break
                     except RainbotError as exc2:
                         exc = exc2
                 self.plan.recovered(self.log.read())  # what the unit already did is not redone
 
-    def _recover(self, key: str) -> None:
+    def recover(self, key: str) -> None:
         """Before continuing after a stop: nothing e-stopped, gantry homed, no tip on the cone."""
         stopped = self.lab.latched()
         if stopped:
@@ -370,27 +469,14 @@ class Engine(Service):
         self.record({"kind": "recovered", "unit": key, "discarded_ul": cleared.ul if cleared else 0.0,
                      "source": cleared.source if cleared else ""})
 
-    def _finish(self, state: str) -> str:
+    def _finish(self, state: RunState, error: str | None = None) -> str:
         elapsed = time.monotonic() - self._t0
-        self.record({"kind": "finished", "state": state})
-        self._set(state, f"{state} after {elapsed:.0f} s")
+        self.record({"kind": "finished", "state": str(state), **({"error": error} if error else {})})
+        self._set(state, f"{state} after {elapsed:.0f} s", error)
         done = sum(1 for r in self.log.read() if r.get("kind") == "done")
-        self.emit_doc({"kind": "summary", "state": state, "done": done, "of": self.plan.size(),
-                       "elapsed_s": elapsed, "log": str(self.log.path), "plan": self.plan.name})
-        return state
-
-
-def run_plan(config: BenchConfig, lab: Any, plan: Plan, log_path: str | Path, resume: bool,
-             subscribers: tuple[Subscriber, ...] = (), wait_on_failure: bool = True) -> str:
-    """The engine on the bus for one plan: started, run, stopped."""
-    engine = Engine(config, lab, plan, log_path, wait_on_failure=wait_on_failure)
-    for fn in subscribers:
-        engine.subscribe(fn)
-    try:
-        engine.start()
-        return engine.execute(resume)
-    finally:
-        engine.stop()
+        self.emit_doc({"kind": "summary", "state": str(state), "done": done, "of": self.plan.size(),
+                       "elapsed_s": elapsed, "log": str(self.log.path), "plan": self.plan.name, "error": error})
+        return str(state)
 
 
 def operator_text(doc: Document, cell: str | None = None) -> str:

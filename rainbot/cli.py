@@ -17,7 +17,7 @@ import sys
 from .shared.errors import RainbotError
 
 TOOLS = ["rainbot.tools", "rainbot.guardian", "rainbot.up", "rainbot.demo", "rainbot.secure", "rainbot.doctor.cli",
-         "rainbot.lab.plans.protocol.cli", "rainbot.lab.plans.campaign.cli"]  # the plans' commands
+         "rainbot.lab.plans.campaign.cli"]  # the campaign's commands (a protocol's: the run service's cli.py)
 
 
 def command_modules() -> list[str]:
@@ -87,7 +87,7 @@ def add_service(sub: argparse._SubParsersAction, name: str) -> None:
 
         return resolve(info.target)(load_config(args.config)).run()
 
-    p = sub.add_parser(name, help=info.help)
+    p = sub.add_parser(info.process, help=info.help)
     add_config(p)
     p.set_defaults(func=run)
 

@@ -50,7 +50,8 @@ def access_control(cell: str, mtls: bool = False) -> dict[str, Any]:
     see = [_rule("see-in", "ingress", ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"],
                  ["rainbot/**"]),
            _rule("see-out", "egress", ["put", "delete", "reply", "liveliness_token"], ["rainbot/**"]),
-           _rule("read-and-stop", "ingress", ["query"], ["rainbot/*/*/state", "rainbot/*/estop/**"])]
+           _rule("read-and-stop", "ingress", ["query"], ["rainbot/*/*/state", "rainbot/*/estop/**",
+                                                           "rainbot/*/run/deck"])]
     rules = [*see, {"id": "everything", "permission": "allow", "messages": EVERY_MESSAGE, "key_exprs": ["rainbot/**"]},
              # A device hears the leases of whoever drives a run (its dead-man, shared/deadman.py); only an
              # operator (a run's process) may put one.
@@ -61,6 +62,9 @@ def access_control(cell: str, mtls: bool = False) -> dict[str, Any]:
             keys = [f"{root}/{k}" for k in svc.watches]
             rules += [_rule(f"watch-{svc.name}-in", "ingress", ["declare_subscriber"], keys),
                       _rule(f"watch-{svc.name}-out", "egress", ["put"], keys)]
+    for svc in services():  # who holds a run's lease besides an operator (the run service: its engine's)
+        if svc.holds_lease:
+            rules.append(_rule(f"lease-{svc.name}-in", "ingress", ["put"], [f"{root}/lease/{svc.name}"]))
     for role, verbs in commands().items():
         if verbs:
             rules.append(_rule(f"commands-{role}", "ingress", ["query"],
@@ -78,7 +82,8 @@ def access_control(cell: str, mtls: bool = False) -> dict[str, Any]:
         name = svc.name
         if not svc.device:
             policies.append({"rules": [*seeing, *([f"commands-{name}"] if svc.sends else []), f"own-{name}-in",
-                                       f"own-{name}-out"], "subjects": [name]})
+                                       f"own-{name}-out", *([f"lease-{name}-in"] if svc.holds_lease else [])],
+                             "subjects": [name]})
             continue
         extra = [f"watch-{name}-in", f"watch-{name}-out"] if svc.watches else []
         policies.append({"rules": [f"own-{name}-in", f"own-{name}-out", "leases-in", "leases-out", *extra],

@@ -8,7 +8,6 @@ import threading
 import time
 from pathlib import Path
 
-from .services.gantry.config import bench_deck
 from .shared.config import load_config
 
 
@@ -45,13 +44,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("services", nargs="+", metavar="SERVICE",
                    help="gantry, pipette, sensor, bench, run, ceid (any live service), or all: every latched one")
     p.set_defaults(func=cmd_reset)
-
-    p = sub.add_parser("deck", help="the deck as it is now (tips left, volumes); refill-tips or reset it")
-    add_config(p)
-    p.add_argument("action", nargs="?", choices=["show", "refill-tips", "reset"], default="show",
-                   help="refill-tips after loading fresh racks; reset after refilling everything as the deck file says")
-    p.add_argument("--rack", help="with refill-tips: only this rack")
-    p.set_defaults(func=cmd_deck)
 
 
 def _add_cells(p: argparse.ArgumentParser) -> None:
@@ -232,49 +224,3 @@ def cmd_reset(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _live_run(config: str | None):  # -> Lab | None
-    """A bus session when a run (a protocol or a campaign) is live on this bench; None when none is (or no
-    router runs: then no run can be live)."""
-    from .lab import Lab
-    from .shared.errors import NotAlive
-
-    try:
-        lab = Lab.connect(config)
-    except NotAlive:
-        return None
-    if "run" in lab.alive():
-        return lab
-    lab.close()
-    return None
-
-
-def cmd_deck(args: argparse.Namespace) -> int:
-    """The deck as it is now; a change goes to the live run when there is one (it owns the deck it tracks: a
-    change written beside it would be overwritten by its next save), else to the deck-state file."""
-    from .shared.config import load_config
-    from .shared.deck import DeckState
-    from .shared.errors import Refused
-
-    cfg = load_config(args.config)
-    if args.action != "show" and (lab := _live_run(args.config)) is not None:
-        with lab:
-            if args.action == "reset":
-                raise Refused("a run is live and owns the deck: reset only with no run going (abort it first: "
-                              "rainbot-svc run-ctl abort)", code="run_live")
-            done = lab.call("run", "deck", action="refill-tips", rack=args.rack)
-        print(f"the live run's deck: {done['freed']} tips fresh again, {done['tips_left']} left (in its run log)")
-        return 0
-    if args.action == "reset":
-        DeckState(cfg.path(cfg.deck_state)).clear()
-    deck = bench_deck(cfg)
-    racks = [r.name for r in deck.of_kind("tiprack")]
-    if args.action == "refill-tips":
-        deck.refill_tips(args.rack)
-    for r in racks:
-        wells = deck.wells[r]
-        left = sum(1 for w in wells.values() if w.ref not in deck.used_tips)
-        print(f"{r}: {left} of {len(wells)} tips left")
-    for w in deck.all_wells():
-        if w.contents:
-            print(f"{w.ref}: " + ", ".join(f"{k} {v:.0f} uL" for k, v in w.contents.items()))
-    return 0

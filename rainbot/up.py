@@ -187,21 +187,26 @@ class Supervisor:
 
     # ----------------------------------------------------------------- shutdown
     def stop_all(self, grace: float = 8.0) -> None:
+        """Every child stopped by PID: the services first (each drives its hardware safe, a pulse cut short is
+        booked), then the simulated hardware they drove (it outlives them, as a real bench does), then the router
+        they all talk through."""
         self._stopping.set()
         with self._lock:
             children = list(reversed(self.children))
-        for child in children:
-            if child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + grace
-        for child in children:
-            try:
-                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                child.proc.kill()
-                child.proc.wait(timeout=5)
-            if child.log:
-                child.log.close()
+        for tier in (0, 1, 2):
+            group = [c for c in children if {"bench": 1, "router": 2}.get(c.name, 0) == tier]
+            for child in group:
+                if child.proc.poll() is None:
+                    child.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace
+            for child in group:
+                try:
+                    child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    child.proc.kill()
+                    child.proc.wait(timeout=5)
+                if child.log:
+                    child.log.close()
         self.children.clear()
 
     def dead(self) -> list[Child]:
@@ -219,9 +224,12 @@ def bring_up(cfg: BenchConfig, config_path: Path, sup: Supervisor, *, sim: bool,
 
         ports = sim_ports(cfg)
         sup.start("bench", ["bench"], ready=lambda: all(Path(p).exists() for p in ports), timeout=30)
+    from .shared.registry import service_info
+
     with Lab.connect(cfg) as lab:
         for name in cfg.services:
-            sup.start(name, [name], ready=lambda n=name: n in lab.alive(), timeout=30)
+            info = service_info(name)
+            sup.start(name, [info.process if info else name], ready=lambda n=name: n in lab.alive(), timeout=30)
 
 
 def start_twin(sup: Supervisor, lab: Lab, out_dir: Path, web_port: int = 0, grpc_port: int = 0,
@@ -282,11 +290,14 @@ def stop_on_signals(done: threading.Event) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from .cli import add_config, sim_speed
+    from .cli import sim_speed
 
     p = sub.add_parser("up", help="start a whole bench (router + services) as supervised child processes; "
                        "Ctrl-C stops all")
-    add_config(p)
+    # Not add_config's: `up --sim` writes a simulated bench's own config, so an exported RAINBOT_CONFIG must not
+    # silently start another bench instead (it is used without --sim, and said to be ignored with it).
+    p.add_argument("--config", "-c", default=None,
+                   help="bench config TOML (default: $RAINBOT_CONFIG; with --sim, a config of its own)")
     p.add_argument("--sim", action="store_true", help="also start the simulated bench (no hardware needed)")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
     p.add_argument("--no-twin", action="store_true", help="with --sim: do not start the live twin")
@@ -311,6 +322,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    env = os.environ.get("RAINBOT_CONFIG")
+    if args.config is None and env:
+        if args.sim:
+            print(f"up --sim: ignoring RAINBOT_CONFIG={env} (a simulated bench writes its own config, "
+                  f"{Path(args.run_dir or Path(tempfile.gettempdir()) / 'rainbot-sim') / 'bench.toml'}, from --port, "
+                  "--run-dir, --deck, --speed, --cells and --camera; give --config to run that bench instead)",
+                  file=sys.stderr, flush=True)
+        else:
+            args.config = env
+    if args.config:
+        given = [f"--{k.replace('_', '-')}" for k in ("port", "run_dir", "camera")
+                 if getattr(args, k) not in (None, False, 7447)]
+        if given:
+            raise BadInput(f"{given[0]}: with --sim and no --config only (a bench config names its own)",
+                           field=given[0].lstrip("-").replace("-", "_"))
     if args.cells < 1 or args.cells > 16:
         raise BadInput(f"--cells: {args.cells} is not 1-16", field="cells")
     if args.cells > 1 and (args.config or not args.sim):
@@ -334,6 +360,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             from .services.gantry.config import bench_deck
 
             bench_deck(cfgs[0], state=False)
+        _refuse_taken(cfgs[0], router=not args.no_router)  # before anything is written or started
+        held = _hold_run_dir(run_dir)  # noqa: F841 (held open for as long as this bench is up)
         paths = []
         for cfg in cfgs:
             if args.camera:
@@ -345,6 +373,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if len(cfgs) > 1:
         return _up_fleet(cfgs, paths, args)
     cfg, config_path = cfgs[0], paths[0]
+    if not args.sim:
+        _refuse_taken(cfg, router=not args.no_router)
     sup = Supervisor(config_path, on_event=lambda ev: print(f"up: {ev.name} {ev.kind} {ev.detail}",
                                                              file=sys.stderr, flush=True))
     done = threading.Event()
@@ -373,6 +403,42 @@ def cmd_up(args: argparse.Namespace) -> int:
         with signals_held():
             sup.stop_all()
     return 0
+
+
+def _refuse_taken(cfg: BenchConfig, router: bool) -> None:
+    """`up` starts its own router, or none: a router port someone already has is an error (exit 2), never a reason
+    to join whatever listens there (the services would be another bench's, under its keys)."""
+    from .shared.errors import Refused
+    from .shared.ports import port_taken
+
+    if not router:
+        return
+    for ep in cfg.router.listen:
+        if port_taken(ep):
+            raise Refused(f"the router's port {ep} is taken (another bench's router? rainbot-svc status shows it): "
+                          "nothing was started. Stop that bench, give this one another port (--port N), or join "
+                          "that router on purpose (--no-router)", code="port_taken")
+
+
+def _hold_run_dir(run_dir: Path) -> IO:
+    """A simulated bench's folder is one bench's: a second `up --sim` on it is refused, naming the first."""
+    import fcntl
+
+    from .shared.errors import Refused
+
+    lock = open(run_dir / "up.lock", "a+")  # noqa: SIM115 (held open while the bench is up)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.seek(0)
+        pid = lock.read().strip() or "?"
+        lock.close()
+        raise Refused(f"{run_dir} is another simulated bench's (its up has pid {pid}): stop it, or give this one "
+                      "its own folder (--run-dir)", code="run_dir_taken") from None
+    lock.truncate(0)
+    lock.write(str(os.getpid()))
+    lock.flush()
+    return lock
 
 
 def _up_fleet(cfgs: list[BenchConfig], paths: list[Path], args: argparse.Namespace) -> int:

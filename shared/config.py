@@ -118,7 +118,7 @@ class BenchConfig(Model):
     deck: str = "deck.toml"
     deck_state: str = "deck-state.json"  # used tips and contents, shared by every process (beside this file)
     state_dir: str = "state"  # the actuators' e-stop latches (survive crashes), beside this file
-    services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor"])
+    services: list[str] = Field(default_factory=lambda: ["gantry", "pipette", "sensor", "run"])
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
     clock: ClockConfig = ClockConfig()

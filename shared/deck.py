@@ -321,7 +321,8 @@ class Deck:
         self.wells: dict[str, dict[str, Well]] = {}
         self.used_tips: set[str] = set()
         self.state: DeckState | None = None  # where used tips and contents persist between processes
-        self.watchers: list[Callable[[Deck], None]] = []  # told after each saved change (the lab publishes it)
+        self.watchers: list[Callable[[Deck], None]] = []  # told after each saved change (the owner publishes it)
+        self.frozen: str | None = None  # a view of a deck another process owns: why it may not be changed here
         self._build()
 
     # ----------------------------------------------------------------- construction and validation
@@ -406,6 +407,7 @@ class Deck:
             twin = copy.deepcopy(self)
         finally:
             self.state, self.watchers = saved, watchers
+        twin.frozen = None  # a copy to simulate on is this process's own
         for w in twin.all_wells():
             w.on_change = None
         return twin
@@ -419,8 +421,20 @@ class Deck:
         for w in self.all_wells():
             w.on_change = self.save
 
+    def freeze(self, why: str) -> None:
+        """This deck is a view of one another process owns (the run service): any change here is refused, saying
+        `why`, never made silently beside the owner's."""
+        self.frozen = why
+        for w in self.all_wells():
+            w.on_change = self.save
+
+    def _writable(self) -> None:
+        if self.frozen is not None:
+            raise Refused(self.frozen, code="not_owner")
+
     def save(self) -> None:
         """Persist the tips and contents now (done after every change when the deck has a state file)."""
+        self._writable()
         if self.state is not None:
             self.state.save(self)
             for watch in self.watchers:
@@ -444,7 +458,8 @@ class Deck:
                 w.contents = {k: float(v) for k, v in snap.get("contents", {}).get(w.ref, {}).items()}
         finally:
             self.state = saved
-        self.save()
+        if self.frozen is None:  # a view takes the owner's state; it saves nothing
+            self.save()
 
     # ----------------------------------------------------------------- queries
     def highest_top(self) -> float:
@@ -545,11 +560,13 @@ class Deck:
         raise Refused("out of tips: every tip rack is used up", code="out_of_tips")
 
     def use_tip(self, w: Well) -> None:
+        self._writable()
         self.used_tips.add(w.ref)
         self.save()
 
     def refill_tips(self, rack: str | None = None) -> int:
         """A person put full racks back (`rack`: that one only); how many tips are fresh again."""
+        self._writable()
         racks = [r.name for r in self.of_kind("tiprack")]
         if rack is not None and rack not in racks:
             raise BadInput(f"rack: {rack!r} is not a tip rack on this deck ({', '.join(racks)})", field="rack")
@@ -601,8 +618,10 @@ class DeckState:
         self.path.unlink(missing_ok=True)
 
 
-def load_deck(path: str | Path, limits: Limits | None = None, state: str | Path | None = None) -> Deck:
-    """The deck from its file; with `state`, as it is now (tips used, contents) and kept so."""
+def load_deck(path: str | Path, limits: Limits | None = None, state: str | Path | None = None,
+              owner: bool = False) -> Deck:
+    """The deck from its file; with `state`, as it is now (tips used, contents): kept so in that file when this
+    process is the deck's `owner` (the run service), else a view that refuses every change (read, never written)."""
     spec = validate(DeckSpec, read_toml(path), str(path))
     # A Labware Creator file is read here, once: from then on the deck carries the definition (on the bus too).
     for i, lw in enumerate(spec.labware):
@@ -615,7 +634,14 @@ def load_deck(path: str | Path, limits: Limits | None = None, state: str | Path 
     if state is not None:
         ds = DeckState(state)
         snap = ds.load()
+        if not owner:
+            deck.freeze(NOT_OWNER)
         if snap is not None:
             deck.restore(snap)
-        deck.persist(ds)
+        if owner:
+            deck.persist(ds)
     return deck
+
+
+NOT_OWNER = ("the deck is the run service's (rainbot-svc run-service): change it through its verbs (rainbot-svc "
+             "deck ...), or run the work there (rainbot-svc run, lab.transfer), never beside it")

@@ -44,15 +44,16 @@ def file_stamp() -> str:
     return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
 
 
-def write_json_atomic(path: str | Path, data: Any, indent: int | None = None) -> None:
+def write_json_atomic(path: str | Path, data: Any, indent: int | None = None, sync: bool = True) -> None:
     """JSON, replaced whole (write_text_atomic)."""
-    write_text_atomic(path, json.dumps(data, indent=indent))
+    write_text_atomic(path, json.dumps(data, indent=indent), sync)
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
+def write_text_atomic(path: str | Path, text: str, sync: bool = True) -> None:
     """Write to a temporary file, fsync, rename over `path`: readers see the old file or the new, never half.
     Each write has its own temporary file, so writers racing on one path (an e-stop and a reset in two
-    threads) each replace it whole; the last rename wins."""
+    threads) each replace it whole; the last rename wins. `sync=False`: no fsync (what must survive the
+    process being killed, not the machine losing power: the simulated world)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")
@@ -61,7 +62,8 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                os.fsync(f.fileno())
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

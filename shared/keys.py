@@ -85,8 +85,21 @@ class Keys:
         return f"{self.root}/ceid/target"
 
     def deck(self) -> str:
-        """The tracked deck (tips used, every well's contents), put by the process that owns it on each change."""
-        return f"{self.root}/lab/deck"
+        """The tracked deck (tips used, every well's contents): put by its owner, the run service, after each change,
+        and answered by it to a get."""
+        return f"{self.root}/run/deck"
+
+    def run_doc(self) -> str:
+        """What the run service's engine says as a run goes (each unit, its lines, its records, its end)."""
+        return f"{self.root}/run/doc"
+
+    def run_client(self, client: str) -> str:
+        """A live run's client: its liveliness token (the run pauses when it is gone)."""
+        return f"{self.root}/client/{check_name('client', client)}"
+
+    @property
+    def all_run_clients(self) -> str:
+        return f"{self.root}/client/*"
 
     # Wildcards used by clients.
     @property

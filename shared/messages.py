@@ -85,6 +85,9 @@ class State(Message):
     busy: bool
     fault: str | None = None
     data: dict[str, Any] = Field(default_factory=dict)
+    # Where the service runs (a second one refuses to start under the same key, naming this one's place).
+    host: str | None = None
+    pid: int | None = None
 
 
 class Event(Message):
@@ -159,8 +162,17 @@ class Target(Message):
     candidate: list[int] | None = None
 
 
+class RunDoc(Message):
+    """`<cell>/run/doc`: one document of the run in hand (what its engine says: a unit begun, a line, a record, a
+    question for the operator, the end), for the terminals that follow it."""
+
+    item: str
+    run_id: str
+    doc: dict[str, Any]
+
+
 class DeckSnapshot(Message):
-    """`<cell>/lab/deck`: the tracked deck after a change: tips used, every non-empty well's contents (uL by
+    """`<cell>/run/deck`: the tracked deck after a change: tips used, every non-empty well's contents (uL by
     liquid), and the deck file it tracks (so a twin on another host draws the labware)."""
 
     used: list[str]

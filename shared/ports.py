@@ -25,3 +25,16 @@ def port_open(endpoint: str) -> Callable[[], bool]:
             return False
 
     return check
+
+
+def port_taken(endpoint: str) -> bool:
+    """Whether a listener could not be opened at a proto/host:port endpoint now (someone else has the port)."""
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    host = host.strip("[]")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free for a router
+        try:
+            s.bind((host, int(port)))
+        except OSError:
+            return True
+    return port_open(endpoint)()

@@ -36,6 +36,14 @@ class ServiceInfo:
     device: bool = True
     sends: tuple[tuple[str, str], ...] = ()
     watches: tuple[str, ...] = ()
+    holds_lease: bool = False  # puts the run's dead-man lease (`lease/<name>`) the actuators watch
+    # The rainbot-svc command that runs the service (default: its name; the run service's is `run-service`, as
+    # `rainbot-svc run` is the client that submits a protocol to it).
+    command: str = ""
+
+    @property
+    def process(self) -> str:
+        return self.command or self.name
 
 
 def service_info(name: str) -> ServiceInfo | None:

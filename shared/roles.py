@@ -12,7 +12,8 @@ PEOPLE = ("operator", "viewer")
 # A stop never waits for a privilege: everyone may e-stop (not a command) and pause a run. Operators may
 # send every command; the gate sends, for a logged-in operator, the verbs the console offers one.
 STOP = (("run", "pause"),)
-OPERATOR_VERBS = (("*", "reset"), ("run", "resume"), ("run", "abort"), ("run", "pause"), ("ceid", "approve"),
+OPERATOR_VERBS = (("*", "reset"), ("run", "resume"), ("run", "abort"), ("run", "pause"), ("run", "start"),
+                  ("run", "remove"), ("ceid", "approve"),
                   ("ceid", "reject"), ("ceid", "edit"), ("gantry", "home"), ("gantry", "to_well"),
                   ("doctor", "answer"))
 

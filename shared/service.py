@@ -19,8 +19,10 @@ from __future__ import annotations
 import faulthandler
 import gc
 import logging
+import os
 import queue
 import signal
+import socket
 import sys
 import threading
 import time
@@ -36,12 +38,14 @@ from .bus import open_session
 from .clock import Clock
 from .config import BenchConfig
 from .deadman import Deadman
-from .errors import BadInput, EStopped, RainbotError
+from .errors import BadInput, EStopped, RainbotError, Refused
 from .keys import Keys
 from .latch import LatchFile
 from .sdnotify import Watchdog, notify
 
 SWITCH_INTERVAL_S = 0.0002
+HOST = socket.gethostname()
+TWIN_CHECK_S = 1.0  # how long a starting service asks whether its key is already alive
 
 log = logging.getLogger("rainbot.service")
 
@@ -204,6 +208,8 @@ class Service:
             busy=self.busy,
             fault=self.fault,
             data=self.state_data(),
+            host=HOST,
+            pid=os.getpid(),
         )
 
     def emit(self, kind: str, data: dict[str, Any] | None = None, op: str | None = None) -> None:
@@ -223,9 +229,22 @@ class Service:
         except BaseException:
             if self._opened:  # a device that did not open has nothing started to stop
                 self.stop()
+            elif self.session is not None:
+                self.session.close()
+                self.session = None
             raise
 
     def _start(self) -> None:
+        # On the bus first, and alone under its key: a second gantry must not open the printer's port (or drive
+        # the relays) of a bench another one is running.
+        self.session = open_session(self.config.zenoh)
+        s = self.session
+        try:
+            self._refuse_a_twin()
+        except BaseException:
+            self.session.close()
+            self.session = None
+            raise
         if self.latch_file is not None:  # latched before, or not shut down cleanly: start latched, say why
             latch = self.latch_file.starting()
             if latch.latched:
@@ -235,8 +254,6 @@ class Service:
         self.open()
         self._opened = True
         self.make_safe()
-        self.session = open_session(self.config.zenoh)
-        s = self.session
         self._declared.append(s.declare_queryable(self.keys.commands(self.name), self._on_command))
         self._declared.append(s.declare_subscriber(self.keys.commands(self.name), self._on_command_put))
         self._declared.append(s.declare_queryable(self.keys.estop(self.name), self._on_estop))
@@ -254,6 +271,26 @@ class Service:
         # publishes to the service's subscribers is heard.
         self._declared.append(s.liveliness().declare_token(self.keys.alive(self.name)))
         log.info("%s: up on %s", self.name, self.keys.root)
+
+    def _refuse_a_twin(self) -> None:
+        """Refuse to start when this cell already has a live service of this name (one bench per key), saying
+        where the other one runs."""
+        assert self.session is not None
+        key = self.keys.alive(self.name)
+        if not any(r.ok is not None for r in self.session.liveliness().get(key, timeout=TWIN_CHECK_S)):
+            return
+        where = "somewhere on the bus"
+        for reply in self.session.get(self.keys.state(self.name), timeout=TWIN_CHECK_S):
+            if reply.ok is None:
+                continue
+            try:
+                st = m.decode(reply.ok.payload.to_bytes(), m.State, str(reply.ok.encoding))
+            except RainbotError:
+                continue
+            where = f"on host {st.host or '?'}, pid {st.pid if st.pid is not None else '?'}"
+        raise Refused(f"{self.name} of cell {self.config.cell!r} is already running ({where}): one bench per key. "
+                      f"Stop that one first, or give this one another cell (its bench config's `cell`)",
+                      code="already_running")
 
     def on_bus(self, session: zenoh.Session) -> None:
         """What the service declares on the bus besides its commands (its subscribers, a Lab client): before
@@ -348,6 +385,7 @@ class Service:
         its why."""
         if self.estopped:
             return
+        self.latched_why = why  # in the first state that shows the latch, not only once the file is written
         halt_ms = self._halt_and_latch()
         log.warning("%s: %s", self.name, why)
         self._record_latch(why)

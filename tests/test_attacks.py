@@ -116,7 +116,8 @@ def test_a_forged_state_hides_no_latch_from_status_or_the_console_nor_chooses_th
 def test_a_forged_fault_event_naming_the_camera_pauses_no_run(bench):
     b, net = bench, bench.net
     run, _log = operator_run(b, "forged-run", 200)
-    wait_for(lambda: "run" in b.op.ask("alive")["alive"], 60, "the run live")
+    wait_for(lambda: ((b.op.ask("state", service="run")["state"] or {}).get("data") or {}).get("item"), 60,
+             "the run in hand")
     fault = json.dumps({"service": "camera", "kind": "fault",
                         "data": {"stops_run": True, "message": "forged: the carriage is lost"}})
     deadline = time.monotonic() + 300
@@ -124,9 +125,10 @@ def test_a_forged_fault_event_naming_the_camera_pauses_no_run(bench):
         b.sensor_thief.ask("put", key="rainbot/bench/sensor/event", payload=fault)
         time.sleep(0.3)
     assert run.returncode == 0, net.log("forged-run")[-3000:]  # a paused run would wait for the operator
-    said = net.log("forged-run")
+    said = net.log("forged-run")  # the follower prints what the run says
     assert "pausing at the next step" not in said and "the carriage is lost" not in said, said[-2000:]
-    assert "security: dropped a Event on rainbot/bench/sensor/event that names 'camera'" in said  # and said so
+    # and the run service, where the run is, said why it dropped it
+    assert "security: dropped a Event on rainbot/bench/sensor/event that names 'camera'" in net.log("run")
 
 
 def test_one_cells_gantry_credential_speaks_for_no_other_cell(bench):

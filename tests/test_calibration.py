@@ -137,7 +137,7 @@ def test_on_a_running_bench_the_dispenses_are_weighed_by_its_balance_service(pro
     from .test_pipette_bench import start_bench
 
     path, _ = router
-    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    start_bench(procs, path, lab, services=("gantry", "pipette", "run"))
     out = _calibrate("--bench", "--volumes", "500", "--replicates", "2", "--config", str(path))
     assert out.returncode == 2 and "weighs on the balance service" in out.stderr, out.stdout + out.stderr
     procs.rainbot("balance", "--config", str(path), name="balance")

@@ -22,7 +22,8 @@ pytest.importorskip("cv2", reason="the camera needs the [camera] extra (opencv-p
 
 @contextlib.contextmanager
 def camera_bench(procs, tmp_path, mount: str = "frame", lens: bool = True):
-    """Router, bench (with its webcam on the printer's frame or on its bed), gantry, pipette and camera, x20;
+    """Router, bench (with its webcam on the printer's frame or on its bed), gantry, pipette, camera and the run
+    service, x20;
     `lens`: [camera] lens is the webcam's true one (as if calibrated), else none."""
     from rainbot.lab import Lab
     from rainbot.services.bench.config import SimConfig
@@ -30,8 +31,8 @@ def camera_bench(procs, tmp_path, mount: str = "frame", lens: bool = True):
     from rainbot.services.camera.config import CameraConfig
 
     port = free_port()
-    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera"], camera=True,
-                     speed=20.0)  # the webcam's frames are wall time: x20, as its moves were measured
+    cfg = sim_config(tmp_path / "run", router_port=port, services=["gantry", "pipette", "camera", "run"],
+                     camera=True, speed=20.0)  # the webcam's frames are wall time: x20, as its moves were measured
     SimConfig.of(cfg).camera_mount = CameraConfig.of(cfg).mount = mount
     if not lens:
         CameraConfig.of(cfg).lens = None
@@ -40,7 +41,7 @@ def camera_bench(procs, tmp_path, mount: str = "frame", lens: bool = True):
     procs.rainbot("router", "--config", str(path), name="router")
     wait_for(port_open(f"tcp/127.0.0.1:{port}"), 10, "router")
     with Lab.connect(path) as lab:
-        start_bench(procs, path, lab, services=("gantry", "pipette", "camera"))
+        start_bench(procs, path, lab, services=("gantry", "pipette", "camera", "run"))
         wait_for(lambda: lab.state("camera").data["camera"] == "ok", 20, "frames from the bench's webcam")
         yield path, lab
 

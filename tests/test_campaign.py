@@ -10,10 +10,10 @@ import sys
 
 import pytest
 
-from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, at_sim_speed, dead_man_tripped, wait_for
+from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, at_sim_speed, wait_for
 from .test_pipette_bench import start_bench
 
-ALL = ("gantry", "pipette", "sensor")
+ALL = ("gantry", "pipette", "sensor", "run")
 
 
 def _campaign_file(tmp_path, **kw) -> str:
@@ -92,10 +92,14 @@ def test_killed_campaign_resumes_without_repeating_an_experiment(procs, router, 
     wait_for(lambda: len(observations()) >= 2, 180, "two observations")
     run.send_signal(signal.SIGKILL)
     run.wait(timeout=10)
-    dead_man_tripped(lab, ("gantry", "pipette"))
-    reset = subprocess.run([sys.executable, "-m", "rainbot", "reset", "all", "-c", str(path)], capture_output=True,
-                           text=True, timeout=120, stdin=subprocess.DEVNULL)
-    assert reset.returncode == 0, reset.stdout + reset.stderr
+    # The cell's run is the run service's: its client gone, it finishes the experiment in hand and pauses, and
+    # nothing more moves; the operator ends it (the resumed campaign opens a run of its own).
+    wait_for(lambda: lab.state("run").data["state"] == "paused", 120, "the cell's run paused")
+    assert "went silent" in lab.state("run").data["message"]
+    assert not lab.latched()  # no dead-man: the run service, which holds the lease, is alive
+    ended = subprocess.run([sys.executable, "-m", "rainbot", "run-ctl", "abort", "-c", str(path)],
+                           capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert ended.returncode == 0, ended.stdout + ended.stderr
     before = [tuple(o["candidate"]) for o in observations()]
     res = subprocess.run([sys.executable, "-m", "rainbot", "ceid", "campaign", camp, "-c", str(path), "--out",
                           str(out), "--resume", str(log)], capture_output=True, text=True, timeout=300,

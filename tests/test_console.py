@@ -20,7 +20,7 @@ from .support.browser import chromium
 from .test_campaign import _campaign_file
 from .test_pipette_bench import start_bench
 
-ALL = ("gantry", "pipette", "sensor")
+ALL = ("gantry", "pipette", "sensor", "run")
 PASSWORD = "correct horse battery"
 
 
@@ -131,6 +131,44 @@ def test_estop_from_the_page_latches_every_actuator_and_reset_then_needs_a_home(
                          e["data"]["user"] == "alice" for e in events), 5, "who reset it, on the bus")
     assert any(e["kind"] == "operator" and e["data"]["action"] == "estop" and e["data"]["user"] == "viewer"
                for e in events)
+
+
+@pytest.mark.slow
+def test_the_queue_is_shown_and_an_operator_starts_and_removes_queued_runs_from_the_page(procs, router, lab, browser):
+    """The run service's queue on the page: a viewer sees it and cannot change it; an operator removes a queued
+    run and starts another next."""
+    path = at_sim_speed(router)
+    start_bench(procs, path, lab, services=("gantry", "pipette", "run"))
+    url = start_console(procs, router)
+    lab.call("run", "hold")
+    proto = {"name": "queued", "steps": [{"kind": "transfer", "source": "red", "destination": "plate:A1",
+                                          "volume_ul": 200}]}
+    first, second = (lab.run.submit({**proto, "name": name}, "d", source=f"{name}.toml")["item"]
+                     for name in ("first", "second"))
+    open_page(browser, url)
+
+    def shown() -> list[str]:
+        return browser.execute_script('return [...document.querySelectorAll("#queue li[data-item]")]'
+                                      '.map((li) => li.dataset.item);')
+
+    wait_for(lambda: shown() == [first, second], 15, "the queue shown")
+    assert "no run in hand" in text_of(browser, "run-line")
+    assert not browser.execute_script('return [...document.querySelectorAll("#queue button")]'
+                                      '.some((b) => !b.disabled);')  # a viewer's: shown, not enabled
+    ws_send(browser, {"type": "queue", "verb": "remove", "item": second})
+    wait_for(lambda: "needs an operator login" in message(browser), 5, "a viewer refused")
+    login(browser, url)
+    wait_for(lambda: shown() == [first, second], 15, "the queue shown again")
+    ws_send(browser, {"type": "queue", "verb": "remove", "item": "not-an-item"})
+    wait_for(lambda: "item" in message(browser) and "pattern" in message(browser), 5, "a bad item refused")
+    browser.execute_script(f'document.querySelector(\'#queue li[data-item="{second}"] button[data-queue="remove"]\')'
+                           '.click()')
+    wait_for(lambda: shown() == [first], 15, "the second run removed")
+    assert lab.run.item(second)["state"] == "removed"
+    browser.execute_script(f'document.querySelector(\'#queue li[data-item="{first}"] button[data-queue="start"]\')'
+                           '.click()')
+    wait_for(lambda: lab.run.item(first)["state"] == "done", 90, "the first run started from the page, and done")
+    wait_for(lambda: shown() == [] and "no run in hand" in text_of(browser, "run-line"), 15, "the queue empty")
 
 
 @pytest.mark.slow

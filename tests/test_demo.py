@@ -53,7 +53,7 @@ def test_demo_runs_the_campaign_and_keeps_its_files(idle_demo):
     assert any(f.name.startswith(f"bench-{run_id}-") for f in files), [f.name for f in files]
     bus = list(LogReader(out / "twin" / "buslog"))
     assert sum(1 for x in bus if x.key.endswith("/ceid/observation")) == len(rows)
-    assert any(x.key.endswith("/gantry/gcode") for x in bus) and any(x.key.endswith("/lab/deck") for x in bus)
+    assert any(x.key.endswith("/gantry/gcode") for x in bus) and any(x.key.endswith("/run/deck") for x in bus)
     tips = json.loads((out / "deck-state.json").read_text())["used"]
     assert len(tips) == 4 * (len(rows) + 1)  # the target and each experiment, 4 liquids each: every tip tracked
 

@@ -95,7 +95,7 @@ def test_each_secured_unit_sees_its_own_roles_file_alone_and_it_is_enough(tmp_pa
     for f in sec.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == (0o644 if f.suffix == ".crt" else 0o600), f.name
     units = sorted(UNITS.glob("rainbot-*@.service"))
-    assert len(units) == len(list((UNITS / "secured").iterdir())) == 8  # a drop-in for every unit
+    assert len(units) == len(list((UNITS / "secured").iterdir())) == 9  # a drop-in for every unit
     secrets_of = {}
     for unit in units:
         role = unit.name.split("@")[0].removeprefix("rainbot-")
@@ -167,21 +167,20 @@ def test_services_tell_systemd_they_are_ready_keep_pinging_its_watchdog_and_say_
 
 def test_an_endpoint_started_inside_a_process_tells_systemd_nothing(tmp_path, router, monkeypatch):
     """Readiness, the GIL's switch interval and the collector's freeze are the process's (Service.run), not
-    each endpoint's: a CLI that starts a fleet's engines is not 'ready' when its first engine is."""
-    from rainbot.lab.engine import Engine
+    each endpoint's: a process that starts several endpoints (a test's, a tool's) is not 'ready' when its first is."""
     from rainbot.shared.config import load_config
 
-    from .test_runner import _Bare
+    from .support.actuator import TestActuator
 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(tmp_path / "notify"))
     sock.settimeout(0.5)
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify"))
     before = sys.getswitchinterval()
-    engines = [Engine(load_config(router[0]), None, _Bare(), tmp_path / f"run{i}.jsonl") for i in range(2)]
-    for e in engines:
+    endpoints = [TestActuator(load_config(router[0]), f"act{i}") for i in range(2)]
+    for e in endpoints:
         e.start()
-    for e in engines:
+    for e in endpoints:
         e.stop()
     with pytest.raises(TimeoutError):
         sock.recv(4096)  # neither READY=1 nor STOPPING=1

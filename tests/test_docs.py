@@ -88,7 +88,16 @@ def test_readme_commands_run_as_written(tmp_path):
     assert re.search(r"^gantry +reset: printer restarted", r.stdout, re.M)
     assert "estimated duration" in r.stdout and "min of wall time" in r.stdout
     assert "pause_requested=True" in r.stdout
-    assert (tmp_path / "work" / "campaign-out" / "trajectory.csv").exists()
+    # The campaign after `deck refill-tips`: the simulated racks were refilled too (the run service's verb, played
+    # on the bench), so every trial was really made and measured; a reading that saw no dye would have stopped
+    # the run (lab/senses.py), never scored as a perfect match (it was: best (4, 4, 2, 1) value 0.0000).
+    import csv
+
+    with (tmp_path / "work" / "campaign-out" / "trajectory.csv").open() as fh:
+        trials = list(csv.DictReader(fh))
+    assert len(trials) == 8 and all(float(t["value"]) > 1e-3 for t in trials), trials
+    best = re.search(r"^best \((\d+), (\d+), (\d+), (\d+)\) value ([\d.]+)", r.stdout, re.M)
+    assert best and float(best[5]) == pytest.approx(min(float(t["value"]) for t in trials), abs=1e-4), r.stdout[-2000:]
     assert re.search(r"^twin: open http://127\.0\.0\.1:\d+/$", r.stdout, re.M)  # the twin up --sim started, its page
     assert (tmp_path / "work" / "bus-tables" / "gantry_positions.csv").exists()
     assert "samples rendered to past.rrd" in r.stdout and (tmp_path / "work" / "past.rrd").stat().st_size > 10_000

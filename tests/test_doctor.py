@@ -28,7 +28,7 @@ from .conftest import DRAWN_DECK, REPO, wait_for
 from .support.person import SimPerson, said
 from .test_pipette_bench import start_bench
 
-SERVICES = ("gantry", "pipette", "sensor", "balance")
+SERVICES = ("gantry", "pipette", "sensor", "balance", "run")
 MISWIRED = {"plunger": 2, "plunger_up": 1, "stirrer": 6, "drain": 5}  # leads reversed; two channels swapped
 
 

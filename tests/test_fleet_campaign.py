@@ -65,7 +65,7 @@ def test_an_estopped_cell_gets_no_more_work_and_its_trial_is_run_by_another(proc
     records = _records(log)
     lost = [r for r in records if r["kind"] == "cell_lost"]
     assert [r["cell"] for r in lost] == ["ghost", "bench3"], lost
-    assert lost[0]["why"] == "not running: gantry, pipette, sensor" and lost[0]["requeued"] is None
+    assert lost[0]["why"] == "not running: gantry, pipette, run, sensor" and lost[0]["requeued"] is None
     assert not [r for r in records if r.get("cell") == "ghost" and r["kind"] != "cell_lost"]  # no part at all
     lost = lost[1:]
     # why: the e-stop event, or the unit the e-stop failed ("[estopped] gantry/...") when that came first
@@ -92,13 +92,15 @@ def test_a_crashed_fleet_campaign_resumes_with_no_trial_lost_or_repeated(procs, 
     wait_for(lambda: len(_observed(log)) >= 2 and any(
         r["kind"] == "dispatch" and r["trial"] not in _observed(log) for r in _records(log)), 240,
         "two trials observed, one in hand")
-    camp.send_signal(signal.SIGKILL)  # a crash: no goodbye, the dead-man latches both cells
+    camp.send_signal(signal.SIGKILL)  # a crash, no goodbye: each cell's run pauses once its experiment is done
     camp.wait(timeout=10)
     before = _observed(log)
     cells = [tmp_path / "fleet" / c / "bench.toml" for c in ("bench1", "bench2")]
     for cfg in cells:
-        wait_for(lambda cfg=cfg: "ESTOPPED" in _svc("status", "-c", str(cfg)).stdout, 20, "the dead-man latch")
-        res = _svc("reset", "all", "-c", str(cfg))
+        wait_for(lambda cfg=cfg: "state=paused" in _svc("run-ctl", "state", "-c", str(cfg)).stdout, 120,
+                 "the cell's run paused, its client gone")
+        assert "ESTOPPED" not in _svc("status", "-c", str(cfg)).stdout  # its run service holds the lease: no trip
+        res = _svc("run-ctl", "abort", "-c", str(cfg))  # the operator ends the orphaned run
         assert res.returncode == 0, res.stdout + res.stderr
 
     resumed = _campaign(procs, tmp_path, config, "bench1,bench2", 8, "--resume", str(log))

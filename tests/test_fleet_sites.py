@@ -70,7 +70,7 @@ def sites(tmp_path):
             net.rainbot(site, "bench", "-c", cfg, name=f"{cell}-bench")
         for cell, site in SITE_OF.items():
             wait_for(lambda c=cell, s=site: all(Path(p).exists() for p in _ptys(net, c, s)), 180, f"{cell}'s simulator")
-            for svc in ("gantry", "pipette", "sensor"):
+            for svc in ("gantry", "pipette", "sensor", "run-service"):  # the run service beside the devices
                 net.rainbot(site, svc, "-c", str(net.tmp / site / cell / "bench.toml"), name=f"{cell}-{svc}")
         for cell in SITE_OF:
             wait_for(lambda c=cell: _up(net, c), 180, f"{cell}'s services seen from hq")

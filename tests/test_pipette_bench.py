@@ -113,11 +113,15 @@ def test_ft245r_bit_map_from_config_and_its_validation():
         PipetteConfig(driver="ft245r", bit_map={1: 8})
 
 
-def start_bench(procs, path, lab, services=("gantry", "pipette")):
+def start_bench(procs, path, lab, services=("gantry", "pipette", "run")):
+    """The simulated bench and `services` (the run service among them: every transfer runs there), each its own
+    process, started by its own command (the run service's is `run-service`)."""
+    from rainbot.shared.registry import service_info
+
     procs.rainbot("bench", "--config", str(path), name="bench")
     wait_for(lambda: "bench" in lab.alive(), 20, "bench")
     for s in services:
-        procs.rainbot(s, "--config", str(path), name=s)
+        procs.rainbot(service_info(s).process, "--config", str(path), name=s)
     wait_for(lambda: set(services) <= lab.alive(), 20, "services")
 
 

@@ -50,12 +50,13 @@ def _run(coro):
 def test_a_plr_protocol_runs_on_the_bench_and_refuses_what_one_channel_cannot_do(procs, router, lab, tmp_path):
     path, cfg = router
     start_bench(procs, path, lab)
-    log = tmp_path / "plr.jsonl"
-    backend = RainbotBackend(path, log=log)
+    backend = RainbotBackend(path)
     lh = LiquidHandler(backend=backend, deck=RainbotBackend.deck_for(path))
+    logs = []
 
     async def protocol() -> None:
         await lh.setup()
+        logs.append(backend.log_path)  # the run's log, the run service's
         tips, plate, red = lh.deck.get_resource("tips"), lh.deck.get_resource("plate"), lh.deck.get_resource("red")
         with pytest.raises(RuntimeError, match=r"Cannot pick up tips on channels \[1\]"):  # PyLabRobot's own
             await lh.pick_up_tips(tips["A1:B1"], use_channels=[0, 1])  # check, asking can_pick_up_tip
@@ -97,7 +98,7 @@ def test_a_plr_protocol_runs_on_the_bench_and_refuses_what_one_channel_cannot_do
         ul = sum(truth["volumes"][f"plate:{well}"].values())
         assert sum(tracked[f"plate:{well}"].values()) == pytest.approx(ul, rel=TRACK_REL)
         assert plate.get_item(well).tracker.get_used_volume() == pytest.approx(ul, rel=0.03)
-    records = [json.loads(x) for x in log.read_text().splitlines()]
+    records = [json.loads(x) for x in logs[0].read_text().splitlines()]
     assert [r["unit"] for r in records if r["kind"] == "done"] == [f"op {i}" for i in range(1, 9)]
     assert records[0]["kind"] == "start" and records[-1] == {**records[-1], "kind": "finished", "state": "done"}
 
@@ -106,7 +107,7 @@ def test_a_plr_protocol_runs_on_the_bench_and_refuses_what_one_channel_cannot_do
 def test_an_estop_mid_protocol_stops_the_bench_and_the_script_catches_it(procs, router, lab, tmp_path):
     path, _cfg = router
     start_bench(procs, path, lab)
-    backend = RainbotBackend(path, log=tmp_path / "plr.jsonl")
+    backend = RainbotBackend(path)
     lh = LiquidHandler(backend=backend, deck=RainbotBackend.deck_for(path))
     caught: list[BaseException] = []
 
@@ -149,13 +150,14 @@ def test_run_ctl_holds_a_plr_script_between_operations_and_an_abort_ends_it_with
         procs, router, lab, tmp_path):
     path, _cfg = router
     start_bench(procs, path, lab)
-    log = tmp_path / "plr.jsonl"
-    lh = LiquidHandler(backend=RainbotBackend(path, log=log), deck=RainbotBackend.deck_for(path))
+    backend = RainbotBackend(path)
+    lh = LiquidHandler(backend=backend, deck=RainbotBackend.deck_for(path))
     resumed_at: list[datetime] = []
     caught: list[BaseException] = []
+    logs = []
 
     def records() -> list[dict]:
-        return [json.loads(x) for x in log.read_text().splitlines()]
+        return [json.loads(x) for x in logs[0].read_text().splitlines()]
 
     def resume_once_paused() -> None:
         wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "paused", 60, "paused")
@@ -164,6 +166,7 @@ def test_run_ctl_holds_a_plr_script_between_operations_and_an_abort_ends_it_with
 
     async def protocol() -> None:
         await lh.setup()
+        logs.append(backend.log_path)
         tips, plate, red = lh.deck.get_resource("tips"), lh.deck.get_resource("plate"), lh.deck.get_resource("red")
         await lh.pick_up_tips(tips["A1"])
         lab.call("run", "pause")  # as `rainbot-svc run-ctl pause` does, from another process or here

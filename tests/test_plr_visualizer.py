@@ -87,7 +87,7 @@ def test_plr_visualiser_follows_the_protocol_on_the_simulated_bench(procs, route
     konva = _konva()
     path, _cfg = router
     start_bench(procs, path, lab)
-    lh = LiquidHandler(backend=RainbotBackend(path, log=tmp_path / "plr.jsonl"), deck=RainbotBackend.deck_for(path))
+    lh = LiquidHandler(backend=RainbotBackend(path), deck=RainbotBackend.deck_for(path))
     loop = asyncio.new_event_loop()
     loop.run_until_complete(lh.setup())
     vis = Visualizer(lh, ws_port=free_port(), fs_port=free_port(), open_browser=False, name="rainbot")

@@ -12,7 +12,7 @@ from rainbot.services.bench.simconfig import example_deck, sim_config
 from rainbot.shared.deck import load_deck
 from rainbot.shared.errors import BadInput
 
-from .conftest import VOL_REL, at_sim_speed, dead_man_tripped, wait_for
+from .conftest import VOL_REL, at_sim_speed, wait_for
 from .test_pipette_bench import start_bench
 from .test_runner import _records, _run, _start_run, _svc, _toml
 
@@ -99,25 +99,28 @@ def test_its_lab_reads_the_deck_as_it_is_and_books_nothing_on_it(tmp_path):
 @pytest.mark.slow
 def test_a_python_protocol_runs_waits_for_its_operator_and_resumes_only_the_steps_it_lists_again(procs, router, lab,
                                                                                                  tmp_path):
+    """A protocol that reads the deck (the plate's first empty wells) is listed again, to resume, against the deck
+    its run started with: listed against today's, where step 1 has filled a well, it would list other wells and
+    could not be resumed."""
     path = at_sim_speed(router)
-    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    start_bench(procs, path, lab, services=("gantry", "pipette", "run"))
     py = tmp_path / "two.py"
-    first = ("def run(lab):\n    lab.transfer('blue', 'plate:C1', 300)\n    lab.pause('look at C1')\n"
-             "    lab.transfer('yellow', 'plate:C2', 400)\n")
+    first = ("def run(lab):\n"
+             "    empty = [w.ref for w in lab.deck.wells['plate'].values() if not w.contents]\n"
+             "    lab.transfer('blue', empty[0], 300)\n    lab.pause('look at the first')\n"
+             "    lab.transfer('yellow', empty[1], 400)\n")
     py.write_text(first)
+    wells = [w.ref for w in lab.deck.wells["plate"].values()][:3]  # the first empty ones, as the run starts
     log = tmp_path / "run.jsonl"
     run = _start_run(procs, path, py, log)
     wait_for(lambda: any(r.get("kind") == "done" and r["unit"] == "step 1" for r in _records(log)), 120, "step 1")
     wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "waiting", 60, "the pause")
-    assert "look at C1" in lab.state("run").data["message"]
-    run.send_signal(signal.SIGKILL)
+    assert "look at the first" in lab.state("run").data["message"]
+    run.send_signal(signal.SIGKILL)  # the follower: the run goes on waiting in the run service
     run.wait(timeout=10)
-    wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
-    # its lease goes silent and the dead-man latches the actuators; reset only after that, or the trip lands
-    # after the reset and the resumed run finds them latched (seen on a busy machine)
-    dead_man_tripped(lab, ("gantry", "pipette"))
-    assert _svc("reset", "all", "-c", str(path)).returncode == 0
-    py.write_text(first.replace("'yellow', 'plate:C2', 400", "'yellow', 'plate:C3', 400"))  # other steps now
+    assert lab.state("run").data["state"] == "waiting"
+    assert _svc("run-ctl", "abort", "-c", str(path), timeout=30).returncode == 0  # stopped: its log resumable
+    py.write_text(first.replace("empty[1], 400", "empty[2], 400"))  # other steps now
     refused = _run(str(py), "-c", str(path), "--resume", str(log), timeout=120)
     assert refused.returncode != 0 and "cannot say which of them are done" in refused.stdout + refused.stderr
     py.write_text(first)
@@ -126,6 +129,6 @@ def test_a_python_protocol_runs_waits_for_its_operator_and_resumes_only_the_step
     assert _svc("run-ctl", "resume", "-c", str(path), timeout=30).returncode == 0
     assert resumed.wait(timeout=240) == 0
     vols = lab.call("bench", "truth")["volumes"]
-    assert vols["plate:C1"]["blue"] == pytest.approx(300, rel=VOL_REL)  # once: not repeated by the resume
-    assert vols["plate:C2"]["yellow"] == pytest.approx(400, rel=VOL_REL) and "plate:C3" not in vols
+    assert vols[wells[0]]["blue"] == pytest.approx(300, rel=VOL_REL)  # once: not repeated by the resume
+    assert vols[wells[1]]["yellow"] == pytest.approx(400, rel=VOL_REL) and wells[2] not in vols
     assert sorted(r["unit"] for r in _records(log) if r["kind"] == "done") == ["step 1", "step 2", "step 3"]

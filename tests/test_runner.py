@@ -19,7 +19,7 @@ from rainbot.shared.model import read_toml
 from .conftest import DRAWN_DECK, TRACK_REL, VOL_REL, at_sim_speed, dead_man_tripped, wait_for
 from .test_pipette_bench import start_bench
 
-ALL = ("gantry", "pipette", "sensor")
+ALL = ("gantry", "pipette", "sensor", "run")
 
 
 def _toml(steps: list[dict], name: str = "test") -> str:
@@ -127,10 +127,9 @@ def test_a_run_started_with_a_tip_left_on_the_cone_discards_it_first_and_runs(pr
     waste before the first step: the cell was given up at its first pick_tip ("already holding a tip")."""
     path = at_sim_speed(router)
     start_bench(procs, path, lab, services=ALL)
-    lab.gantry.home()
-    lab.gantry.to_well("tips", "H12", "bottom")  # the rack's last tip: the run's own first one stays fresh
-    lab.pipette.pick_tip("tips:H12")
-    lab.gantry.to_well("tips", "H12", "above")
+    # An earlier run took the rack's last tip (booked on the deck) and ended with it on the cone.
+    lab.live().do({"kind": "pick_up_tip", "tip": "tips:H12"})
+    lab.live().close()
     assert lab.call("bench", "truth")["tip"] is not None
     proto = tmp_path / "p.toml"
     proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "plate:A1", "volume_ul": 200}]))
@@ -178,11 +177,12 @@ def test_an_estop_mid_dispense_books_what_reached_the_well_and_the_run_moves_onl
     truth = lab.call("bench", "truth")["volumes"]
     assert truth["plate:A1"]["red"] == pytest.approx(600, rel=VOL_REL), truth["plate:A1"]  # not more, not less
     tracked = json.loads((tmp_path / "deck-state.json").read_text())["contents"]
-    # The cut pulse's measured on-time ends at the pulse timer's own off-frame, a moment after the e-stop's
-    # all-off: the part it books is over by that gap (up to ~15 uL of this slow plunger's travel at x40).
+    # The cut pulse is measured to the e-stop's all-off (the first off-frame of its channel, as the relay and the
+    # world's plunger saw it), not to the pulse timer's own off-frame a moment later: what the pipette books is
+    # what the plunger pushed out, to the actuator's own error (it was up to 23 uL over, at x40, under load).
     for well in ("plate:A1", "waste", "red"):
         for liquid, ul in truth[well].items():
-            assert tracked.get(well, {}).get(liquid, 0.0) == pytest.approx(ul, rel=TRACK_REL, abs=20.0), (well, liquid)
+            assert tracked.get(well, {}).get(liquid, 0.0) == pytest.approx(ul, rel=TRACK_REL, abs=5.0), (well, liquid)
 
 
 @pytest.mark.slow
@@ -197,7 +197,7 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
     proto.write_text(_toml(steps))
     log = tmp_path / "run.jsonl"
     run = _start_run(procs, path, proto, log)
-    wait_for(lambda: "run" in lab.alive(), 20, "the run on the bus")
+    wait_for(lambda: lab.state("run").data["state"] in ("starting", "running"), 20, "the run in hand")
     assert _ctl(path, "pause").returncode == 0
     wait_for(lambda: (st := lab.state("run")) is not None and st.data["state"] == "paused", 60, "paused")
     logged, resumed_at = len(_records(log)), datetime.now(UTC)  # the engine logs a unit's stages as it runs it
@@ -235,9 +235,14 @@ def test_real_run_pause_resume_estop_recovery_and_abort(procs, router, lab, tmp_
 
 
 @pytest.mark.slow
-def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, tmp_path):
+def test_a_killed_run_service_holds_its_run_again_and_it_resumes_without_repeating_a_transfer(procs, router, lab,
+                                                                                           tmp_path):
+    """The run service SIGKILLed between the two dispenses of a transfer: the dead-man halts the actuators (the
+    lease's holder is gone); restarted, the service holds the run again, refuses to resume it while the devices
+    are latched, and after the reset the run moves only what had not arrived."""
     path = at_sim_speed(router)
-    start_bench(procs, path, lab, services=("gantry", "pipette"))
+    start_bench(procs, path, lab, services=("gantry", "pipette", "run"))
+    service = next(p for p in procs.procs if p.args[3] == "run-service")
     proto = tmp_path / "p.toml"
     proto.write_text(_toml([{"kind": "transfer", "source": "blue", "destination": f"plate:B{k}", "volume_ul": 1200}
                             for k in (1, 2, 3)]))  # 1200 uL: two aspirations each
@@ -246,19 +251,20 @@ def test_sigkilled_run_resumes_without_repeating_a_transfer(procs, router, lab, 
     # Killed between the two dispenses of step 2: half of it is in plate:B2 already.
     wait_for(lambda: sum(1 for r in _records(log) if r.get("stage") == "dispensed" and r["unit"] == "step 2") == 1, 120,
              "step 2 half done")
-    run.send_signal(signal.SIGKILL)
-    run.wait(timeout=10)
-    wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
+    service.send_signal(signal.SIGKILL)
+    service.wait(timeout=10)
     dead_man_tripped(lab, ("gantry", "pipette"))
-    refused = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=120)
-    assert refused.returncode != 0 and "still e-stopped: gantry, pipette" in refused.stdout + refused.stderr, refused
+    procs.rainbot("run-service", "--config", str(path), name="run-again")
+    wait_for(lambda: "run" in lab.alive() and lab.state("run").data["state"] == "waiting", 30, "the run held again")
+    assert "the run service restarted" in lab.state("run").data["message"]
+    refused = _ctl(path, "resume")
+    assert refused.returncode == 2 and "gantry, pipette still latched" in refused.stderr, refused
     assert _svc("reset", "all", "-c", str(path)).returncode == 0  # the operator, having looked at the bench
-    out = _run(str(proto), "-c", str(path), "--resume", str(log), timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "resuming 'test': 1 of 3 done, step 2 interrupted" in out.stdout
+    assert _ctl(path, "resume").returncode == 0
+    assert run.wait(timeout=300) == 0
     vols = lab.call("bench", "truth")["volumes"]
     for k in (1, 2, 3):
-        assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=VOL_REL), (vols, _records(log), out.stdout)
+        assert vols[f"plate:B{k}"]["blue"] == pytest.approx(1200, rel=VOL_REL), (vols, _records(log))
     done = [int(r["unit"].split()[1]) for r in _records(log) if r["kind"] == "done"]
     assert sorted(done) == [1, 2, 3] and len(done) == 3
     state = json.loads((tmp_path / "deck-state.json").read_text())
@@ -317,11 +323,12 @@ class _Bare:
 def test_a_crashing_subscriber_is_logged_and_counted_and_cannot_turn_a_failed_check_into_a_pass(tmp_path, caplog):
     """Bluesky's dispatcher warns when a callback fails; so does the engine, and the verdict is the log's."""
     from rainbot.lab.engine import Engine
-    from rainbot.lab.plans.protocol.runner import RybVerdict, exit_code
-    from rainbot.shared.config import BenchConfig
+    from rainbot.lab.plans.protocol.runner import RybVerdict, ryb_check
+    from rainbot.services.run.cli import exit_code
+    from rainbot.services.run.service import RunService
 
     log = tmp_path / "run.jsonl"
-    engine = Engine(BenchConfig(), None, _Bare(), log)
+    engine = Engine(RunService(sim_config(tmp_path / "run")), None, _Bare(), log)  # its host, never started
     said, seen = [], []
 
     def crashing(doc) -> None:
@@ -339,24 +346,24 @@ def test_a_crashing_subscriber_is_logged_and_counted_and_cannot_turn_a_failed_ch
     assert [d["kind"] for d in seen] == ["result", "done", "summary"]  # the others still told
     assert said == ["RYB: 1 measurements, mean absolute error 5.00 pp, ABOVE the 2 pp tolerance: check the "
                     "pipetting (tips, calibration) and the references"]
-    assert exit_code("done", log, 2.0) == 4  # from the log: no subscriber can make it 0
-    assert exit_code("done", log, 6.0) == 0 and exit_code("aborted", log, 6.0) == 3
+    # How the run ended, as the run service reports it: its RYB check read from the log, which no subscriber can
+    # make a pass.
+    def ended(state: str, tolerance: float) -> dict:
+        return {"state": state, "ryb": ryb_check(log, tolerance).__dict__}
+
+    assert exit_code(ended("done", 2.0)) == 4
+    assert exit_code(ended("done", 6.0)) == 0 and exit_code(ended("aborted", 6.0)) == 3
 
 
 @pytest.mark.slow
-def test_the_run_owns_its_deck_tips_put_back_while_it_waits_or_while_it_is_down_stay_put_back(
+def test_the_deck_refilled_while_a_run_waits_or_while_it_is_stopped_stays_refilled_when_it_goes_on(
         procs, router, lab, tmp_path):
-    """A protocol that stops for fresh tip racks. Put back while it waits (`deck refill-tips` goes to the live
-    run, which logs the deck whole), the run killed and resumed from its log: the refill stands. Put back
-    while no run is live (the deck-state file), then resumed: it stands too. `deck reset` is refused while a
-    run is live."""
-    from rainbot.services.gantry.config import bench_deck
-    from rainbot.shared.config import load_config
-
+    """A protocol that stops for fresh tip racks. Refilled while it waits (`deck refill-tips` goes to the run in
+    hand, which logs it), its run service killed and restarted: the refill stands. Refilled while the run is
+    stopped (aborted, in the history), then resumed: it stands too. `deck reset` is refused while a run is live.
+    Each refill is the person's at the simulated bench too: the racks there are full again."""
     path = at_sim_speed(router)
-    start_bench(procs, path, lab, services=("gantry", "pipette"))
-    deck = bench_deck(load_config(path), state=False)
-    tips = [w.ref for r in deck.of_kind("tiprack") for w in deck.wells[r.name].values()]
+    start_bench(procs, path, lab, services=("gantry", "pipette", "run"))
     proto = tmp_path / "p.toml"
     proto.write_text(_toml([{"kind": "transfer", "source": "red", "destination": "plate:C1", "volume_ul": 100},
                             {"kind": "pause", "message": "put fresh tip racks in"},
@@ -367,34 +374,41 @@ def test_the_run_owns_its_deck_tips_put_back_while_it_waits_or_while_it_is_down_
         wait_for(lambda: (st := lab.state("run")) is not None and st.data["message"] == "put fresh tip racks in"
                  and st.data["waiting_for_operator"], 120, "the pause step")
 
-    for how in ("live", "down"):
-        lab.call("bench", "inject", tips_put_back=True)  # the racks full, and the tracking says two are left
-        state_file.write_text(json.dumps({"used": tips[:-2], "contents": deck.snapshot()["contents"]}))
+    for how in ("live", "stopped"):
         log = tmp_path / f"run-{how}.jsonl"
         run = _start_run(procs, path, proto, log)
         at_the_pause()
+        first = json.loads(state_file.read_text())["used"]
+        assert len(first) == 1  # step 1's tip
         if how == "live":
             reset = _svc("deck", "reset", "-c", str(path))
             assert reset.returncode == 2 and "a run is live and owns the deck" in reset.stderr, reset
-            lab.call("bench", "inject", tips_put_back=True)  # the person's hands ...
-            refill = _svc("deck", "refill-tips", "-c", str(path))  # ... and what they tell the bench
-            assert refill.returncode == 0 and f"{len(tips) - 1} tips fresh again" in refill.stdout, refill
-            assert [r["freed"] for r in _records(log) if r["kind"] == "deck"] == [len(tips) - 1]
-        run.send_signal(signal.SIGKILL)
-        run.wait(timeout=10)
-        wait_for(lambda: "run" not in lab.alive(), 10, "the run gone from the bus")
-        dead_man_tripped(lab, ("gantry", "pipette"))
-        if how == "down":
-            lab.call("bench", "inject", tips_put_back=True)
+            refill = _svc("deck", "refill-tips", "-c", str(path))
+            assert refill.returncode == 0 and "1 tips fresh again" in refill.stdout, refill
+            assert "booked it in its log" in refill.stdout
+            assert [r["freed"] for r in _records(log) if r["kind"] == "deck"] == [1]
+            service = next(p for p in procs.procs if p.args[3] == "run-service" and p.poll() is None)
+            service.send_signal(signal.SIGKILL)
+            service.wait(timeout=10)
+            dead_man_tripped(lab, ("gantry", "pipette"))
+            procs.rainbot("run-service", "--config", str(path), name=f"run-{how}-again")
+            wait_for(lambda: "run" in lab.alive() and lab.state("run").data["state"] == "waiting", 30, "held again")
+            assert _svc("reset", "all", "-c", str(path)).returncode == 0
+            assert _ctl(path, "resume").returncode == 0  # the restart's hold
+        else:
+            assert _ctl(path, "abort").returncode == 0
+            assert run.wait(timeout=60) == 3
             refill = _svc("deck", "refill-tips", "-c", str(path))
             assert refill.returncode == 0 and json.loads(state_file.read_text())["used"] == [], refill
-        assert _svc("reset", "all", "-c", str(path)).returncode == 0
-        resumed = _start_run(procs, path, proto, log, "--resume", str(log))
+            run = _start_run(procs, path, proto, log, "--resume", str(log))
+        wait_for(lambda: lab.call("bench", "truth")["used_tips"] == [], 10, "the simulated racks full again")
         at_the_pause()  # the pause step was not done: it asks again
         assert _ctl(path, "resume").returncode == 0
-        assert resumed.wait(timeout=300) == 0
+        assert run.wait(timeout=300) == 0
         assert {r["unit"] for r in _records(log) if r["kind"] == "done"} == {"step 1", "step 2", "step 3"}
         used = json.loads(state_file.read_text())["used"]
-        assert used == [tips[0]], used  # the put-back racks' first tip went to step 3, none is marked used twice
+        assert used == first, used  # the refilled racks' first tip went to step 3: none is marked used twice
+        assert set(used) == set(lab.call("bench", "truth")["used_tips"])  # and the bench took that very tip
+        assert _svc("deck", "refill-tips", "-c", str(path)).returncode == 0  # for the next round
     vols = lab.call("bench", "truth")["volumes"]
     assert vols["plate:C2"]["red"] == pytest.approx(200, rel=VOL_REL), vols  # step 3 of both runs, once each

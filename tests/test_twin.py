@@ -204,7 +204,7 @@ def test_sigkilled_twin_keeps_every_sample_and_replay_republishes_them_in_order(
 @pytest.mark.slow
 def test_twin_draws_the_bench_and_serves_it_to_a_rerun_client(procs, router, lab, tmp_path):
     path, _ = router
-    start_bench(procs, path, lab, services=("gantry", "pipette", "sensor"))
+    start_bench(procs, path, lab, services=("gantry", "pipette", "sensor", "run"))
     grpc, web = free_port(), free_port()
     out = tmp_path / "twin"
     twin = procs.rainbot("twin", "-c", str(path), "--out", str(out), "--grpc-port", str(grpc), "--web-port",
@@ -426,7 +426,7 @@ def test_a_viewer_opened_late_finds_the_levels_racks_and_tip_drawn_again_within_
     t0 = 10**18
     contents = {w.ref: dict(w.contents) for w in deck.all_wells() if w.contents}
     contents[full.ref] = {k: v / 2 for k, v in contents[full.ref].items()}  # half of it taken, once
-    assert scene.draw("rainbot/bench/lab/deck", t0, {"used": [taken], "contents": contents,
+    assert scene.draw("rainbot/bench/run/deck", t0, {"used": [taken], "contents": contents,
                                                    "spec": spec.model_dump(mode="json")})
     pipette = {"v": 1, "ts": "x", "service": "pipette", "estopped": False, "data": {
         "tip": True, "tip_volume_ul": 200.0, "tip_liquid": next(iter(spec.liquids)), "relays": {}}}
@@ -465,6 +465,36 @@ def test_a_runs_lease_shows_as_taken_and_released_not_as_unknown_samples(tmp_pat
     said = [t for r in rows["/events"] for t in r["TextLog:text"]]
     assert said == ["[run] lease: held (run R1)", "[run] lease: released (run R1)"], said
     assert "/events/unknown" not in rows and scene.unknown == 0
+
+
+def test_the_run_in_hand_shows_as_an_event_each_time_it_changes_not_at_every_state(tmp_path):
+    from rainbot.services.twin.scene import Scene
+    from rainbot.services.twin.service import open_recording
+    from rainbot.shared.config import Limits
+
+    rec = open_recording("bench", tmp_path / "b.rrd", None)
+    scene = Scene(rec, Limits(), None)
+
+    def state(seq: int, **data) -> dict:
+        base = {"state": "idle", "item": None, "step": 0, "steps": 0, "plan": None, "kind": None, "progress": 0.0,
+                "message": "", "queue": []}
+        return {"v": 1, "ts": "2026-12-25T05:16:55Z", "service": "run", "seq": seq, "actuator": False,
+                "estopped": False, "busy": False, "data": {**base, **data}}
+
+    running = {"state": "running", "item": "a1", "step": 2, "steps": 4, "plan": "two wells", "kind": "transfer",
+               "progress": 0.25, "queue": [{"item": "b2"}]}
+    samples = [state(1), state(2), state(3, **running), state(4, **running),
+               state(5, **{**running, "state": "paused", "message": "paused before step 3"}), state(6)]
+    for i, sample in enumerate(samples):
+        assert scene.draw("rainbot/bench/run/state", 10**18 + i * 10**9, sample)
+    scene.flush()
+    rec.flush()
+    del rec
+    said = [t for r in rrd_rows(tmp_path / "b.rrd")["/events"] for t in r["TextLog:text"]]
+    assert said == ["[run] run: no run in hand", "[run] run: two wells: running, step 2/4 transfer; 1 queued",
+                    "[run] run: two wells: paused, step 2/4 transfer (paused before step 3); 1 queued",
+                    "[run] run: no run in hand"], said
+    assert scene.unknown == 0
 
 
 def test_log_files_are_named_by_run_and_rotate_by_size(tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import re
 
-from ..lab import transfer as t
 from .core import Bench, Failed, Outcome, Result, step
 from .edits import shift_labware
 
@@ -62,18 +61,21 @@ def references(bench: Bench) -> Result:
     wrote = [shift_labware(bench, name, *off) for name, off in moved.items()]
     said = "; ".join(f"{n} stood {dx:+.1f}, {dy:+.1f} mm from where the deck file put it" for n, (dx, dy) in
                      moved.items())
-    raise Failed(f"{said}. {'; '.join(wrote)}: restart the gantry and pipette services (they read the deck at "
-                 "start), then repeat this step to confirm", {"moved_mm": {n: list(o) for n, o in moved.items()}})
+    raise Failed(f"{said}. {'; '.join(wrote)}: restart the gantry, pipette and run services (they read the deck "
+                 "at start), then repeat this step to confirm", {"moved_mm": {n: list(o) for n, o in moved.items()}})
 
 
 @step("deck.tip", "A tip picked at the rack's pick-up depth", needs=("deck.references", "pipette.stroke"),
-      moves="the cone down onto one tip of the first rack, up, then to the waste to eject it")
+      moves="the carriage home (the run service's start), the cone down onto one tip of the first rack, up, then to "
+            "the waste to eject it")
 def tip(bench: Bench) -> Result:
     lab = bench.lab
     well = lab.deck.next_tip()
-    t.pick_up(lab, well)
-    on = bench.yes("deck.tip.on", f"Is the tip from {well.ref} on the cone, straight and firm?")
-    t.discard_tip(lab)
+    # The tip is the deck's: the run service takes it (and books it), as one live run of two operations.
+    with lab.run.live("doctor: deck.tip", touches=[]) as run:  # a tip, and no liquid
+        run.do({"kind": "pick_up_tip", "tip": well.ref})
+        on = bench.yes("deck.tip.on", f"Is the tip from {well.ref} on the cone, straight and firm?")
+        run.do({"kind": "drop_tip"})
     if not on:
         raise Failed(f"the cone did not take {well.ref}: check that the rack is where deck.references put it, then "
                      f"raise the {well.labware!r} rack's pick_depth_mm by 0.5-1 mm in the deck file and repeat")

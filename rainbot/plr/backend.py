@@ -5,12 +5,13 @@
     await lh.pick_up_tips(lh.deck.get_resource("tips")["A1"])
     ...
 
-Each operation goes through the lab layer over the bus (the gantry's and the pipette's services), on a run
-of the procedure engine: the same e-stop, latches, dead-man lease, tracked deck and run log as any rainbot
-run (live.py). What PyLabRobot asks that this pipette cannot do is refused, before anything moves, with
-PyLabRobot's own error types where it has one: several channels or the 96-head, a flow rate, an offset or a
-liquid height (positions come from the rainbot deck), a partial dispense (the press delivers all it drew),
-a tip returned to its rack (tips go to the waste).
+Each operation is one of a live run of the cell's run service (services/run/: the script holds the run's client
+token, the service runs each operation on the deck it owns): the same e-stop, latches, dead-man lease, tracked
+deck and run log as any rainbot run. If the script dies or goes silent, the run pauses at the operation in hand
+and nothing more moves until an operator says. What PyLabRobot asks that this pipette cannot do is refused,
+before anything moves, with PyLabRobot's own error types where it has one: several channels or the 96-head, a
+flow rate, an offset or a liquid height (positions come from the rainbot deck), a partial dispense (the press
+delivers all it drew), a tip returned to its rack (tips go to the waste).
 """
 
 from __future__ import annotations
@@ -25,13 +26,10 @@ from pylabrobot.resources.errors import HasTipError, NoTipError, TooLittleLiquid
 
 from ..lab import Lab
 from ..lab import transfer as t
-from ..services.gantry.config import bench_deck
 from ..services.pipette.config import PipetteConfig
 from ..shared.config import BenchConfig, load_config
 from ..shared.errors import Refused
-from ..shared.jsonlog import file_stamp
 from .deck import PlrView
-from .live import LiveRun
 
 
 def _only(what: str, why: str) -> NotImplementedError:
@@ -48,20 +46,21 @@ def _cannot(what: str, why: str) -> Any:
 
 
 class RainbotBackend(LiquidHandlerBackend):
-    def __init__(self, config: str | Path | BenchConfig, log: str | Path | None = None) -> None:
+    def __init__(self, config: str | Path | BenchConfig, name: str = "pylabrobot") -> None:
         super().__init__()
         self.config = config if isinstance(config, BenchConfig) else load_config(config)
-        self.log_path = Path(log) if log else self.config.path("runs") / f"plr-{file_stamp()}.jsonl"
+        self.name = name
         self.lab: Lab | None = None
-        self.run: LiveRun | None = None
+        self.run: Any = None  # the live run on the run service (services/run/client.py)
         self.view: PlrView | None = None
         self.held: tuple[str, float] | None = None  # what the tip holds: the source's ref and uL
 
     @staticmethod
     def deck_for(config: str | Path | BenchConfig) -> Deck:
-        """The PyLabRobot deck of this bench's deck file, as it is now (its tips and volumes)."""
+        """The PyLabRobot deck of this bench's deck, as its run service has it now (its tips and volumes)."""
         cfg = config if isinstance(config, BenchConfig) else load_config(config)
-        return PlrView(bench_deck(cfg)).deck
+        with Lab.connect(cfg) as lab:
+            return PlrView(lab.deck).deck
 
     # ----------------------------------------------------------------- set-up
     @property
@@ -78,10 +77,14 @@ class RainbotBackend(LiquidHandlerBackend):
             if not self.deck.has_resource(name):
                 raise ValueError(f"rainbot: the LiquidHandler's deck has no {name!r}: give it "
                                  "RainbotBackend.deck_for(config)")
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self.run = LiveRun(self.config, self.lab, "pylabrobot", self.log_path)
-        self.run.open()  # homes the gantry first
+        # Returns once the run has started: homed, and what an earlier run left on the cone cleared (booked).
+        self.run = self.lab.run.live(self.name)
         self.held = None
+
+    @property
+    def log_path(self) -> Path | None:
+        """The run's log, on the run service's host."""
+        return Path(self.run.log) if self.run is not None else None
 
     async def stop(self) -> None:
         if self.run is not None:
@@ -112,12 +115,13 @@ class RainbotBackend(LiquidHandlerBackend):
                 raise _only(name.replace("_", " "), "the press is a timed relay: it draws what it is timed for, "
                             "at the depth the tracked volume gives, and blows out all of it")
 
-    def _do(self, kind: str, fn: Any) -> Any:
-        """One operation as the run's next unit; then PyLabRobot's trackers as the tracked deck has it."""
+    def _do(self, op: dict[str, Any]) -> dict[str, Any]:
+        """One operation as the run's next unit (in the run service); then PyLabRobot's trackers as the tracked
+        deck has it."""
         lab = self._lab()
         assert self.view is not None and self.run is not None
         try:
-            return self.run.do(kind, fn)
+            return self.run.do(op)
         finally:
             self.view.sync(lab.deck, self.deck)
 
@@ -139,7 +143,7 @@ class RainbotBackend(LiquidHandlerBackend):
         if tip.ref in lab.deck.used_tips:
             raise NoTipError(f"rainbot: {tip.ref} was used (the tracked deck): refill the rack "
                              "(rainbot-svc deck refill-tips)")
-        self._do("pick_up_tips", lambda: t.pick_up(lab, tip))
+        self._do({"kind": "pick_up_tip", "tip": tip.ref})
 
     async def aspirate(self, ops: list[SingleChannelAspiration], use_channels: list[int]) -> None:
         lab = self._lab()
@@ -155,40 +159,32 @@ class RainbotBackend(LiquidHandlerBackend):
             t.check_source(src, op.volume)
         except Refused as exc:
             raise TooLittleLiquidError(f"rainbot: {exc.message}") from None
-        got = self._do("aspirate", lambda: t.aspirate(lab, src, op.volume))
+        got = self._do({"kind": "aspirate", "source": src.ref, "volume_ul": float(op.volume)})["drawn_ul"]
         self.held = (src.ref, got)
 
     async def dispense(self, ops: list[SingleChannelDispense], use_channels: list[int]) -> None:
-        lab = self._lab()
+        self._lab()
         op = self._one(ops, use_channels)
         self._plain(op)
         dst = self._well(op.resource)
         if self.held is None:
             raise TooLittleLiquidError("rainbot: the tip holds nothing to dispense")
-        source, got = self.held
+        got = self.held[1]
         if abs(op.volume - got) > max(0.02 * got, 1.0):
             raise _only(f"dispensing {op.volume:g} of the {got:g} uL held", "the press delivers all it drew")
         try:
             t.check_destination(dst, got)
         except Refused as exc:
             raise TooLittleVolumeError(f"rainbot: {exc.message}") from None
-        src = lab.deck.well(source)
-        self._do("dispense", lambda: t.dispense(lab, src, dst, got))
+        self._do({"kind": "dispense", "destination": dst.ref})
         self.held = None
 
     async def drop_tips(self, ops: list[Drop], use_channels: list[int]) -> None:
-        lab = self._lab()
+        self._lab()
         op = self._one(ops, use_channels)
         if not isinstance(op.resource, Trash):
             raise _only("returning a tip to a rack", "this pipette ejects into the waste: use lh.discard_tips()")
-        held = self.held
-
-        def drop() -> None:
-            t.discard_tip(lab, held[1] if held else 0.0)
-            if held:  # what the tip held went to the waste: booked out of its source
-                t.book_part(lab.deck.well(held[0]), lab.deck.waste(), held[1])
-
-        self._do("drop_tips", drop)
+        self._do({"kind": "drop_tip"})  # what the tip held is booked into the waste, out of its source
         self.held = None
 
     def can_pick_up_tip(self, channel_idx: int, tip: Tip) -> bool:
@@ -211,10 +207,7 @@ class RainbotBackend(LiquidHandlerBackend):
     async def _move(self, channel: int, **axis: float) -> None:
         """One axis to a printer coordinate (mm), the others where they are; the gantry refuses it unhomed,
         outside the travel or through labware."""
-        lab = self._lab()
+        self._lab()
         if channel != 0:
             raise _only(f"channel {channel}", "this pipette has one channel (0)")
-        here = lab.state("gantry")
-        pos = dict(zip("xyz", here.data["position"] if here is not None else (0.0, 0.0, 0.0), strict=True))
-        pos.update(axis)
-        self._do(f"move_channel_{next(iter(axis))}", lambda: lab.gantry.move_to(pos["x"], pos["y"], pos["z"]))
+        self._do({"kind": "move_to", **{k: float(v) for k, v in axis.items()}})

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import threading
+from pathlib import Path
 from typing import Any, Literal
 
+import zenoh
 from pydantic import Field
 
 from ...shared import messages as m
 from ...shared.config import BenchConfig
-from ...shared.deck import DeckState
-from ...shared.errors import BadInput
+from ...shared.errors import BadInput, RainbotError
+from ...shared.identity import received
+from ...shared.jsonlog import write_json_atomic
 from ...shared.service import Context, NoArgs, Service, command
 from ..gantry.config import GantryConfig, bench_deck
 from ..pipette.config import PipetteConfig
@@ -24,6 +29,8 @@ from .simconfig import sim_balance_port
 from .world import World
 
 SIM_WATER_MG_UL = 0.99820  # the simulated liquids weigh as water at 20 C
+
+log = logging.getLogger("rainbot.bench")
 
 
 class Inject(m.Args):
@@ -50,6 +57,8 @@ class Inject(m.Args):
     z_reversed: bool | None = Field(None, description="the Z motor turns the other way: homing stalls at the bottom")
     labware_offset_mm: dict[str, list[float]] | None = Field(None, description="labware standing this far (X, Y mm) "
                                                              "from where the deck file puts it")
+    emptied: list[str] | None = Field(None, max_length=500, description="wells a person emptied (or took away) "
+                                      "without telling the deck, e.g. [\"red\"]")
 
 
 class BenchService(Service):
@@ -79,7 +88,8 @@ class BenchService(Service):
 
     def open(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        DeckState(self.config.path(self.config.deck_state)).clear()  # a fresh simulated bench: full racks and tubes
+        self._restore_world()  # as a real bench, it keeps its liquids and tips when its software stops
+        self.world.on_change = self._save_world
         sc = self.sim
         cfg_path = self.config.path(sc.printer_cfg) if sc.printer_cfg else write_bench_printer(self.run_dir)
         self.printer = KlipperSim(cfg_path, self.clock, position=sc.power_on_position)
@@ -153,11 +163,60 @@ class BenchService(Service):
         while not self._ticker_stop.wait(0.01):
             self.world.tick()
 
+    # ----------------------------------------------------------------- the world outlives the process
+    @property
+    def world_file(self) -> Path:
+        return self.run_dir / "world.json"
+
+    def _restore_world(self) -> None:
+        """The world as the bench last left it in this run folder (none: a fresh deck, as its file sets it up)."""
+        self._saved: dict | None = None
+        if not self.world_file.exists():
+            return
+        try:
+            snap = json.loads(self.world_file.read_text())
+            self.world.restore(snap)
+            self._saved = snap
+            print(f"bench: the world as it was left ({self.world_file}; rainbot-svc deck reset sets it up afresh)",
+                  flush=True)
+        except (ValueError, KeyError, TypeError, RainbotError) as exc:
+            log.warning("bench: %s does not fit this deck (%s): starting from the deck file", self.world_file, exc)
+
+    def _save_world(self) -> None:
+        """After every physical change: replaced whole, without an fsync (it must outlive the process, killed or
+        not, as a real bench's liquids do; not the machine's power)."""
+        with self.world.lock:
+            snap = self.world.snapshot()
+            if snap != self._saved:
+                write_json_atomic(self.world_file, snap, sync=False)
+                self._saved = snap
+
+    def on_bus(self, session: zenoh.Session) -> None:
+        """The person at the simulated bench does what the deck's owner is told was done (a refill, a reset)."""
+        self._declared.append(session.declare_subscriber(self.keys.event("run"), self._on_run_event))
+
+    def _on_run_event(self, sample: zenoh.Sample) -> None:
+        try:
+            got = received(sample.key_expr, sample.payload.to_bytes(), m.Event, str(sample.encoding))
+        except RainbotError:
+            return
+        if got is None or got[0].service != "run" or got[1].kind != "deck":
+            return
+        action, rack = got[1].data.get("action"), got[1].data.get("rack")
+        try:
+            if action == "refill-tips":
+                self.world.refill_tips(rack if isinstance(rack, str) else None)
+            elif action == "reset":
+                self.world.reset_deck()
+        except RainbotError as exc:
+            log.warning("bench: the deck's %s could not be played: %s", action, exc)
+
     def close(self) -> None:
         self._ticker_stop.set()
         for d in reversed(self.devices):
             d.close()
         self.printer.close()
+        self._save_world()
 
     def state_data(self) -> dict[str, Any]:
         return {"ports": self.ports, "sim_time": self.clock.now(), "time_scale": self.clock.scale}
@@ -189,6 +248,11 @@ class BenchService(Service):
         if unknown:
             raise BadInput(f"args.wiring: no channel role {', '.join(sorted(unknown))} in the config",
                            field="args.wiring")
+        for ref in args.emptied or []:
+            try:
+                self.world.deck.well(ref)
+            except BadInput as exc:
+                raise BadInput(f"args.emptied: {exc.message}", field="args.emptied") from None
         for name, off in (args.labware_offset_mm or {}).items():
             if name not in self.world.deck.wells or len(off) != 2:
                 raise BadInput(f"args.labware_offset_mm.{name}: a labware on this deck, and its X and Y offset",
@@ -246,8 +310,13 @@ class BenchService(Service):
         for name, off in (args.labware_offset_mm or {}).items():
             self._shift(name, off[0], off[1])
         if args.tips_put_back:
+            self.world.refill_tips()
+        for ref in args.emptied or []:
             with self.world.lock:
-                self.world.deck.refill_tips()
+                w = self.world.deck.well(ref)
+                w.take(w.volume_ul)
+        if args.emptied or args.tips_put_back:
+            self._save_world()
         return {"tip_blockage": self.world.tip_blockage, "belt_slip_mm": list(self.slip), "wiring": self.wiring,
                 "led_dead": self.world.led_dead, "z_reversed": "z" in self.printer.reversed_axes,
                 "labware_offset_mm": {k: list(v) for k, v in self.offsets.items()},

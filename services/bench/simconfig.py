@@ -38,7 +38,7 @@ def sim_config(run_dir: str | Path, *, router_port: int = 7447, speed: float | N
     return BenchConfig.model_validate({
         "cell": cell,
         "deck": str(deck or example_deck()),
-        "services": services if services is not None else ["gantry", "pipette", "sensor"],
+        "services": services if services is not None else ["gantry", "pipette", "sensor", "run"],
         "zenoh": {"mode": "client", "connect": [ep]},
         "router": {"listen": [ep]},
         "gantry": gantry,

@@ -96,6 +96,49 @@ class World:
         self.pump_ul_s = pump_ul_s
         self.log: list[dict] = []  # what physically happened, for tests and the twin
         self.slosh = Slosh(deck, drop_accel, drop_ul)
+        self.initial = deck.snapshot()  # the deck as its file sets it up: what a person's reset makes again
+        self.on_change: Callable[[], None] | None = None  # after every physical change (the bench keeps it on disk)
+
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            self.on_change()
+
+    # ----------------------------------------------------------------- what outlives the bench's process
+    def snapshot(self) -> dict:
+        """What a real bench keeps when its software stops: every well's liquid, the racks' tips, the tip on the
+        cone and what it holds, where the plunger and the ejector stand."""
+        with self.lock:
+            tip = self.tip
+            return {**self.deck.snapshot(), "plunger_mm": self.plunger.pos_mm, "ejector_mm": self.ejector.pos_mm,
+                    "tip": None if tip is None else {"rack_well": tip.rack_well, "liquid": dict(tip.liquid),
+                                                     "air_ul": tip.air_ul}}
+
+    def restore(self, snap: dict) -> None:
+        """The bench as a snapshot left it (the liquids fully mixed by now)."""
+        with self.lock:
+            self.deck.restore(snap)
+            self.plunger.pos_mm = float(snap.get("plunger_mm", 0.0))
+            self.ejector.pos_mm = float(snap.get("ejector_mm", 0.0))
+            t = snap.get("tip")
+            self.tip = None if t is None else Tip(t["rack_well"], {k: float(v) for k, v in t["liquid"].items()},
+                                                  float(t.get("air_ul", 0.0)))
+            self.mixing.clear()
+
+    def reset_deck(self) -> None:
+        """A person sets the deck up again as its file says: every rack full, every well filled or emptied."""
+        with self.lock:
+            self.deck.restore(self.initial)
+            self.mixing.clear()
+            self.log.append({"t": self.clock.now(), "kind": "deck_reset"})
+            self._changed()
+
+    def refill_tips(self, rack: str | None = None) -> int:
+        """A person puts full racks back (`rack`: that one)."""
+        with self.lock:
+            freed = self.deck.refill_tips(rack)
+            self.log.append({"t": self.clock.now(), "kind": "tips_refilled", "rack": rack, "freed": freed})
+            self._changed()
+            return freed
 
     # ----------------------------------------------------------------- geometry
     def _where(self, at: float | None) -> tuple[float, float, float]:
@@ -127,6 +170,7 @@ class World:
                 self.deck.use_tip(w)
                 self.tip = Tip(rack_well=w.ref)
                 self.log.append({"t": self.clock.now(), "kind": "tip_attached", "tip": w.ref})
+                self._changed()
 
     # ----------------------------------------------------------------- relays drive actuators
     # The relay board says when each change happened (`at`, device time): the travel between two changes
@@ -137,6 +181,7 @@ class World:
             moved = self.plunger.advance(self.clock.now() if at is None else at)
             self._plunger_moved(moved, at)
             self.plunger.extend, self.plunger.retract = extend, retract
+            self._changed()
 
     def set_ejector(self, extend: bool, retract: bool, at: float | None = None) -> None:
         self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
@@ -145,6 +190,7 @@ class World:
             if self.ejector.pos_mm >= self.ejector.stroke_mm - 1e-6 and self.tip is not None:
                 self._drop_tip(at)
             self.ejector.extend, self.ejector.retract = extend, retract
+            self._changed()
 
     def set_pumps(self, drain: bool, rinse: bool, at: float | None = None) -> None:
         """Drain (to waste) and rinse (water in) pumps on the sensor's vessel."""
@@ -162,6 +208,7 @@ class World:
                     room = vessel.capacity_ul - vessel.volume_ul
                     self.add(vessel, {"water": max(0.0, min(room, self.pump_ul_s * dt))}, now)
             self._drain, self._rinse, self._pump_t = drain, rinse, now
+            self._changed()
 
     def set_stirrer(self, on: bool, at: float | None = None) -> None:
         self.position()  # the moves made so far shake the liquid first (the toolhead reports them)
@@ -229,6 +276,7 @@ class World:
                 well.take(ul)
                 self._disturb(well, at=seg.t_end)
                 self.log.append({"t": seg.t_end, "kind": "sloshed_out", "from": ref, "ul": ul})
+                self._changed()
             tip = self.tip
             if tip is not None and tip.liquid_ul > 0 and self.slosh.drop_falls(seg):
                 out = min(self.slosh.drop_ul, tip.liquid_ul)
@@ -241,6 +289,7 @@ class World:
                 if below is not None and self.deck.labware[below.labware].kind != "tiprack":
                     self.add(below, parts, seg.t0)
                 self.log.append({"t": seg.t0, "kind": "drop_fell", "into": below.ref if below else None, "ul": out})
+                self._changed()
 
     # ----------------------------------------------------------------- mixing (for the optics)
     def mixing_time_s(self, well: Well) -> float:

@@ -73,7 +73,8 @@ class FleetView:
         if got is None:
             return
         who, st = got
-        keep = {"state", "step", "steps", "progress", "plan", "message"} if who.service == "run" else set()
+        keep = {"state", "step", "steps", "progress", "plan", "message", "item", "queue"} if who.service == "run" \
+            else set()
 
         def apply(entry: dict[str, Any]) -> None:
             self._service(entry, who.service).update(

@@ -53,6 +53,13 @@ class RunVerb(OnCell):
     verb: Literal["pause", "resume", "abort"]
 
 
+class QueueVerb(OnCell):
+    """A queued run started next (the queue let run again) or taken out of the queue."""
+
+    verb: Literal["start", "remove"]
+    item: str = Field(pattern=r"^[0-9a-f]{1,64}$")
+
+
 class Decide(m.Args):
     version: int = Field(ge=0)
 
@@ -79,6 +86,7 @@ class NoArgs(m.Args):
 # type -> (who may, argument model). Pausing is a stop, so anyone may; the rest needs an operator.
 ACTIONS: dict[str, tuple[str, type[m.Args]]] = {
     "estop": ("viewer", NoArgs), "reset": ("operator", Reset), "run": ("operator", RunVerb),
+    "queue": ("operator", QueueVerb),
     "pause": ("viewer", OnCell), "approve": ("operator", Decide), "reject": ("operator", Decide),
     "edit": ("operator", EditCandidate), "home": ("operator", NoArgs), "to_well": ("operator", ToWell),
     "doctor": ("operator", DoctorAnswer),
@@ -265,6 +273,8 @@ class ConsoleService(Service):
             return self._operator(session, args.service, "reset", cell=args.cell, timeout=60)
         if kind == "run":
             return self._operator(session, "run", args.verb, cell=args.cell, timeout=10)
+        if kind == "queue":
+            return self._operator(session, "run", args.verb, cell=args.cell, timeout=10, item=args.item)
         if kind in ("approve", "reject"):
             return self._operator(session, "ceid", kind, version=args.version)
         if kind == "edit":

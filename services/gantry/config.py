@@ -69,10 +69,11 @@ class GantryConfig(Section):
         return "SET_VELOCITY_LIMIT " + " ".join(words)
 
 
-def bench_deck(config: BenchConfig, *, state: bool = True) -> Deck:
+def bench_deck(config: BenchConfig, *, state: bool = True, owner: bool = False) -> Deck:
     """This bench's deck: its file, every labware checked against the gantry's travel; with `state`, as it is now
-    (tips used, contents) and kept so in the bench's deck-state file."""
+    (tips used, contents) in the bench's deck-state file: kept so by its `owner` (the run service alone), a view
+    that refuses changes for everyone else."""
     from ...shared.deck import load_deck
 
     return load_deck(config.path(config.deck), GantryConfig.of(config).limits,
-                     config.path(config.deck_state) if state else None)
+                     config.path(config.deck_state) if state else None, owner=owner)

@@ -125,13 +125,16 @@ def weigh_dispenses(lab, volumes: list[float], replicates: int, source: str = "w
         raise DeviceError("gravimetric calibration weighs on the balance service: add 'balance' to services and "
                           "set [balance] port in the bench config, and start it")
     readings = []
-    lab.gantry.home()
-    for v in volumes:
-        for _ in range(replicates):
-            before = lab.call("balance", "weigh")["mass_mg"]
-            lab.transfer(source, vessel, v)
-            after = lab.call("balance", "weigh")["mass_mg"]
-            readings.append((v, round(after - before, 2)))
+    # The transfers are the deck's: a live run of the run service (homed at its start), drawing from the source
+    # and filling the balance's vessel alone.
+    with lab.run.live("gravimetric calibration", touches=[source, vessel]) as run:
+        for v in volumes:
+            for _ in range(replicates):
+                before = lab.call("balance", "weigh")["mass_mg"]
+                run.do({"kind": "step", "step": {"kind": "transfer", "source": source, "destination": vessel,
+                                                 "volume_ul": float(v)}})
+                after = lab.call("balance", "weigh")["mass_mg"]
+                readings.append((v, round(after - before, 2)))
     return readings
 
 
@@ -145,7 +148,7 @@ def simulate(out_dir: Path, volumes: list[float], replicates: int, speed: float 
     from ..bench.simconfig import sim_config
 
     cfg = sim_config(out_dir / "run", router_port=free_port(), speed=speed, seed=seed,
-                     services=["gantry", "pipette", "balance"])
+                     services=["gantry", "pipette", "balance", "run"])
     SimConfig.of(cfg).plunger_speed_error = speed_error
     if calibration:
         PipetteConfig.of(cfg).calibration = list(calibration)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 from typing import Any, Literal
 
@@ -11,6 +12,7 @@ from ...shared import messages as m
 from ...shared.clock import Clock
 from ...shared.config import BenchConfig
 from ...shared.errors import BadInput, DeviceError, Refused
+from ...shared.jsonlog import write_json_atomic
 from ...shared.service import Context, Service, command
 from .config import PipetteConfig
 from .model import PlungerModel
@@ -76,6 +78,41 @@ class PipetteService(Service):
         self.last_actuation: dict[str, Any] | None = None
         self.actuations = 0
         self.all_off: dict[str, Any] | None = None  # the last e-stop's all-off: confirmed by read-back, and when
+        # What the cone holds and where the plunger stands outlive the process (a crash, a restart): a tip left on
+        # the cone is then cleared by the next run's recovery, never taken for a fresh one.
+        self.tip_file = config.path(config.state_dir) / f"{config.cell}-pipette.tip.json"
+        self._remembered: dict[str, Any] | None = None
+        self._recall()
+
+    # ----------------------------------------------------------------- what the cone holds, on disk
+    def _held(self) -> dict[str, Any]:
+        return {"tip": self.tip, "tip_id": self.tip_id, "tip_ul": self.tip_ul, "tip_liquid": self.tip_liquid,
+                "plunger_mm": self.plunger_mm, "pressed_ul": self.pressed_ul}
+
+    def _recall(self) -> None:
+        try:
+            data = json.loads(self.tip_file.read_text())
+            self.tip, self.tip_id = bool(data["tip"]), str(data["tip_id"])
+            self.tip_ul, self.tip_liquid = float(data["tip_ul"]), str(data["tip_liquid"])
+            self.plunger_mm, self.pressed_ul = float(data["plunger_mm"]), float(data["pressed_ul"])
+            self._remembered = self._held()
+        except FileNotFoundError:
+            return
+        except (ValueError, KeyError, TypeError) as exc:  # unreadable: say so; the operator checks the cone
+            self.fault = f"{self.tip_file} is unreadable ({exc}): check the cone for a tip, then reset"
+
+    def _remember(self) -> None:
+        held = self._held()
+        if held != self._remembered:
+            write_json_atomic(self.tip_file, held)
+            self._remembered = held
+
+    def _run_job(self, job: Any) -> None:
+        """Every command, then what the cone holds remembered on disk (an e-stop's cut pulse included)."""
+        try:
+            super()._run_job(job)
+        finally:
+            self._remember()
 
     # ----------------------------------------------------------------- hooks
     def open(self) -> None:

@@ -1,8 +1,9 @@
 """`rainbot-svc export LOG --to DIR`: one table per stream of a bus log, with UTC timestamps, for pandas.
 
 Tables: gantry_positions, gcode, sensor_<name> (one column per channel), events, observations,
-proposals, states (every service's state but the gantry's positions), and unknown (samples of no
-known shape, kept as their raw payload). CSV (ISO 8601 times) or Parquet (timestamp[ns, UTC]).
+proposals, run_docs (what each run's engine said), states (every service's state but the gantry's positions),
+and unknown (samples of no known shape, kept as their raw payload). CSV (ISO 8601 times) or Parquet
+(timestamp[ns, UTC]).
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def _row(rec: Record, d: dict[str, Any]) -> tuple[str, dict[str, Any]] | None:
                                 "value": d["value"], "best": d["best"], "spectrum": json.dumps(d["spectrum"])}
     if service == "ceid" and kind == "proposal":
         return "proposals", {**base, "trial": d["trial"], "status": d["status"], "batch": json.dumps(d["batch"])}
+    if service == "run" and kind == "doc":
+        return "run_docs", {**base, "item": d["item"], "run_id": d["run_id"], "kind": d["doc"].get("kind"),
+                            "doc": json.dumps(d["doc"], default=str)}
     return None
 
 
@@ -59,7 +63,7 @@ def tables(records: Iterable[Record]) -> dict[str, list[dict[str, Any]]]:
             found = _row(rec, d) if isinstance(d, dict) else None
         except (RainbotError, KeyError, TypeError, ValueError, IndexError):
             found = None
-        if found is None and not rec.key.endswith(("/lab/deck", "/ceid/target")):
+        if found is None and not rec.key.endswith(("/run/deck", "/ceid/target")):
             found = "unknown", {"t_ns": rec.t_ns, "key": rec.key, "encoding": rec.encoding,
                                 "payload_hex": rec.payload.hex()}
         if found is not None:

@@ -326,7 +326,12 @@ class Scene:
                 colors.append(self.measured.get(w.ref) or (self._mix(held) if held else (240, 240, 240)))
             self._shapes(f"bench/deck/{name}/liquid", wells, heights, colors, shrink=0.96)
 
-    def _deck(self, d: dict[str, Any]) -> None:
+    def note_run(self, text: str, level: str = "INFO") -> None:
+        """Which run is in hand, as the run service says (services/run/twin.py)."""
+        self._event("run", None, "run", text, level)
+
+    def draw_deck(self, d: dict[str, Any]) -> None:
+        """The tracked deck as its owner (the run service) put it: the labware's liquid levels, the racks' tips."""
         spec = DeckSpec.model_validate(d["spec"])
         self.set_deck(spec)
         assert self.deck is not None
@@ -516,7 +521,7 @@ class Scene:
 
     def _draw(self, service: str, kind: str, d: dict[str, Any], t_s: float) -> None:
         """A service's own samples by the drawer its package declares (shared/registry.py: `twin`); every
-        service's events as text; the lab's deck, the campaign's and the runs' by the scene itself."""
+        service's events as text; the campaign's by the scene itself."""
         if service == "lease":  # a run's lease, renewed twice a second: an event when it is taken or let go
             held = bool(d["held"])
             if self.leases.get(kind) != held:
@@ -535,9 +540,7 @@ class Scene:
         elif drawn:
             return
         elif kind == "state":
-            data = d["data"]
-            if service == "run":
-                float(data["progress"])  # a run's state: its progress is the fleet overview's, no bench view's
+            pass
         elif service == "ceid" and kind == "observation":
             self._observation(d)
         elif service == "ceid" and kind == "target":
@@ -546,8 +549,6 @@ class Scene:
         elif service == "ceid" and kind == "proposal":
             self._event("ceid", None, f"proposal ({d['status']})", f"from trial {d['trial']}: "
                         + "  ".join("/".join(map(str, c)) for c in d["batch"]))
-        elif service == "lab" and kind == "deck":
-            self._deck(d)
         else:
             raise KeyError(kind)
 

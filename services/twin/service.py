@@ -72,7 +72,7 @@ def make_scene(rec: Any, config: BenchConfig) -> Any:
     scene = Scene(rec, gantry.limits, spec, Clock.of(config), bed_axis=gantry.bed_axis)
     if spec is not None and state_path.exists():
         snap = deck.snapshot()
-        scene.draw(f"rainbot/{config.cell}/lab/deck", time.time_ns(),
+        scene.draw(f"rainbot/{config.cell}/run/deck", time.time_ns(),
                    {"used": snap["used"], "contents": snap["contents"], "spec": spec.model_dump(mode="json")})
     return scene
 

@@ -7,25 +7,33 @@ from __future__ import annotations
 from typing import Any
 
 from rainbot.lab.plans.campaign.campaign import CampaignSpec
-from rainbot.lab.plans.campaign.preparation import Preparation
 from rainbot.optimiser.bias import Correction
 from rainbot.optimiser.objectives import spectral_distance
 
 
 def cross_cell_distances(frame: Any, other: Any, reference: tuple[int, ...],
                          formulations: list[tuple[int, ...]]) -> dict[tuple[int, ...], tuple[float, float]]:
-    """frame, other: each cell's Lab, homed. Each measures its references and the common reference, then
-    each formulation; returns formulation -> (raw, corrected) Frechet distance between the two cells."""
-    spec = CampaignSpec(target_formulation=list(reference))
-    preps = [Preparation(lab, spec) for lab in (frame, other)]
-    refs = []
-    for prep in preps:
-        prep.references()
-        refs.append(prep.prepare_and_measure(reference)[0])
-    corr = Correction.between(refs[0], refs[1])
-    out = {}
-    for c in formulations:
-        a, b = (prep.prepare_and_measure(c)[0] for prep in preps)
-        wl = preps[0].wavelengths
-        out[c] = (spectral_distance("frechet", wl, a, b), spectral_distance("frechet", wl, a, corr.apply(b)))
-    return out
+    """frame, other: each cell's Lab. Each measures its references and the common reference, then each
+    formulation, as a campaign's cell does (a live run of its run service, a campaign's operations); returns
+    formulation -> (raw, corrected) Frechet distance between the two cells."""
+    spec = CampaignSpec(target_formulation=list(reference)).model_dump(mode="json")
+    runs = [lab.run.live("cross-cell distances") for lab in (frame, other)]
+    try:
+
+        def measure(run: Any, candidate: tuple[int, ...]) -> dict[str, Any]:
+            return run.do({"kind": "prepare", "campaign": spec, "candidate": list(candidate)})
+
+        for run in runs:
+            run.do({"kind": "references", "campaign": spec})
+        refs = [measure(run, reference)["spectrum"] for run in runs]
+        corr = Correction.between(refs[0], refs[1])
+        out = {}
+        for c in formulations:
+            a, b = (measure(run, c) for run in runs)
+            wl = a["wavelengths"]
+            out[c] = (spectral_distance("frechet", wl, a["spectrum"], b["spectrum"]),
+                      spectral_distance("frechet", wl, a["spectrum"], corr.apply(b["spectrum"])))
+        return out
+    finally:
+        for run in runs:
+            run.close()

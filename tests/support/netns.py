@@ -168,15 +168,15 @@ CONSOLE_PORT = 8443
 
 def secured_bench(net: Lan, *, deadman_s: float, devices: tuple[str, ...], speed: float,
                   gate: dict[str, Any] | None = None) -> SimpleNamespace:
-    """`secure init` for the LAN, the TLS router on "lab", the simulator and `devices` on "pi" (each as its
-    own role), an operator and a viewer on "remote". `gate`: also the operators' gate (these [gate]
+    """`secure init` for the LAN, the TLS router on "lab", the simulator, `devices` and the run service on "pi"
+    (each as its own role), an operator and a viewer on "remote". `gate`: also the operators' gate (these [gate]
     settings in its own role file) and the console on "lab", serving the LAN."""
     import tomllib
 
     import tomli_w
     from rainbot.services.bench.simconfig import sim_config
 
-    cfg = sim_config(net.tmp / "run", speed=speed, services=list(devices))
+    cfg = sim_config(net.tmp / "run", speed=speed, services=[*devices, "run"])  # the run service beside them
     cfg.zenoh.deadman_s = deadman_s
     if gate is not None:
         console = cfg.section("console")
@@ -195,7 +195,8 @@ def secured_bench(net: Lan, *, deadman_s: float, devices: tuple[str, ...], speed
     wait_for(lambda: "bench" in op.ask("alive")["alive"], 30, "the simulator on pi")
     for role in devices:
         procs[role] = net.rainbot("pi", role, "--config", str(sec / f"as-{role}.toml"), name=role)
-    wait_for(lambda: set(devices) <= set(op.ask("alive")["alive"]), 30, "the devices on pi")
+    procs["run"] = net.rainbot("pi", "run-service", "--config", str(sec / "as-run.toml"), name="run")
+    wait_for(lambda: {*devices, "run"} <= set(op.ask("alive")["alive"]), 30, "the devices and the run service on pi")
     url = None
     if gate is not None:
         role_file = sec / "as-gate.toml"

@@ -2,15 +2,17 @@
 campaign on one bench is a fleet of one. Each candidate of a batch goes to an idle cell, the cells prepare
 and measure in parallel, observations come back as they complete.
 
-    coordinator (this thread)            cell workers (a thread and an engine each)
-    ask a batch (approved, in approve    take a job, prepare, measure
+    coordinator (this thread)            cell workers (a thread and a live run each, in the cell's run service)
+    ask a batch (approved, in approve    take a job; the cell's run service prepares and measures it
     mode) -> queue ------------------->
                  <---------------------  observation (corrected into the frame cell's terms), or
                                          the cell lost: its job goes back to the front of the queue
 
-- Each cell runs its part on its own procedure engine (`rainbot/<cell>/run`): its state, `run-ctl`'s pause,
-  resume and abort, its dead-man lease (a dead coordinator halts every cell). A failed unit waits for the
-  operator on a campaign of one cell (nobody else can take its job); with several, the cell is given up
+- Each cell's part is a live run of that cell's run service (services/run/: `rainbot/<cell>/run`), each
+  experiment one operation (`references`, `prepare`) run there, on the deck it owns, under its engine's state,
+  `run-ctl`'s pause, resume and abort and its dead-man lease. The coordinator holds only the run's client token:
+  if it dies, each cell finishes the experiment in hand and pauses, nothing else moves. A failed experiment waits
+  for the operator on a campaign of one cell (nobody else can take its job); with several, the cell is given up
   and its job rerun by another, as for a cell that is e-stopped, aborted or whose declared services leave
   the bus. An observation arriving from a cell already given up is logged as late and not used: every
   trial is observed exactly once. With no cell left the campaign ends, resumable: `aborted` when every
@@ -20,8 +22,8 @@ and measure in parallel, observations come back as they complete.
   uncorrected).
 - Approve mode: each batch waits in the ask step for the operator (approval.py, on the first cell's bus
   keys); a rejected batch's candidates are not proposed again.
-- The campaign log (one, fsynced, under a lock) says which cell measured what; each cell's engine keeps
-  its own run log under `cells/`, named in the campaign log. `--resume LOG` keeps every observation and
+- The campaign log (one, fsynced, under a lock) says which cell measured what; each cell's run service keeps
+  that cell's run log, named in the campaign log. `--resume LOG` keeps every observation and
   decision, reruns the trials that were dispatched and never observed, and has every cell measure its
   references again.
 """
@@ -32,7 +34,7 @@ import functools
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,12 +46,11 @@ from ....optimiser.objectives import spectral_distance
 from ....optimiser.optimiser import Observation, Optimiser
 from ....optimiser.space import Space
 from ....shared import messages as m
-from ....shared.errors import BadInput, RainbotError
-from ....shared.jsonlog import JsonLog, file_stamp
-from ...engine import Aborted, Document, Engine, Unit, operator_text
+from ....shared.errors import BadInput, RainbotError, Refused
+from ....shared.jsonlog import JsonLog
+from ...engine import Aborted, Document, operator_text
 from .approval import Approval
 from .campaign import HEADER, CampaignSpec, Trial, stop_reason, trial_line, write_results
-from .preparation import Preparation
 
 JOIN_S = 30.0  # how long the end waits for a cell still finishing a command
 
@@ -58,68 +59,6 @@ JOIN_S = 30.0  # how long the end waits for a cell still finishing a command
 class Job:
     trial: int
     candidate: tuple[int, ...]
-
-
-class CellPlan:
-    """One cell's part, as a plan for its engine: references, the common reference, then jobs."""
-
-    def __init__(self, campaign: Campaign, cell: str, lab: Any) -> None:
-        self.campaign, self.cell, self.lab = campaign, cell, lab
-        self.name = f"CEID campaign on {cell}"
-        self.prep = Preparation(lab, campaign.spec)
-        self.engine: Engine | None = None
-
-    def bind(self, engine: Engine) -> None:
-        self.engine = self.prep.engine = engine
-
-    def header(self) -> Document:
-        return {"campaign_log": str(self.campaign.log.path), "cell": self.cell}
-
-    def check_log(self, start: Document) -> None:
-        """Each start is a fresh run of the cell's part (the campaign log is what resumes)."""
-
-    def resume(self, records: list[Document]) -> None:
-        pass
-
-    def recovered(self, records: list[Document]) -> None:
-        pass
-
-    def size(self) -> int:
-        """For progress: the references, the common reference, and this cell's share of the budget (jobs go
-        to whichever cell is free, and the frame cell may prepare the target besides: an estimate)."""
-        camp = self.campaign
-        return 1 + (camp.reference is not None) + -(-camp.spec.budget // len(camp.labs))
-
-    def units(self) -> Iterator[Unit]:
-        yield Unit("references", "references", self._references)
-        if self.campaign.reference is not None:
-            yield Unit("common reference", "reference", self._common_reference)
-        if self.campaign.must_prepare_target(self.cell):
-            yield Unit("target", "target", self._target)
-        assert self.engine is not None
-        while (job := self.campaign.next_job(self.cell, self.engine.abort_requested)) is not None:
-            yield Unit(f"trial {job.trial}", "experiment", functools.partial(self._experiment, job))
-        if self.engine.abort_requested():  # an operator's abort (or the campaign's end): not done
-            raise Aborted
-
-    def _references(self) -> None:
-        where = self.prep.references()
-        self.campaign.record({"kind": "references", "cell": self.cell, "where": where,
-                           "wavelengths": self.prep.wavelengths})
-
-    def _common_reference(self) -> None:
-        assert self.campaign.reference is not None
-        spectrum, where = self.prep.prepare_and_measure(self.campaign.reference)
-        self.campaign.reference_measured(self.cell, spectrum, where, self.prep.wavelengths)
-
-    def _target(self) -> None:
-        assert self.campaign.spec.target_formulation is not None
-        spectrum, where = self.prep.prepare_and_measure(tuple(self.campaign.spec.target_formulation))
-        self.campaign.target_measured(self.cell, spectrum, where, self.prep.wavelengths)
-
-    def _experiment(self, job: Job) -> None:
-        spectrum, where = self.prep.prepare_and_measure(job.candidate)
-        self.campaign.observed(self.cell, job, spectrum, where)
 
 
 class Campaign:
@@ -159,7 +98,7 @@ class Campaign:
         self._aborted: set[str] = set()  # cells an operator aborted (run-ctl abort, the console)
         self._finished = False
         self._next_trial = 1
-        self._engines: dict[str, Engine] = {}
+        self._runs: dict[str, Any] = {}  # each cell's live run (services/run/client.py's LiveRun)
         self._workers: dict[str, threading.Thread] = {}
         self._watches: list[Any] = []
 
@@ -288,9 +227,9 @@ class Campaign:
             self.log.append({"kind": "cell_lost", "cell": cell, "why": why,
                              "requeued": job.trial if job else None, "ts": m.utcnow()})
             self._lock.notify_all()
-        engine = self._engines.get(cell)
-        if engine is not None:
-            engine.request_abort()
+        run = self._runs.get(cell)
+        if run is not None:
+            run.abort()
         if self.is_fleet:
             self.say(f"  {cell} gets no more work: {why}" + (f"; trial {job.trial} goes to another cell" if job
                                                              else ""))
@@ -324,14 +263,6 @@ class Campaign:
         if missing:  # not even homed: a cell without its services takes no part
             self.cell_lost(cell, f"not running: {', '.join(missing)}")
             return
-        plan = CellPlan(self, cell, lab)
-        plan.prep.used_wells |= self._wells.get(cell, set())
-        engine = Engine(lab.config, lab, plan, self.out / "cells" / f"{cell}-{file_stamp()}.jsonl",
-                        wait_on_failure=self.wait_on_failure)
-        engine.subscribe(functools.partial(self._cell_said, cell))
-        self._engines[cell] = engine  # first: an interrupt while it starts leaves it among those stopped
-        self.record({"kind": "cell_run", "cell": cell, "run_id": engine.run_id, "log": str(engine.log.path)})
-        engine.start()
 
         def on_alive(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.DELETE:
@@ -345,20 +276,58 @@ class Campaign:
 
         if not self.wait_on_failure:  # a cell that waits for its operator waits out a service restarted too
             self._watches.append(lab.session.liveliness().declare_subscriber(lab.keys.all_alive, on_alive))
-
-        def work() -> None:
-            try:
-                state = engine.execute(resume=False)
-                if state != "done":
-                    self.cell_lost(cell, f"its run {state}", aborted=state == "aborted")
-            except RainbotError as exc:
-                self.cell_lost(cell, str(exc))
-            except Exception as exc:  # a bug in one cell's part must not hang the others
-                self.cell_lost(cell, f"{type(exc).__name__}: {exc}")
-
-        t = threading.Thread(target=work, name=f"cell-{cell}", daemon=True)
+        t = threading.Thread(target=self._work, args=(cell, lab), name=f"cell-{cell}", daemon=True)
         self._workers[cell] = t
         t.start()
+
+    def _work(self, cell: str, lab: Any) -> None:
+        """One cell's part, as a live run of its run service: references, the common reference, the target if
+        it is this cell's, then each job the queue gives it, until the campaign is over for it."""
+        try:
+            # It draws from the liquids' sources and fills the plate's wells (wells mode); its vessel it drains first.
+            touches = [*self.spec.liquids, *([self.spec.plate] if self.spec.prepare == "wells" else [])]
+            run = lab.run.live(f"CEID campaign on {cell}", wait_on_failure=self.wait_on_failure,
+                               on_doc=functools.partial(self._cell_said, cell), touches=touches)
+        except RainbotError as exc:
+            self.cell_lost(cell, str(exc))
+            return
+        self._runs[cell] = run
+        self.record({"kind": "cell_run", "cell": cell, "item": run.item, "run_id": run.run_id, "log": run.log})
+        try:
+            self._cell_part(cell, run)
+        except RainbotError as exc:
+            self.cell_lost(cell, str(exc), aborted=exc.code == "aborted")
+        except Exception as exc:  # a bug in one cell's part must not hang the others
+            self.cell_lost(cell, f"{type(exc).__name__}: {exc}")
+        else:
+            outcome = run.close() or {}
+            if outcome.get("state") not in (None, "done"):
+                self.cell_lost(cell, f"its run {outcome['state']}", aborted=outcome["state"] == "aborted")
+        finally:
+            if not run.ended:
+                run.close(timeout=5.0)
+
+    def _cell_part(self, cell: str, run: Any) -> None:
+        spec = self.spec.model_dump(mode="json")
+
+        def prepare(candidate: tuple[int, ...]) -> dict[str, Any]:
+            return run.do({"kind": "prepare", "campaign": spec, "candidate": list(candidate)})
+
+        ref = run.do({"kind": "references", "campaign": spec, "used_wells": sorted(self._wells.get(cell, ()))})
+        self.record({"kind": "references", "cell": cell, "where": ref["where"], "wavelengths": ref["wavelengths"]})
+        if self.reference is not None:
+            got = prepare(self.reference)
+            self.reference_measured(cell, got["spectrum"], got["where"], got["wavelengths"])
+        if self.must_prepare_target(cell):
+            assert self.spec.target_formulation is not None
+            got = prepare(tuple(self.spec.target_formulation))
+            self.target_measured(cell, got["spectrum"], got["where"], got["wavelengths"])
+        while (job := self.next_job(cell, run.finished)) is not None:
+            got = prepare(job.candidate)
+            self.observed(cell, job, got["spectrum"], got["where"])
+        if run.finished():  # an operator's abort (or the run failed) while it waited for its next job
+            state = run.lab.run.item(run.item)["state"]
+            raise Refused(f"its run {state}", code="aborted" if state == "aborted" else "run_ended")
 
     def _cell_said(self, cell: str, doc: Document) -> None:
         """What a cell's engine says (a resume, a recovery) and asks of the operator (a failure it waits on)."""
@@ -453,15 +422,11 @@ class Campaign:
         with self._lock:
             self._finished = True
             self._lock.notify_all()
-        for engine in self._engines.values():
-            engine.request_abort()
         deadline = time.monotonic() + JOIN_S  # a cell given up may be stuck in a call to a host gone silent
         for cell, t in self._workers.items():
             t.join(max(0.0, deadline - time.monotonic()) if cell not in self._lost else 0.5)
         for w in self._watches:
             w.undeclare()
-        for engine in self._engines.values():
-            engine.stop()
         if self.gate is not None:
             self.gate.stop()
 

@@ -10,6 +10,8 @@ from typing import Any, Protocol
 from ....shared.deck import Well
 from ....shared.errors import BadInput, Refused
 from ... import vessel
+from ...senses import check_reading
+from ...transfer import check_source
 
 BLANK_UL = 1300.0  # water for the blank: the largest formulation's volume
 
@@ -60,7 +62,36 @@ class Preparation:
             self.lab.pipette.stir("seconds", self.spec.stir_s)
         res = self.lab.sensor.measure(n=self.spec.readings, sensor=self.spec.sensor)
         self.wavelengths = list(res["wavelengths"])  # the sensor's channels (8 for the AS7341, 3 for RGB)
+        # A reading that did not see the dye the deck says went in is a fault, never a trial's value.
+        check_reading(self.lab.deck, self.lab.deck.well(where), res["normalised"], res.get("normalised_sd", ()))
         return res["normalised"]
+
+    def check(self, candidate: tuple[int, ...]) -> None:
+        """Before anything moves: a formulation of the campaign's liquids, their sources holding enough, a tip for
+        each, room where it is made (Refused or BadInput naming what is short)."""
+        if len(candidate) != len(self.spec.liquids) or min(candidate) < 0:
+            raise BadInput(f"candidate: {len(self.spec.liquids)} non-negative unit counts, one per liquid "
+                           f"({', '.join(self.spec.liquids)})", field="candidate")
+        deck = self.lab.deck
+        parts = [(liquid, units * self.spec.unit_ul) for liquid, units in zip(self.spec.liquids, candidate,
+                                                                               strict=True) if units > 0]
+        if deck.tips_left() < len(parts):
+            raise Refused(f"{deck.tips_left()} tips left for {len(parts)} transfers: refill the racks (rainbot-svc "
+                          "deck refill-tips)", code="out_of_tips")
+        for liquid, ul in parts:
+            check_source(deck.well(liquid), ul)
+        total = sum(ul for _, ul in parts)
+        if self.spec.prepare == "wells":
+            free = [w for w in deck.wells[self.spec.plate].values() if not w.contents and w.ref not in self.used_wells]
+            if not free:
+                raise Refused(f"{self.spec.plate} has no empty well left for the next formulation", code="plate_full")
+            if total > free[0].capacity_ul + 1e-6:
+                raise Refused(f"{total:g} uL would overflow {free[0].ref} ({free[0].capacity_ul:g} uL)",
+                              code="overflow")
+        else:
+            well = deck.well(self.spec.vessel)
+            if total > well.capacity_ul + 1e-6:
+                raise Refused(f"{total:g} uL would overflow {well.ref} ({well.capacity_ul:g} uL)", code="overflow")
 
     def prepare_and_measure(self, candidate: tuple[int, ...]) -> tuple[list[float], str]:
         """The formulation made (fresh tips, tracked) and its blank-normalised spectrum; and where it is."""

@@ -37,16 +37,20 @@ class Protocol(Model):
 def load_protocol(path: str | Path) -> tuple[Protocol, str]:
     """The validated protocol and its digest (a resumed run must be the same protocol)."""
     p = Path(path)
-    data = read_toml(p)
-    try:
-        proto = Protocol.model_validate(data)
-    except ValidationError as exc:
-        raise BadInput(f"{p}: {len(exc.errors())} problem(s):\n" + "\n".join(_problems(exc, data)),
-                       field="steps") from exc
+    proto = parse_protocol(read_toml(p), str(p))
     return proto, hashlib.sha256(p.read_bytes()).hexdigest()[:16]
 
 
-def _problems(exc: ValidationError, data: dict) -> list[str]:
+def parse_protocol(data: object, source: str) -> Protocol:
+    """A protocol from its file's data (or from the bus), every problem listed with its step."""
+    try:
+        return Protocol.model_validate(data)
+    except ValidationError as exc:
+        raise BadInput(f"{source}: {len(exc.errors())} problem(s):\n" + "\n".join(_problems(exc, data)),
+                       field="steps") from exc
+
+
+def _problems(exc: ValidationError, data: object) -> list[str]:
     """Every error as 'step N (kind): field: rule' (steps count from 1, as the operator reads the file)."""
     out = []
     steps = data.get("steps") if isinstance(data, dict) else None

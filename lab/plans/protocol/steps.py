@@ -19,6 +19,7 @@ from ....shared.deck import Deck, Well
 from ....shared.errors import RainbotError, Refused
 from ....shared.model import Model
 from ....shared.vocab import DyeName, SensorName
+from ...senses import check_reading, dye_fraction
 from ...transfer import SETTLE_S, book_part, check_transfer
 from ...vessel import DRAIN_S, RINSE_STIR_S, book_drain, book_fill, check_pumpable, fill, pumped_vessel, rinse
 
@@ -46,6 +47,8 @@ class StepRun:
     vessel: str
     key: str
     remaining_ul: float | None = None
+    # The run's last reading of each vessel and its dye fraction then (lab/senses.py compares the next with it).
+    seen: dict[str, tuple[list[float], float]] | None = None
 
 
 XY = tuple[float, float]
@@ -62,7 +65,8 @@ class Step(Model):
         """Seconds on the bench, and where the carriage ends (motion at the configured speeds)."""
         return 0.0, position
 
-    def run(self, b: StepRun) -> None:
+    def run(self, b: StepRun) -> dict[str, Any] | None:
+        """Do the step on the bench; what it did, where a caller wants it (a transfer: what it moved)."""
         raise NotImplementedError
 
 
@@ -101,12 +105,13 @@ class Transfer(Step):
             pc.speed_mm_s
         return xy / gc.travel_speed + z_s + act, here
 
-    def run(self, b: StepRun) -> None:
+    def run(self, b: StepRun) -> dict[str, Any] | None:
         volume = self.volume_ul if b.remaining_ul is None else b.remaining_ul
-        if volume > 1e-6:
-            b.lab.transfer(self.source, self.destination, volume,
-                           on_stage=lambda stage, **d: b.engine.record({"kind": "stage", "unit": b.key,
-                                                                        "stage": stage, **d}))
+        if volume <= 1e-6:
+            return None
+        return b.lab.transfer(self.source, self.destination, volume,
+                              on_stage=lambda stage, **d: b.engine.record({"kind": "stage", "unit": b.key,
+                                                                           "stage": stage, **d}))
 
 
 class Mix(Step):
@@ -144,6 +149,11 @@ class Measure(Step):
 
     def run(self, b: StepRun) -> None:
         res = b.lab.sensor.measure(n=self.n, sensor=self.sensor)
+        deck, well = b.lab.deck, b.lab.deck.well(b.vessel)
+        check_reading(deck, well, res["normalised"], res.get("normalised_sd", ()),
+                      (b.seen or {}).get(b.vessel))  # the deck and the senses agree, or the run waits
+        if b.seen is not None:
+            b.seen[b.vessel] = (list(res["normalised"]), dye_fraction(deck, well))
         data = {k: res[k] for k in ("wavelengths", "normalised", "normalised_sd", "counts") if k in res}
         rec: dict[str, Any] = {"kind": "result", "unit": b.key, "name": self.name, "data": data}
         line = f"  {self.name}: " + " ".join(f"{v:.3f}" for v in res["normalised"])
@@ -151,8 +161,7 @@ class Measure(Step):
             if "ryb" not in res:
                 raise Refused("measure: no RYB from the sensor: run reference_dye for red, yellow and blue first",
                               code="no_dye_reference")
-            deck = b.lab.deck
-            expected = ryb.expected(dye_volumes(deck, deck.well(b.vessel)))
+            expected = ryb.expected(dye_volumes(deck, well))
             err = ryb.error_pp(res["ryb"], expected)
             rec["ryb"] = {"name": self.name, "measured": res["ryb"], "expected": expected, "error_pp": err}
             m, e = res["ryb"], expected
@@ -253,6 +262,8 @@ class Blank(Step):
         self.book(Books(b.lab.deck, b.cfg, b.vessel))  # refuses a vessel that is not clear water
         b.lab.sensor.dark(n=self.n)
         b.lab.sensor.blank(n=self.n)
+        if b.seen is not None:  # what is read next is compared with the blank itself
+            b.seen.pop(b.vessel, None)
 
 
 class ReferenceDye(Step):

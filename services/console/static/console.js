@@ -122,7 +122,8 @@ function renderFleet() {
     body.append(tr);
     const p = el("section", undefined, { cell }); p.className = "cell-panel";
     p.append(el("h3", cell));
-    p.append(el("p", run ? `${run.plan}: ${run.state}${run.message ? " · " + run.message : ""}` : "no run"));
+    p.append(el("p", !run ? "no run service" : run.state === "idle" ? "no run in hand"
+      : `${run.plan}: ${run.state}${run.message ? " · " + run.message : ""}`));
     const prog = el("progress"); prog.max = 1; prog.value = run ? run.progress || 0 : 0; p.append(prog);
     const ul = el("ul");
     for (const s of svcs) {
@@ -144,6 +145,7 @@ function renderFleet() {
       btns.append(b);
     }
     p.append(btns);
+    const q = el("ol"); q.className = "queue"; renderQueue(q, run ? run.queue : [], cell); p.append(q);
     if (c.last) p.append(el("p", `last: trial ${c.last.trial} ${c.last.candidate.join("/")} → ${c.last.value.toFixed(4)}`));
     panels.append(p);
   }
@@ -187,12 +189,29 @@ function reset(name, cell) {  // cell: a fleet panel's (default: the console's o
   }
 }
 
+function renderQueue(list, items, cell) {  // each queued run, with start-next and remove for an operator
+  list.replaceChildren();
+  for (const it of items || []) {
+    const li = el("li", `${it.name} (${it.kind}) `, { item: it.item });
+    for (const verb of ["start", "remove"]) {
+      const b = el("button", verb === "start" ? "start next" : "remove", { queue: verb }); b.type = "button";
+      b.disabled = role !== "operator";
+      b.addEventListener("click", () => send(cell ? { type: "queue", verb, item: it.item, cell }
+        : { type: "queue", verb, item: it.item }));
+      li.append(b, " ");
+    }
+    list.append(li);
+  }
+  if (!(items || []).length) list.append(el("li", "nothing queued"));
+}
 function renderRun() {
   const r = snap.services.run, line = $("run-line"); if (!line) return;
-  if (!r || !r.alive || !r.data) { text(line, "no run"); $("run-progress").value = 0; return; }
+  if (!r || !r.alive || !r.data) { text(line, "no run service"); $("run-progress").value = 0; renderQueue($("queue"), []); return; }
   const d = r.data;
-  text(line, `${d.plan}: ${d.state}, step ${d.step} of ${d.steps}${d.message ? " · " + d.message : ""}`);
+  text(line, d.state === "idle" ? "no run in hand" + (d.last ? ` · last: ${d.last.name} ${d.last.state}` : "")
+    : `${d.plan}: ${d.state}, step ${d.step} of ${d.steps}${d.message ? " · " + d.message : ""}`);
   $("run-progress").value = d.progress || 0;
+  renderQueue($("queue"), d.queue);
 }
 for (const b of document.querySelectorAll("[data-run]")) {
   b.addEventListener("click", () => send(b.dataset.run === "pause" ? { type: "pause" } : { type: "run", verb: b.dataset.run }));
